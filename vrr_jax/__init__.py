@@ -1,0 +1,10 @@
+"""vrr_jax: differentiable vision-realistic rendering from the measured optics of an eye."""
+
+from . import clinical, zernike
+from .eye import PRESETS, Eye, preset
+from .shack_hartmann import LensletArray, simulate_spots, slopes_from_spots
+from .slope_fit import fit_slopes
+
+__all__ = ["Eye", "PRESETS", "preset", "clinical", "zernike", "LensletArray", "simulate_spots",
+           "slopes_from_spots", "fit_slopes"]
+__version__ = "0.1.0"

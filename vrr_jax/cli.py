@@ -1,0 +1,137 @@
+"""The ``vrr`` command line: ``vrr <subcommand> --help`` for each."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+def _load_eye(spec: str):
+    from .eye import PRESETS, Eye, preset
+
+    if spec in PRESETS:
+        return preset(spec)
+    return Eye.load(spec)
+
+
+def _cmd_eye(args) -> int:
+    eye = _load_eye(args.eye)
+    print(f"eye {eye.id or args.eye} {eye.eye}  pupil {eye.pupil_diameter_mm:g} mm  λ {eye.wavelength_nm:g} nm")
+    print(f"refraction: {eye.refraction()}")
+    r = eye.rms()
+    print(f"RMS: total {r.total_um:.4f} µm, lower order {r.lower_order_um:.4f} µm, higher order {r.higher_order_um:.4f} µm")
+    print(eye.coefficient_table())
+    return 0
+
+
+def _cmd_fit_slopes(args) -> int:
+    from . import io
+    from .shack_hartmann import slopes_from_spots
+    from .slope_fit import fit_slopes
+
+    if args.spots:
+        missing = [n for n in ("reference", "pixel_size_um", "lenslet_pitch_mm", "focal_length_mm") if getattr(args, n) is None]
+        if missing:
+            raise SystemExit(f"vrr fit-slopes --spots needs {', '.join('--' + m.replace('_', '-') for m in missing)}")
+        meas = slopes_from_spots(
+            io.read_sensor_image(args.spots), io.read_sensor_image(args.reference),
+            pixel_size_um=args.pixel_size_um, lenslet_pitch_mm=args.lenslet_pitch_mm,
+            focal_length_mm=args.focal_length_mm, pupil_diameter_mm=args.pupil_diameter_mm)
+        print(meas.report(), file=sys.stderr)
+        fit = meas.fit(args.n_max, wavelength_nm=args.wavelength_nm)
+    elif args.slopes:
+        cols = io.read_slopes_csv(args.slopes)
+        fit = fit_slopes(cols["x_mm"], cols["y_mm"], cols["slope_x_mrad"], cols["slope_y_mrad"],
+                         pupil_diameter_mm=args.pupil_diameter_mm, n_max=args.n_max, weights=cols.get("weight"),
+                         lenslet_pitch_mm=args.lenslet_pitch_mm, wavelength_nm=args.wavelength_nm)
+    else:
+        raise SystemExit("vrr fit-slopes: give a slopes CSV or --spots IMAGE --reference IMAGE")
+    print(f"{fit.n_lenslets} lenslets, residual {fit.residual_rms_mrad:.4g} mrad RMS, "
+          f"condition number {fit.condition_number:.3g}", file=sys.stderr)
+    fit.eye.save(args.output)
+    print(f"wrote {args.output}: {fit.eye.refraction()}")
+    return 0
+
+
+def _cmd_simulate_spots(args) -> int:
+    import jax
+
+    from . import io
+    from .eye import preset
+    from .shack_hartmann import LensletArray, simulate_spots
+
+    eye = _load_eye(args.eye)
+    lenslets = LensletArray(args.lenslet_pitch_mm, args.focal_length_mm, args.pixel_size_um, args.sensor_pixels)
+    key = jax.random.key(args.seed) if args.photons_per_spot > 0 else None
+    spots = simulate_spots(eye, lenslets, key=key, photons_per_spot=max(args.photons_per_spot, 1.0),
+                           read_noise_e=args.read_noise_e)
+    ref = simulate_spots(preset("aberration-free"), lenslets, illuminated_diameter_mm=lenslets.sensor_size_mm)
+    io.write_sensor_image(args.output, spots)
+    io.write_sensor_image(args.reference, ref)
+    print(f"wrote {args.output} and {args.reference} ({spots.shape[0]}x{spots.shape[1]} px)")
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    for path in run_demo(Path(args.out), seed=args.seed):
+        print(f"wrote {path}")
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="vrr", description="vision-realistic rendering from measured eye optics")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    e = sub.add_parser("eye", help="print an eye's refraction, RMS and coefficients")
+    e.add_argument("eye", help="eye JSON file or preset name")
+    e.set_defaults(func=_cmd_eye)
+
+    f = sub.add_parser("fit-slopes", help="fit Zernike coefficients to Shack-Hartmann slopes or spot images")
+    f.add_argument("slopes", nargs="?", help="CSV with x_mm,y_mm,slope_x_mrad,slope_y_mrad[,weight]")
+    f.add_argument("--spots", help="spot image (.npy/.png/.tif) instead of a CSV")
+    f.add_argument("--reference", help="flat-wavefront reference spot image")
+    f.add_argument("--pixel-size-um", type=float)
+    f.add_argument("--lenslet-pitch-mm", type=float, help="also: average the model over each lenslet")
+    f.add_argument("--focal-length-mm", type=float)
+    f.add_argument("--pupil-diameter-mm", type=float, required=True)
+    f.add_argument("--n-max", type=int, default=6)
+    f.add_argument("--wavelength-nm", type=float, default=550.0)
+    f.add_argument("-o", "--output", required=True, help="eye JSON to write")
+    f.set_defaults(func=_cmd_fit_slopes)
+
+    s = sub.add_parser("simulate-spots", help="simulate a Shack-Hartmann spot image and its reference")
+    s.add_argument("--eye", default="keratoconus", help="eye JSON or preset")
+    s.add_argument("--lenslet-pitch-mm", type=float, default=0.4)
+    s.add_argument("--focal-length-mm", type=float, default=24.0)
+    s.add_argument("--pixel-size-um", type=float, default=10.0)
+    s.add_argument("--sensor-pixels", type=int, default=720)
+    s.add_argument("--photons-per-spot", type=float, default=5000.0, help="0 for a noise-free image")
+    s.add_argument("--read-noise-e", type=float, default=3.0)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("-o", "--output", required=True)
+    s.add_argument("--reference", required=True, help="where to write the flat reference image")
+    s.set_defaults(func=_cmd_simulate_spots)
+
+    d = sub.add_parser("demo", help="the built-in demo: eyes, measurements and images into a folder")
+    d.add_argument("--out", default="demo_out")
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(func=_cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"vrr {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,417 @@
+r"""Shack–Hartmann aberrometry: lenslet lattice, spot-image simulation, centroiding, slopes.
+
+Image axes (as everywhere in vrr_jax): images are indexed ``[row, col]``; ``col`` grows toward +x and
+``row`` grows *downward*, i.e. toward -y. The optical axis sits at the image centre, pixel
+coordinate ``((rows-1)/2, (cols-1)/2)``. So a pixel's pupil position is::
+
+    x_mm = (col - (cols-1)/2) * pixel_size_um / 1000,   y_mm = ((rows-1)/2 - row) * pixel_size_um / 1000
+
+Physics. Lenslet ``l`` (square, side ``pitch``, focal length ``f``) images its part of the pupil
+field ``A exp(2πi W/λ)`` onto the sensor (unit magnification pupil → lenslets). The spot is the
+Fraunhofer pattern ``|F[A exp(2πi W/λ)](ξ/(λf))|²/(λf)²``, computed by a matrix Fourier transform
+on the pixel grid (oversampled, then binned into pixels), with cross-talk into the neighbouring
+lenslets' areas. Its intensity centroid moves by ``f <∂W/∂x>`` (µm when f is in mm and the slope
+in mrad), the gradient averaged over the lenslet: ``slope_mrad = displacement_um / focal_length_mm``.
+
+Centroiding. A plain centre of gravity over the whole lenslet window reads displaced spots low
+(the window clips the displaced spot's sidelobes asymmetrically and adds cross-talk). We instead
+iterate a window centred on the current estimate, subtracting a threshold of 10% of the spot peak
+(which removes the first sidelobe, 4.7% of the peak, and the background): the sample is then
+symmetric about the spot and the bias goes away (measured in ``tests/test_shack_hartmann.py`` and
+``experiments/bench_shack_hartmann.py``). The reference image (flat wavefront) is centroided the
+same way and supplies each lenslet's spot origin, as real devices do.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from functools import partial
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
+
+from .eye import Eye
+from .slope_fit import SlopeFit, fit_slopes
+from .zernike import wavefront_um
+
+__all__ = [
+    "LensletArray",
+    "simulate_spots",
+    "slopes_from_spots",
+    "SlopeMeasurement",
+    "Exclusion",
+    "centroid_patches",
+]
+
+
+class LensletArray(eqx.Module):
+    """A square lenslet lattice in front of a sensor. Lenslet centres at ``(i + lattice_offset) * pitch_mm``."""
+
+    pitch_mm: float = eqx.field(static=True, default=0.4)
+    focal_length_mm: float = eqx.field(static=True, default=24.0)
+    pixel_size_um: float = eqx.field(static=True, default=10.0)
+    sensor_pixels: int = eqx.field(static=True, default=720)
+    lattice_offset: float = eqx.field(static=True, default=0.0)
+
+    def __check_init__(self):
+        for name in ("pitch_mm", "focal_length_mm", "pixel_size_um"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.pitch_mm * 1000 / self.pixel_size_um < 6:
+            raise ValueError("a lenslet must span at least 6 pixels (pitch_mm*1000/pixel_size_um >= 6)")
+
+    @property
+    def pitch_px(self) -> float:
+        return self.pitch_mm * 1000.0 / self.pixel_size_um
+
+    @property
+    def sensor_size_mm(self) -> float:
+        return self.sensor_pixels * self.pixel_size_um / 1000.0
+
+    def centres_mm(self) -> tuple[np.ndarray, np.ndarray]:
+        """All lenslet centres whose square lies on the sensor."""
+        half = 0.5 * self.sensor_size_mm - 0.5 * self.pitch_mm
+        i_max = int(math.floor(half / self.pitch_mm + abs(self.lattice_offset))) + 1
+        i = np.arange(-i_max, i_max + 1) + self.lattice_offset
+        c = i * self.pitch_mm
+        c = c[np.abs(c) <= half + 1e-9]
+        xx, yy = np.meshgrid(c, c[::-1], indexing="xy")
+        return xx.ravel(), yy.ravel()
+
+    def fully_inside(self, x_mm, y_mm, pupil_diameter_mm: float) -> np.ndarray:
+        """Lenslets whose whole square lies inside the pupil (the farthest corner within R)."""
+        h = 0.5 * self.pitch_mm
+        corner = np.hypot(np.abs(x_mm) + h, np.abs(y_mm) + h)
+        return corner <= 0.5 * pupil_diameter_mm * (1 + 1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# Forward simulation
+# ---------------------------------------------------------------------------------------------
+def _pixel_x_mm(index, n, pixel_mm):
+    return (index - 0.5 * (n - 1)) * pixel_mm
+
+
+@partial(jax.jit, static_argnames=("pupil_radius_mm", "wavelength_mm", "focal_length_mm"))
+def _spot_windows(zernike_um, ux, uy, amp, xi_x, xi_y, *, pupil_radius_mm, wavelength_mm, focal_length_mm):
+    """Fraunhofer intensity of each lenslet on its oversampled window (unit incident irradiance).
+
+    ux, uy: [L, S] absolute sample positions in the pupil (mm), separable per lenslet;
+    amp: [L, S, S] pupil amplitude (rows ↔ uy, cols ↔ ux); xi_x, xi_y: [L, Q] sensor positions
+    relative to the lenslet centre (mm). Returns [L, Qy, Qx] irradiance.
+    """
+    w = wavefront_um(zernike_um, ux[:, None, :], uy[:, :, None], pupil_radius_mm)  # [L, S(y), S(x)]
+    field = amp * jnp.exp(2j * jnp.pi * (w * 1e-3) / wavelength_mm)
+    du = ux[:, 1] - ux[:, 0]
+    cx = ux - jnp.mean(ux, axis=1, keepdims=True)
+    cy = uy - jnp.mean(uy, axis=1, keepdims=True)
+    k = -2j * jnp.pi / (wavelength_mm * focal_length_mm)
+    ex = jnp.exp(k * xi_x[:, :, None] * cx[:, None, :])  # [L, Qx, S]
+    ey = jnp.exp(k * xi_y[:, :, None] * cy[:, None, :])  # [L, Qy, S]
+    u = jnp.einsum("lys,lst,lxt->lyx", ey, field, ex) * (du * du)[:, None, None]
+    return jnp.abs(u) ** 2 / (wavelength_mm * focal_length_mm) ** 2
+
+
+def simulate_spots(
+    eye: Eye,
+    lenslets: LensletArray = LensletArray(),
+    *,
+    key: PRNGKeyArray | None = None,
+    photons_per_spot: float = 5000.0,
+    read_noise_e: float = 0.0,
+    background_e: float = 0.0,
+    illuminated_diameter_mm: float | None = None,
+    oversample: int = 3,
+    window_lenslets: float = 2.0,
+) -> Float[Array, "rows cols"]:
+    """Simulate a Shack–Hartmann spot image (photo-electrons per pixel) for ``eye``.
+
+    The pupil of ``illuminated_diameter_mm`` (default: the eye's pupil) is lit; partially lit edge
+    lenslets are simulated too, as on a real device. With ``key`` the image gets Poisson photon noise
+    and Gaussian read noise of ``read_noise_e``; without it the image is the noise-free expectation.
+    A flat reference image is ``simulate_spots(aberration-free eye, illuminated_diameter_mm=sensor)``.
+    """
+    lam_mm = eye.wavelength_nm * 1e-6
+    pupil_d = eye.pupil_diameter_mm if illuminated_diameter_mm is None else illuminated_diameter_mm
+    lit_r = 0.5 * pupil_d
+    pitch, f = lenslets.pitch_mm, lenslets.focal_length_mm
+    pix_mm = lenslets.pixel_size_um / 1000.0
+    n = lenslets.sensor_pixels
+
+    cx, cy = lenslets.centres_mm()
+    lit = np.hypot(np.maximum(np.abs(cx) - 0.5 * pitch, 0), np.maximum(np.abs(cy) - 0.5 * pitch, 0)) < lit_r
+    cx, cy = cx[lit], cy[lit]
+    if cx.size == 0:
+        raise ValueError("no lenslet is illuminated: pupil smaller than one lenslet or off the sensor")
+
+    window_px = int(round(window_lenslets * lenslets.pitch_px))
+    # Pupil samples per lenslet side: the MFT of S samples repeats every λf/δu on the sensor, which
+    # must exceed the window (no aliasing of one spot into its own window).
+    window_mm = window_px * pix_mm
+    s = max(16, int(math.ceil(1.25 * window_mm * pitch / (lam_mm * f))))
+    offs = (np.arange(s) + 0.5) / s * pitch - 0.5 * pitch
+    ux = cx[:, None] + offs[None, :]
+    uy = cy[:, None] - offs[None, :]  # rows of the field go toward -y like image rows
+    amp = (ux[:, None, :] ** 2 + uy[:, :, None] ** 2 <= lit_r**2).astype(np.float64)
+
+    # First pixel (row/col index) of each lenslet's window; sub-pixel sample positions on the sensor.
+    col_c = cx / pix_mm + 0.5 * (n - 1)
+    row_c = 0.5 * (n - 1) - cy / pix_mm
+    col0 = np.round(col_c - 0.5 * window_px).astype(int)
+    row0 = np.round(row_c - 0.5 * window_px).astype(int)
+    sub = (np.arange(window_px * oversample) + 0.5) / oversample - 0.5
+    xi_x = _pixel_x_mm(col0[:, None] + sub[None, :], n, pix_mm) - cx[:, None]
+    xi_y = -_pixel_x_mm(row0[:, None] + sub[None, :], n, pix_mm) - cy[:, None]
+
+    dtype = jnp.result_type(float)
+    irr = _spot_windows(
+        jnp.asarray(eye.zernike_um, dtype), *(jnp.asarray(a, dtype) for a in (ux, uy, amp, xi_x, xi_y)),
+        pupil_radius_mm=float(eye.pupil_radius_mm), wavelength_mm=float(lam_mm), focal_length_mm=float(f),
+    )
+    irr = irr.reshape(cx.size, window_px, oversample, window_px, oversample).mean(axis=(2, 4))
+    electrons = irr * (photons_per_spot * pix_mm**2 / pitch**2)
+
+    pad = window_px
+    sensor = jnp.zeros((n + 2 * pad, n + 2 * pad), dtype)
+    rows = (row0 + pad)[:, None, None] + np.arange(window_px)[None, :, None]
+    cols = (col0 + pad)[:, None, None] + np.arange(window_px)[None, None, :]
+    sensor = sensor.at[rows, cols].add(electrons)[pad:-pad, pad:-pad] + background_e
+    if key is not None:
+        k_shot, k_read = jax.random.split(key)
+        sensor = jax.random.poisson(k_shot, sensor).astype(dtype)
+        sensor = sensor + read_noise_e * jax.random.normal(k_read, sensor.shape, dtype)
+    return sensor
+
+
+# ---------------------------------------------------------------------------------------------
+# Centroiding
+# ---------------------------------------------------------------------------------------------
+@partial(jax.jit, static_argnames=("method", "iterations"))
+def centroid_patches(patches, origin_rc, search_half_px, window_half_px, threshold=0.1,
+                     method: str = "windowed", iterations: int = 6):
+    """Sub-pixel spot centroids in image pixel coordinates for a batch of patches.
+
+    patches: [L, P, P] image patches; origin_rc: [L, 2] (row, col) of each lenslet's spot origin in
+    patch coordinates (the search window is ``±search_half_px`` around it).
+    ``method="windowed"``: threshold-subtracted centre of gravity in a window of ``±window_half_px``
+    re-centred on the estimate each iteration (start: the brightest 3×3 sum in the search window).
+    ``method="cog"``: the plain centre of gravity of the whole search window (biased; for comparison).
+    Returns (centroid_rc [L, 2], energy [L] in the search window, width_px [L] RMS radius).
+    """
+    size = patches.shape[-1]
+    rr, cc = jnp.meshgrid(jnp.arange(size, dtype=patches.dtype), jnp.arange(size, dtype=patches.dtype),
+                          indexing="ij")
+
+    def one(patch, origin):
+        background = jnp.median(patch)
+        img = patch - background
+        search = (jnp.abs(rr - origin[0]) <= search_half_px) & (jnp.abs(cc - origin[1]) <= search_half_px)
+        energy = jnp.sum(jnp.where(search, img, 0.0))
+
+        def cog(weights):
+            total = jnp.sum(weights)
+            safe = jnp.where(total > 0, total, 1.0)
+            r = jnp.sum(weights * rr) / safe
+            c = jnp.sum(weights * cc) / safe
+            width = jnp.sqrt(jnp.sum(weights * ((rr - r) ** 2 + (cc - c) ** 2)) / safe)
+            return jnp.stack([r, c]), width
+
+        if method == "cog":
+            est, width = cog(jnp.where(search, jnp.maximum(img, 0.0), 0.0))
+            return est, energy, width
+
+        box = jax.scipy.signal.convolve2d(img, jnp.ones((3, 3), img.dtype), mode="same")
+        flat = jnp.argmax(jnp.where(search, box, -jnp.inf))
+        est = jnp.stack([rr.ravel()[flat], cc.ravel()[flat]])
+
+        def step(est, _):
+            win = (jnp.abs(rr - est[0]) <= window_half_px) & (jnp.abs(cc - est[1]) <= window_half_px)
+            peak = jnp.max(jnp.where(win, img, -jnp.inf))
+            weights = jnp.where(win, jnp.maximum(img - threshold * peak, 0.0), 0.0)
+            new, _ = cog(weights)
+            return new, None
+
+        est, _ = jax.lax.scan(step, est, None, length=iterations)
+        win = (jnp.abs(rr - est[0]) <= window_half_px) & (jnp.abs(cc - est[1]) <= window_half_px)
+        peak = jnp.max(jnp.where(win, img, -jnp.inf))
+        _, width = cog(jnp.where(win, jnp.maximum(img - threshold * peak, 0.0), 0.0))
+        return est, energy, width
+
+    return jax.vmap(one)(patches, origin_rc)
+
+
+@dataclasses.dataclass(frozen=True)
+class Exclusion:
+    """A lenslet left out of the measurement, and why."""
+
+    x_mm: float
+    y_mm: float
+    reason: str
+
+
+@dataclasses.dataclass(frozen=True)
+class SlopeMeasurement:
+    """Lenslet centres (mm, pupil frame) and the wavefront slopes they measured (mrad)."""
+
+    x_mm: np.ndarray
+    y_mm: np.ndarray
+    slope_x_mrad: np.ndarray
+    slope_y_mrad: np.ndarray
+    lenslet_pitch_mm: float
+    pupil_diameter_mm: float
+    excluded: tuple[Exclusion, ...] = ()
+
+    @property
+    def n_lenslets(self) -> int:
+        return int(self.x_mm.shape[0])
+
+    def report(self) -> str:
+        lines = [f"{self.n_lenslets} lenslets measured, {len(self.excluded)} excluded"]
+        lines += [f"  excluded lenslet at ({e.x_mm:+.2f}, {e.y_mm:+.2f}) mm: {e.reason}" for e in self.excluded]
+        return "\n".join(lines)
+
+    def fit(self, n_max: int, **kwargs) -> SlopeFit:
+        """:func:`vrr_jax.fit_slopes` on these slopes (lenslet-averaged design)."""
+        return fit_slopes(self.x_mm, self.y_mm, self.slope_x_mrad, self.slope_y_mrad,
+                          pupil_diameter_mm=self.pupil_diameter_mm, n_max=n_max,
+                          lenslet_pitch_mm=self.lenslet_pitch_mm, **kwargs)
+
+
+def _check_image(name: str, image) -> np.ndarray:
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim != 2:
+        raise ValueError(f"{name} must be a 2-D (grey) image, got shape {img.shape}")
+    if not np.all(np.isfinite(img)):
+        raise ValueError(f"{name} contains NaN/inf pixels")
+    return img
+
+
+def _patches(image: np.ndarray, centre_rc: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Square patches of ``size`` pixels around each (row, col) and their top-left corners."""
+    pad = size
+    padded = np.pad(image, pad, mode="constant", constant_values=np.median(image))
+    top_left = np.round(centre_rc - 0.5 * size).astype(int)
+    idx = np.arange(size)
+    rows = top_left[:, 0, None, None] + pad + idx[None, :, None]
+    cols = top_left[:, 1, None, None] + pad + idx[None, None, :]
+    return padded[rows, cols], top_left
+
+
+def slopes_from_spots(
+    spot_image: ArrayLike,
+    reference_image: ArrayLike,
+    *,
+    pixel_size_um: float,
+    lenslet_pitch_mm: float,
+    focal_length_mm: float,
+    pupil_diameter_mm: float,
+    method: str = "windowed",
+    threshold: float = 0.1,
+    min_energy_fraction: float = 0.3,
+    strict: bool = False,
+) -> SlopeMeasurement:
+    """Wavefront slopes at each fully illuminated lenslet from a spot image and a flat reference.
+
+    Images are ``[row, col]``: col → +x, rows grow downward (row → -y), the optical axis at the image
+    centre. Reference spots (a flat wavefront) give each lenslet's centre and spot origin; lenslets
+    whose square is not wholly inside ``pupil_diameter_mm`` are not used. For each lenslet the spot is
+    centroided inside that lenslet's area (see the module docstring) and
+    ``slope_mrad = (spot - reference) * pixel_size_um / focal_length_mm`` (y sign flipped for rows).
+
+    Lenslets are excluded, with a reason in ``result.excluded``, when their spot is missing (less
+    than ``min_energy_fraction`` of the median spot energy), has left its lenslet's area, is too wide
+    (merged or badly blurred spots), or when two lenslets lock onto the same spot. ``strict=True``
+    raises instead. Fewer than 3 usable lenslets is an error.
+    """
+    from skimage.feature import peak_local_max
+
+    spots = _check_image("spot_image", spot_image)
+    ref = _check_image("reference_image", reference_image)
+    if spots.shape != ref.shape:
+        raise ValueError(f"spot_image {spots.shape} and reference_image {ref.shape} differ in shape")
+    for name, v in (("pixel_size_um", pixel_size_um), ("lenslet_pitch_mm", lenslet_pitch_mm),
+                    ("focal_length_mm", focal_length_mm), ("pupil_diameter_mm", pupil_diameter_mm)):
+        if not (v > 0 and math.isfinite(v)):
+            raise ValueError(f"{name} must be a positive number, got {v}")
+    if method not in ("windowed", "cog"):
+        raise ValueError(f"method must be 'windowed' or 'cog', got {method!r}")
+    pix_mm = pixel_size_um / 1000.0
+    pitch_px = lenslet_pitch_mm / pix_mm
+    if pitch_px < 6:
+        raise ValueError(f"lenslet pitch is only {pitch_px:.1f} pixels; need >= 6 to centroid")
+    rows, cols = spots.shape
+    sensor_half_mm = 0.5 * min(rows, cols) * pix_mm
+    if 0.5 * pupil_diameter_mm > sensor_half_mm:
+        raise ValueError(f"pupil {pupil_diameter_mm} mm is larger than the sensor ({2 * sensor_half_mm:.2f} mm)")
+
+    # 1. Reference spots: detect, centroid, keep lenslets wholly inside the pupil.
+    peaks = peak_local_max(ref, min_distance=max(2, int(0.35 * pitch_px)), threshold_rel=0.2, exclude_border=False)
+    if peaks.shape[0] < 3:
+        raise ValueError(f"reference_image shows {peaks.shape[0]} spots; need a flat-wavefront lattice image")
+    size = int(2 * math.ceil(pitch_px))
+    search_half = 0.5 * pitch_px
+    window_half = max(3.0, 0.25 * pitch_px)
+    ref_patches, ref_tl = _patches(ref, peaks.astype(np.float64), size)
+    origin = peaks - ref_tl
+    as_jnp = partial(jnp.asarray, dtype=jnp.result_type(float))
+    ref_c, ref_energy, ref_width = map(np.asarray, centroid_patches(
+        as_jnp(ref_patches), as_jnp(origin), search_half, window_half, threshold, method=method))
+    ref_rc = ref_c + ref_tl
+    x_l = (ref_rc[:, 1] - 0.5 * (cols - 1)) * pix_mm
+    y_l = (0.5 * (rows - 1) - ref_rc[:, 0]) * pix_mm
+    inside = LensletArray(lenslet_pitch_mm, focal_length_mm, pixel_size_um, max(rows, cols)).fully_inside(
+        x_l, y_l, pupil_diameter_mm)
+    if inside.sum() < 3:
+        raise ValueError(f"only {inside.sum()} reference lenslets lie wholly inside the {pupil_diameter_mm} mm pupil")
+    ref_rc, x_l, y_l, ref_width = ref_rc[inside], x_l[inside], y_l[inside], ref_width[inside]
+
+    # 2. Measured spots, searched inside each lenslet's area around its reference spot.
+    patches, tl = _patches(spots, ref_rc, size)
+    c, energy, width = map(np.asarray, centroid_patches(
+        as_jnp(patches), as_jnp(ref_rc - tl), search_half, window_half, threshold, method=method))
+    spot_rc = c + tl
+    d_rc = spot_rc - ref_rc
+
+    # 3. Quality control.
+    reasons: list[str | None] = [None] * x_l.size
+    typical_energy = np.median(energy)
+    typical_width = np.median(ref_width)
+    for i in range(x_l.size):
+        if not np.all(np.isfinite(d_rc[i])) or energy[i] < min_energy_fraction * typical_energy:
+            reasons[i] = f"missing spot ({energy[i] / typical_energy:.0%} of the median spot energy)"
+        elif np.max(np.abs(d_rc[i])) > 0.5 * pitch_px - 1.0:
+            reasons[i] = "spot at or beyond the edge of its lenslet's area (out of window: slope beyond range)"
+        elif method == "windowed" and width[i] > 2.5 * typical_width:
+            reasons[i] = f"spot {width[i] / typical_width:.1f}x wider than the reference (merged or blurred spots)"
+    ok = np.array([r is None for r in reasons])
+    ok_idx = np.flatnonzero(ok)
+    if ok_idx.size > 1:
+        dist = np.hypot(*(spot_rc[ok_idx, None, :] - spot_rc[None, ok_idx, :]).transpose(2, 0, 1))
+        np.fill_diagonal(dist, np.inf)
+        for a, b in zip(*np.nonzero(dist < 0.3 * pitch_px)):
+            reasons[ok_idx[a]] = "two lenslets found the same spot (merged or crossed spots)"
+            reasons[ok_idx[b]] = reasons[ok_idx[a]]
+    ok = np.array([r is None for r in reasons])
+    excluded = tuple(Exclusion(float(x_l[i]), float(y_l[i]), reasons[i]) for i in np.flatnonzero(~ok))
+    if strict and excluded:
+        raise ValueError("lenslets failed quality control:\n" + "\n".join(
+            f"  ({e.x_mm:+.2f}, {e.y_mm:+.2f}) mm: {e.reason}" for e in excluded))
+    if ok.sum() < 3:
+        raise ValueError(f"only {ok.sum()} usable lenslets after quality control:\n"
+                         + "\n".join(f"  ({e.x_mm:+.2f}, {e.y_mm:+.2f}) mm: {e.reason}" for e in excluded[:20]))
+    if len(excluded) > 0.5 * x_l.size:
+        raise ValueError(
+            f"{len(excluded)} of {x_l.size} lenslets failed quality control (first: {excluded[0].reason}); "
+            f"is pupil_diameter_mm={pupil_diameter_mm} the pupil that was actually measured?")
+
+    scale = pixel_size_um / focal_length_mm  # px → µm, / mm → mrad
+    return SlopeMeasurement(
+        x_mm=x_l[ok], y_mm=y_l[ok],
+        slope_x_mrad=d_rc[ok, 1] * scale, slope_y_mrad=-d_rc[ok, 0] * scale,
+        lenslet_pitch_mm=float(lenslet_pitch_mm), pupil_diameter_mm=float(pupil_diameter_mm),
+        excluded=excluded,
+    )

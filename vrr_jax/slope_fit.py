@@ -1,0 +1,184 @@
+r"""Modal wavefront reconstruction: least-squares Zernike fit to Shack–Hartmann slopes.
+
+Model. Lenslet ``l`` at centre ``(x_l, y_l)`` mm measures the wavefront gradient in µm/mm = mrad.
+A diffraction spot's intensity centroid is exactly the *average* gradient over the lenslet's
+aperture, so when ``lenslet_pitch_mm`` is given the design matrix averages ``∂Z_j/∂x`` over each
+square lenslet (Gauss–Legendre, exact for the polynomial degrees involved); without it the
+gradient is taken at the centre. With ``R`` the pupil radius::
+
+    s_x,l = sum_{j>=1} c_j <∂Z_j/∂ξ>_l / R,    s_y,l = sum_{j>=1} c_j <∂Z_j/∂η>_l / R
+
+Piston (j = 0) has no slope and is not fitted (it stays 0). The weighted least squares
+``min || sqrt(w) (G c - s) ||²`` is solved with optimistix's Gauss–Newton (one step solves a
+linear problem; the second confirms convergence) with a QR linear solve.
+
+Conditioning. The condition number is that of the weighted design with columns in units of
+``1/R``. Above ``max_condition_number`` (default 1e3 — a well-spread lattice at n_max = 6 sits near
+10–40) the fit refuses: the lenslets cannot tell the modes apart and the result would be noise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+from jaxtyping import ArrayLike
+
+from .eye import Eye
+from .zernike import basis_grad, n_modes
+
+__all__ = ["SlopeFit", "fit_slopes", "slope_design_matrix", "DEFAULT_MAX_CONDITION_NUMBER"]
+
+DEFAULT_MAX_CONDITION_NUMBER = 1e3
+
+
+@dataclasses.dataclass(frozen=True)
+class SlopeFit:
+    """Result of :func:`fit_slopes`. ``standard_error_um[j]`` is the 1-σ error of ``c_j`` from the residuals."""
+
+    eye: Eye
+    residual_rms_mrad: float
+    condition_number: float
+    n_lenslets: int
+    standard_error_um: np.ndarray
+    converged: bool
+
+
+def slope_design_matrix(x_mm, y_mm, *, pupil_radius_mm: float, n_max: int,
+                        lenslet_pitch_mm: float | None = None) -> jax.Array:
+    """``[2N, J-1]`` matrix mapping coefficients j = 1..J-1 (µm) to slopes (x rows, then y rows; mrad)."""
+    x = jnp.asarray(x_mm) / pupil_radius_mm
+    y = jnp.asarray(y_mm) / pupil_radius_mm
+    if lenslet_pitch_mm is None:
+        gx, gy = basis_grad(x, y, n_max)
+    else:
+        order = n_max // 2 + 1  # Gauss–Legendre with q points is exact to degree 2q - 1 >= n_max - 1
+        nodes, weights = np.polynomial.legendre.leggauss(order)
+        half = 0.5 * lenslet_pitch_mm / pupil_radius_mm
+        ox, oy = np.meshgrid(nodes * half, nodes * half, indexing="xy")
+        w = np.outer(weights, weights).ravel() / 4.0
+        gx, gy = basis_grad(x[:, None] + ox.ravel(), y[:, None] + oy.ravel(), n_max)
+        gx = jnp.einsum("lqj,q->lj", gx, w)
+        gy = jnp.einsum("lqj,q->lj", gy, w)
+    return jnp.concatenate([gx[:, 1:], gy[:, 1:]], axis=0) / pupil_radius_mm
+
+
+def _check_inputs(x, y, sx, sy, weights, pupil_radius_mm, n_max):
+    arrays = {"x_mm": x, "y_mm": y, "slope_x_mrad": sx, "slope_y_mrad": sy}
+    shapes = {k: v.shape for k, v in arrays.items()}
+    if any(len(s) != 1 for s in shapes.values()) or len(set(shapes.values())) != 1:
+        raise ValueError(f"x_mm, y_mm, slope_x_mrad, slope_y_mrad must be 1-D of equal length, got {shapes}")
+    if x.shape[0] == 0:
+        raise ValueError("no lenslets: the slope arrays are empty")
+    for name, v in arrays.items():
+        bad = np.flatnonzero(~np.isfinite(v))
+        if bad.size:
+            raise ValueError(f"{name} has NaN/inf at lenslet indices {bad[:10].tolist()}"
+                             f"{' ...' if bad.size > 10 else ''}")
+    if pupil_radius_mm <= 0 or not math.isfinite(pupil_radius_mm):
+        raise ValueError(f"pupil_diameter_mm must be positive, got {2 * pupil_radius_mm}")
+    r = np.hypot(x, y)
+    outside = np.flatnonzero(r > pupil_radius_mm * (1 + 1e-6))
+    if outside.size:
+        raise ValueError(
+            f"{outside.size} lenslet centres lie outside the {2 * pupil_radius_mm:g} mm pupil "
+            f"(radius up to {r.max():.3f} mm, indices {outside[:10].tolist()}): wrong pupil or units?"
+        )
+    if r.max() < 0.6 * pupil_radius_mm:
+        raise ValueError(
+            f"pupil mismatch: lenslets reach only r = {r.max():.3f} mm of the {pupil_radius_mm:.3f} mm "
+            f"pupil radius; fit over the pupil actually measured (or check pupil_diameter_mm)"
+        )
+    n_unknown = n_modes(n_max) - 1
+    if n_max < 1:
+        raise ValueError(f"n_max must be >= 1, got {n_max}")
+    if n_unknown > 2 * x.shape[0]:
+        raise ValueError(
+            f"n_max={n_max} has {n_unknown} modes (piston excluded) but only {2 * x.shape[0]} slope "
+            f"measurements from {x.shape[0]} lenslets: lower n_max or measure more lenslets"
+        )
+    if weights is not None:
+        if weights.shape != x.shape or not np.all(np.isfinite(weights)) or np.any(weights < 0):
+            raise ValueError("weights must be finite, non-negative and one per lenslet")
+        if np.count_nonzero(weights) * 2 < n_unknown:
+            raise ValueError("too few lenslets with non-zero weight for the number of modes")
+
+
+@jax.jit
+def _solve(design: jax.Array, slopes: jax.Array):
+    eps = jnp.finfo(design.dtype).eps
+    tol = 1e3 * eps
+    solver = optx.GaussNewton(rtol=tol, atol=tol, linear_solver=lx.QR())
+    sol = optx.least_squares(lambda c, _: design @ c - slopes, solver, jnp.zeros(design.shape[1], design.dtype),
+                             max_steps=16, throw=False)
+    return sol.value, sol.result == optx.RESULTS.successful
+
+
+def fit_slopes(
+    x_mm: ArrayLike,
+    y_mm: ArrayLike,
+    slope_x_mrad: ArrayLike,
+    slope_y_mrad: ArrayLike,
+    *,
+    pupil_diameter_mm: float,
+    n_max: int,
+    weights: ArrayLike | None = None,
+    lenslet_pitch_mm: float | None = None,
+    wavelength_nm: float = 550.0,
+    max_condition_number: float = DEFAULT_MAX_CONDITION_NUMBER,
+    id: str = "",
+    eye: str = "",
+) -> SlopeFit:
+    """Least-squares Zernike coefficients (µm, OSA j = 0..J-1, piston 0) from lenslet slopes (mrad).
+
+    Raises ``ValueError`` naming the problem for NaN slopes, no lenslets, lenslets outside the pupil,
+    a pupil far larger than the lenslets cover, more modes than measurements, or a design whose
+    condition number exceeds ``max_condition_number``.
+    """
+    as_np = lambda a: np.asarray(a, dtype=np.float64)  # noqa: E731
+    x, y, sx, sy = map(as_np, (x_mm, y_mm, slope_x_mrad, slope_y_mrad))
+    w = None if weights is None else as_np(weights)
+    radius = 0.5 * float(pupil_diameter_mm)
+    _check_inputs(x, y, sx, sy, w, radius, n_max)
+
+    dtype = jnp.result_type(float)
+    design = slope_design_matrix(jnp.asarray(x, dtype), jnp.asarray(y, dtype), pupil_radius_mm=radius,
+                                 n_max=n_max, lenslet_pitch_mm=lenslet_pitch_mm)
+    slopes = jnp.asarray(np.concatenate([sx, sy]), dtype)
+    if w is not None:
+        root_w = jnp.asarray(np.sqrt(np.concatenate([w, w])), dtype)
+        design_w, slopes_w = design * root_w[:, None], slopes * root_w
+    else:
+        design_w, slopes_w = design, slopes
+
+    singular = np.linalg.svd(np.asarray(design_w, dtype=np.float64) * radius, compute_uv=False)
+    condition = float(singular[0] / singular[-1]) if singular[-1] > 0 else math.inf
+    if condition > max_condition_number:
+        raise ValueError(
+            f"ill-conditioned slope fit: condition number {condition:.3g} exceeds {max_condition_number:.3g} "
+            f"for n_max={n_max} with {x.shape[0]} lenslets; the lenslets cannot separate the modes "
+            f"(too few, collinear or clustered): lower n_max or spread the lenslets over the pupil"
+        )
+
+    coef, ok = _solve(design_w, slopes_w)
+    resid = np.asarray(design @ coef - slopes, dtype=np.float64)
+    resid_w = np.asarray(design_w @ coef - slopes_w, dtype=np.float64)
+    dof = max(resid.size - coef.shape[0], 1)
+    sigma2 = float(resid_w @ resid_w) / dof
+    gram = np.asarray(design_w, np.float64).T @ np.asarray(design_w, np.float64)
+    se = np.sqrt(np.clip(np.diag(np.linalg.pinv(gram)) * sigma2, 0, None))
+
+    zernike = jnp.concatenate([jnp.zeros(1, dtype), coef])
+    return SlopeFit(
+        eye=Eye(zernike, float(pupil_diameter_mm), float(wavelength_nm), id, eye, f"fitted to {x.shape[0]} lenslets"),
+        residual_rms_mrad=float(np.sqrt(np.mean(resid**2))),
+        condition_number=condition,
+        n_lenslets=int(x.shape[0]),
+        standard_error_um=np.concatenate([[0.0], se]),
+        converged=bool(ok),
+    )
