@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from functools import partial
 
 import equinox as eqx
@@ -275,10 +276,24 @@ class SlopeMeasurement:
         return "\n".join(lines)
 
     def fit(self, n_max: int, **kwargs) -> SlopeFit:
-        """:func:`vrr_jax.fit_slopes` on these slopes (lenslet-averaged design)."""
-        return fit_slopes(self.x_mm, self.y_mm, self.slope_x_mrad, self.slope_y_mrad,
-                          pupil_diameter_mm=self.pupil_diameter_mm, n_max=n_max,
-                          lenslet_pitch_mm=self.lenslet_pitch_mm, **kwargs)
+        """:func:`vrr_jax.fit_slopes` on these slopes (lenslet-averaged design).
+
+        Warns when spots left their lenslet's area *and* the fit leaves more than 5% of the slope RMS
+        unexplained: spots beyond the sensor's dynamic range have probably crossed into neighbouring
+        lenslets' areas (this module does not unwrap crossed spots; use a shorter focal length).
+        """
+        fit = fit_slopes(self.x_mm, self.y_mm, self.slope_x_mrad, self.slope_y_mrad,
+                         pupil_diameter_mm=self.pupil_diameter_mm, n_max=n_max,
+                         lenslet_pitch_mm=self.lenslet_pitch_mm, **kwargs)
+        slope_rms = float(np.sqrt(np.mean(np.concatenate([self.slope_x_mrad, self.slope_y_mrad]) ** 2)))
+        out_of_range = sum("out of window" in e.reason for e in self.excluded)
+        if out_of_range and fit.residual_rms_mrad > 0.05 * slope_rms:
+            warnings.warn(
+                f"{out_of_range} spots left their lenslet's area and the fit leaves "
+                f"{fit.residual_rms_mrad / slope_rms:.0%} of the slope RMS unexplained: the aberration "
+                f"exceeds this sensor's dynamic range (±{0.5 * self.lenslet_pitch_mm:.2f} mm of spot travel) "
+                f"and spots have probably crossed; do not trust this fit", stacklevel=2)
+        return fit
 
 
 def _check_image(name: str, image) -> np.ndarray:
@@ -396,6 +411,12 @@ def slopes_from_spots(
             reasons[ok_idx[a]] = "two lenslets found the same spot (merged or crossed spots)"
             reasons[ok_idx[b]] = reasons[ok_idx[a]]
     ok = np.array([r is None for r in reasons])
+    missing = np.array([r is not None and r.startswith("missing") for r in reasons])
+    rim = np.hypot(x_l, y_l) > 0.5 * pupil_diameter_mm - 1.5 * lenslet_pitch_mm
+    if rim.any() and missing[rim].mean() > 0.3:
+        raise ValueError(
+            f"no spot at {missing[rim].mean():.0%} of the lenslets near the edge of the {pupil_diameter_mm} mm "
+            f"pupil: the measured (illuminated) pupil is smaller; pass the pupil actually measured")
     excluded = tuple(Exclusion(float(x_l[i]), float(y_l[i]), reasons[i]) for i in np.flatnonzero(~ok))
     if strict and excluded:
         raise ValueError("lenslets failed quality control:\n" + "\n".join(

@@ -1,0 +1,46 @@
+"""The ``vrr`` command line: fit-slopes (CSV and spot images), eye, clear errors."""
+
+import json
+
+import numpy as np
+
+import vrr_jax as vrr
+from vrr_jax import io
+from vrr_jax import zernike as zk
+from vrr_jax.cli import main
+
+
+def test_fit_slopes_csv_then_eye(tmp_path, capsys):
+    la = vrr.LensletArray()
+    x, y = la.centres_mm()
+    keep = la.fully_inside(x, y, 6.0)
+    x, y = x[keep], y[keep]
+    truth = vrr.preset("astigmatism")
+    sx, sy = zk.slopes_mrad(truth.zernike_um, x, y, 3.0)
+    csv = io.write_slopes_csv(tmp_path / "slopes.csv", x, y, sx, sy)
+    out = tmp_path / "eye.json"
+    assert main(["fit-slopes", str(csv), "--pupil-diameter-mm", "6", "--n-max", "4", "-o", str(out)]) == 0
+    fitted = vrr.Eye.load(out)
+    np.testing.assert_allclose(np.asarray(fitted.zernike_um)[:6], np.asarray(truth.zernike_um)[:6], atol=1e-4)
+    assert main(["eye", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "-1.50 DC x 180" in text and "RMS" in text and "defocus" in text
+
+
+def test_fit_slopes_from_spot_images(tmp_path):
+    spots, ref = tmp_path / "spots.npy", tmp_path / "ref.npy"
+    assert main(["simulate-spots", "--eye", "lasik-post", "-o", str(spots), "--reference", str(ref)]) == 0
+    out = tmp_path / "eye.json"
+    assert main(["fit-slopes", "--spots", str(spots), "--reference", str(ref), "--pixel-size-um", "10",
+                 "--lenslet-pitch-mm", "0.4", "--focal-length-mm", "24", "--pupil-diameter-mm", "6",
+                 "--n-max", "4", "-o", str(out)]) == 0
+    c = json.loads(out.read_text())["zernike_um"]
+    assert abs(c[12] - 0.40) < 0.02  # the induced spherical aberration
+
+
+def test_cli_errors_are_clear(tmp_path, capsys):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("x_mm,y_mm,slope_x\n0,0,1\n")
+    assert main(["fit-slopes", str(bad), "--pupil-diameter-mm", "6", "-o", str(tmp_path / "e.json")]) == 2
+    assert "missing columns ['slope_x_mrad', 'slope_y_mrad']" in capsys.readouterr().err
+    assert main(["eye", str(tmp_path / "nope.json")]) == 2
