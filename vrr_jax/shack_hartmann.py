@@ -193,23 +193,28 @@ def simulate_spots(
 # ---------------------------------------------------------------------------------------------
 @partial(jax.jit, static_argnames=("method", "iterations"))
 def centroid_patches(patches, origin_rc, search_half_px, window_half_px, threshold=0.1,
-                     method: str = "windowed", iterations: int = 6):
+                     method: str = "windowed", iterations: int = 6, background=None, noise_sigma=None):
     """Sub-pixel spot centroids in image pixel coordinates for a batch of patches.
 
     patches: [L, P, P] image patches; origin_rc: [L, 2] (row, col) of each lenslet's spot origin in
     patch coordinates (the search window is ``±search_half_px`` around it).
-    ``method="windowed"``: threshold-subtracted centre of gravity in a window of ``±window_half_px``
-    re-centred on the estimate each iteration (start: the brightest 3×3 sum in the search window).
+    ``method="windowed"``: centre of gravity in a window of ``±window_half_px`` after subtracting
+    ``max(threshold * peak, 3σ_background)``, re-centred on the estimate each iteration (start: the brightest 3×3 sum in the search window).
     ``method="cog"``: the plain centre of gravity of the whole search window (biased; for comparison).
+    ``background`` / ``noise_sigma`` ([L]) default to each patch's median and MAD-based σ.
     Returns (centroid_rc [L, 2], energy [L] in the search window, width_px [L] RMS radius).
     """
+    if background is None:
+        background = jnp.median(patches, axis=(1, 2))
+    if noise_sigma is None:
+        noise_sigma = 1.4826 * jnp.median(jnp.abs(patches - background[:, None, None]), axis=(1, 2))
     size = patches.shape[-1]
     rr, cc = jnp.meshgrid(jnp.arange(size, dtype=patches.dtype), jnp.arange(size, dtype=patches.dtype),
                           indexing="ij")
 
-    def one(patch, origin):
-        background = jnp.median(patch)
+    def one(patch, origin, background, sigma):
         img = patch - background
+        noise_floor = 3.0 * sigma  # 3σ of the background
         search = (jnp.abs(rr - origin[0]) <= search_half_px) & (jnp.abs(cc - origin[1]) <= search_half_px)
         energy = jnp.sum(jnp.where(search, img, 0.0))
 
@@ -232,17 +237,18 @@ def centroid_patches(patches, origin_rc, search_half_px, window_half_px, thresho
         def step(est, _):
             win = (jnp.abs(rr - est[0]) <= window_half_px) & (jnp.abs(cc - est[1]) <= window_half_px)
             peak = jnp.max(jnp.where(win, img, -jnp.inf))
-            weights = jnp.where(win, jnp.maximum(img - threshold * peak, 0.0), 0.0)
+            level = jnp.maximum(threshold * peak, noise_floor)
+            weights = jnp.where(win, jnp.maximum(img - level, 0.0), 0.0)
             new, _ = cog(weights)
             return new, None
 
         est, _ = jax.lax.scan(step, est, None, length=iterations)
         win = (jnp.abs(rr - est[0]) <= window_half_px) & (jnp.abs(cc - est[1]) <= window_half_px)
         peak = jnp.max(jnp.where(win, img, -jnp.inf))
-        _, width = cog(jnp.where(win, jnp.maximum(img - threshold * peak, 0.0), 0.0))
+        _, width = cog(jnp.where(win, jnp.maximum(img - jnp.maximum(threshold * peak, noise_floor), 0.0), 0.0))
         return est, energy, width
 
-    return jax.vmap(one)(patches, origin_rc)
+    return jax.vmap(one)(patches, origin_rc, background, noise_sigma)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -303,6 +309,16 @@ def _check_image(name: str, image) -> np.ndarray:
     if not np.all(np.isfinite(img)):
         raise ValueError(f"{name} contains NaN/inf pixels")
     return img
+
+
+def _centroid(patches: np.ndarray, origin: np.ndarray, search_half, window_half, threshold, method):
+    """:func:`centroid_patches` with the background statistics computed in NumPy (XLA's CPU sort is slow)."""
+    background = np.median(patches, axis=(1, 2))
+    sigma = 1.4826 * np.median(np.abs(patches - background[:, None, None]), axis=(1, 2))
+    as_jnp = partial(jnp.asarray, dtype=jnp.result_type(float))
+    out = centroid_patches(as_jnp(patches), as_jnp(origin), search_half, window_half, threshold, method=method,
+                           background=as_jnp(background), noise_sigma=as_jnp(sigma))
+    return tuple(np.asarray(a, dtype=np.float64) for a in out)
 
 
 def _patches(image: np.ndarray, centre_rc: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -367,14 +383,14 @@ def slopes_from_spots(
     peaks = peak_local_max(ref, min_distance=max(2, int(0.35 * pitch_px)), threshold_rel=0.2, exclude_border=False)
     if peaks.shape[0] < 3:
         raise ValueError(f"reference_image shows {peaks.shape[0]} spots; need a flat-wavefront lattice image")
+    peak_r_mm = np.hypot(peaks[:, 1] - 0.5 * (cols - 1), 0.5 * (rows - 1) - peaks[:, 0]) * pix_mm
+    peaks = peaks[peak_r_mm <= 0.5 * pupil_diameter_mm + lenslet_pitch_mm]  # only lenslets that can qualify
     size = int(2 * math.ceil(pitch_px))
     search_half = 0.5 * pitch_px
     window_half = max(3.0, 0.25 * pitch_px)
     ref_patches, ref_tl = _patches(ref, peaks.astype(np.float64), size)
     origin = peaks - ref_tl
-    as_jnp = partial(jnp.asarray, dtype=jnp.result_type(float))
-    ref_c, ref_energy, ref_width = map(np.asarray, centroid_patches(
-        as_jnp(ref_patches), as_jnp(origin), search_half, window_half, threshold, method=method))
+    ref_c, ref_energy, ref_width = _centroid(ref_patches, origin, search_half, window_half, threshold, method)
     ref_rc = ref_c + ref_tl
     x_l = (ref_rc[:, 1] - 0.5 * (cols - 1)) * pix_mm
     y_l = (0.5 * (rows - 1) - ref_rc[:, 0]) * pix_mm
@@ -386,8 +402,7 @@ def slopes_from_spots(
 
     # 2. Measured spots, searched inside each lenslet's area around its reference spot.
     patches, tl = _patches(spots, ref_rc, size)
-    c, energy, width = map(np.asarray, centroid_patches(
-        as_jnp(patches), as_jnp(ref_rc - tl), search_half, window_half, threshold, method=method))
+    c, energy, width = _centroid(patches, ref_rc - tl, search_half, window_half, threshold, method)
     spot_rc = c + tl
     d_rc = spot_rc - ref_rc
 
