@@ -105,3 +105,13 @@ def test_bad_images_raise(reference):
         slopes_from_spots(img, np.zeros_like(img), **GEOMETRY)
     with pytest.raises(ValueError, match="larger than the sensor"):
         slopes_from_spots(img, reference, **{**GEOMETRY, "pupil_diameter_mm": 9.0})
+
+
+def test_merged_spots_are_excluded(reference):
+    img = np.array(simulate_spots(vrr.preset("aberration-free"), LENSLETS))
+    r0 = c0 = 359  # the lenslet on the axis: add a copy of its spot 9 px to the right (a double spot)
+    img[r0 - 8:r0 + 9, c0 + 1:c0 + 18] += img[r0 - 8:r0 + 9, c0 - 8:c0 + 9]
+    m = slopes_from_spots(img, reference, **GEOMETRY)
+    assert len(m.excluded) >= 1
+    assert any("merged" in e.reason for e in m.excluded)
+    assert min(np.hypot(e.x_mm, e.y_mm) for e in m.excluded) < 0.3
