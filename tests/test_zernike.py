@@ -163,3 +163,18 @@ def test_x_odd_modes_flip_under_mirror(x64):
 def test_high_order_stays_finite_and_jits_under_vmap():
     z = jax.vmap(lambda x: zk.basis(x, 0.5 * x, 14))(jnp.linspace(-1, 1, 7))
     assert z.shape == (7, zk.n_modes(14)) and bool(jnp.all(jnp.isfinite(z)))
+
+
+def test_monomial_form_matches_the_recurrences(x64):
+    rng = np.random.default_rng(4)
+    x, y = rng.uniform(-0.7, 0.7, (2, 60))
+    for n_max in (0, 2, 5, 10):
+        m = zk.monomial_matrix(n_max)
+        powers = np.arange(n_max + 1)
+        mono = np.einsum("jpq,np,nq->nj", m, x[:, None] ** powers, y[:, None] ** powers)
+        np.testing.assert_allclose(mono, np.asarray(zk.basis(x, y, n_max)), atol=1e-10)
+        c = rng.normal(size=zk.n_modes(n_max))
+        gx, gy = zk.wavefront_gradient_fn(c, 2.5)(2.5 * x, 2.5 * y)
+        sx, sy = zk.slopes_mrad(c, 2.5 * x, 2.5 * y, 2.5)
+        np.testing.assert_allclose(gx, sx, atol=1e-9)
+        np.testing.assert_allclose(gy, sy, atol=1e-9)

@@ -2,9 +2,12 @@
 
 from . import clinical, zernike
 from .eye import PRESETS, Eye, preset
+from .ospsf import OSPSF, ospsf
+from .psf import PSFStack, defocus_for_depth, depth_psfs, psf_stack
 from .shack_hartmann import LensletArray, simulate_spots, slopes_from_spots
 from .slope_fit import fit_slopes
 
 __all__ = ["Eye", "PRESETS", "preset", "clinical", "zernike", "LensletArray", "simulate_spots",
-           "slopes_from_spots", "fit_slopes"]
+           "slopes_from_spots", "fit_slopes", "depth_psfs", "psf_stack", "PSFStack", "defocus_for_depth",
+           "OSPSF", "ospsf"]
 __version__ = "0.1.0"

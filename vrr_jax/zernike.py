@@ -314,3 +314,89 @@ def rescale_pupil(zernike_um: ArrayLike, from_diameter_mm: float, to_diameter_mm
     num = jnp.asarray(zernike_um).shape[-1]
     t = rescale_pupil_matrix(n_max, to_diameter_mm / from_diameter_mm)
     return (c @ jnp.asarray(t.T, dtype=c.dtype))[..., :num]
+
+
+# ---------------------------------------------------------------------------------------------
+# Monomial form (fast evaluation of many points, e.g. 10^6 rays)
+# ---------------------------------------------------------------------------------------------
+def _poly_mul(a: dict, b: dict) -> dict:
+    out: dict = {}
+    for (p1, q1), v1 in a.items():
+        for (p2, q2), v2 in b.items():
+            out[(p1 + p2, q1 + q2)] = out.get((p1 + p2, q1 + q2), 0.0) + v1 * v2
+    return out
+
+
+def monomial_matrix(n_max: int) -> np.ndarray:
+    """``M[j, p, q]``: Z_j(x, y) = sum_{p,q} M[j, p, q] x^p y^q (exact, float64), degree <= n_max.
+
+    Built from the explicit radial sum ``R_n^m = sum_s r_s rho^(n-2s)`` and
+    ``rho^m cos/sin(m theta) = Re/Im (x + i y)^m``; used for fast gradients of many rays.
+    """
+    out = np.zeros((n_modes(n_max), n_max + 1, n_max + 1))
+    rho2 = {(2, 0): 1.0, (0, 2): 1.0}
+    for j in range(n_modes(n_max)):
+        n, m = nm_from_osa(j)
+        ma = abs(m)
+        # (x + i y)^|m| expanded: sum_k C(ma, k) x^(ma-k) (i y)^k
+        ang: dict = {}
+        for k in range(ma + 1):
+            ik = (1j) ** k
+            val = ik.real if m >= 0 else ik.imag
+            if val != 0:
+                ang[(ma - k, k)] = math.comb(ma, k) * val
+        poly: dict = {}
+        for s in range((n - ma) // 2 + 1):
+            r_s = (-1) ** s * math.factorial(n - s) / (
+                math.factorial(s) * math.factorial((n + ma) // 2 - s) * math.factorial((n - ma) // 2 - s))
+            term = {(0, 0): r_s}
+            for _ in range((n - ma) // 2 - s):
+                term = _poly_mul(term, rho2)
+            for key, v in _poly_mul(term, ang).items():
+                poly[key] = poly.get(key, 0.0) + v
+        norm = math.sqrt((2.0 - (m == 0)) * (n + 1))
+        for (p, q), v in poly.items():
+            out[j, p, q] += norm * v
+    return out
+
+
+def gradient_monomials(n_max: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(Dx, Dy)`` with ``dZ_j/dx = sum Dx[j, p, q] x^p y^q`` (and likewise for y), degree n_max - 1."""
+    m = monomial_matrix(n_max)
+    p = np.arange(n_max + 1)
+    d = max(n_max, 1)
+    dx = np.zeros((m.shape[0], d, d))
+    dy = np.zeros((m.shape[0], d, d))
+    dx[:, :n_max, :] = (m * p[None, :, None])[:, 1:, :d]
+    dy[:, :, :n_max] = (m * p[None, None, :])[:, :d, 1:]
+    return dx, dy
+
+
+def eval_monomials(coefficients, x, y):
+    """Evaluate ``sum_{p,q} a[p, q] x^p y^q`` by nested Horner (x inner, y outer); a is [P, Q]."""
+    a = coefficients
+    result = None
+    for q in range(a.shape[1] - 1, -1, -1):
+        inner = a[a.shape[0] - 1, q] * jnp.ones_like(x)
+        for p in range(a.shape[0] - 2, -1, -1):
+            inner = inner * x + a[p, q]
+        result = inner if result is None else result * y + inner
+    return result
+
+
+def wavefront_gradient_fn(zernike_um, pupil_radius_mm: float):
+    """A function ``(x_mm, y_mm) -> (dW/dx, dW/dy)`` in mrad using the monomial form.
+
+    Linear (hence differentiable) in ``zernike_um``; much cheaper per point than :func:`basis_grad`
+    when a whole pupil's worth of rays shares one coefficient vector.
+    """
+    c, n_max = _padded(zernike_um)
+    dx, dy = gradient_monomials(n_max)
+    ax = jnp.tensordot(c, jnp.asarray(dx, c.dtype), axes=1) / pupil_radius_mm
+    ay = jnp.tensordot(c, jnp.asarray(dy, c.dtype), axes=1) / pupil_radius_mm
+
+    def gradient(x_mm, y_mm):
+        xn, yn = x_mm / pupil_radius_mm, y_mm / pupil_radius_mm
+        return eval_monomials(ax, xn, yn), eval_monomials(ay, xn, yn)
+
+    return gradient
