@@ -24,9 +24,11 @@ Conventions (pinned by ``tests/test_psf.py``)
 
 Methods (``method=``)
 ---------------------
-* ``"histogram"`` — ``n_rays`` (≥ 10⁶ by default) stratified pupil rays per depth
-  (:func:`vrr_jax.pupil.stratified_disc`), binned to the nearest pixel by scatter-add, in chunks so
-  memory stays bounded. Fast, not differentiable. Knob: ``n_rays``.
+* ``"histogram"`` — ``n_rays`` (≥ 10⁶ by default) pupil rays per depth, jittered-stratified by
+  default (:func:`vrr_jax.pupil.stratified_disc`; ``sampling="random"`` or ``"grid"`` for
+  comparison), binned to the nearest pixel by an integer scatter-add (one depth at a time, so the
+  histogram stays in cache), in chunks of ~2.6·10⁵ rays so memory stays bounded whatever ``n_rays``. The same rays serve every depth (only ``defocus_D·u``
+  changes), so the eye's gradient is evaluated once per ray. Fast, not differentiable. Knob: ``n_rays``.
 * ``"splat"`` — each ray spreads over its 4 nearest pixels with bilinear weights: a continuous
   function of the ray angles, so the PSF is differentiable in ``eye.zernike_um``. Knob: ``n_rays``.
 * ``"wave"`` — the pupil function ``A exp(2πi W_total/λ)`` sampled on ``pupil_samples²`` points,
@@ -70,7 +72,7 @@ __all__ = [
 ARCMIN_IN_MRAD = math.pi / (180.0 * 60.0) * 1000.0  # 0.290888 mrad
 METHODS = ("histogram", "splat", "wave")
 DEFAULT_RAYS = {"histogram": 1_000_000, "splat": 100_000}
-CHUNK_RAYS = 1 << 17
+CHUNK_RAYS = 1 << 18
 WAVE_ENERGY_MARGIN_AIRY = 65.0  # Airy tails: 1 − EE(θ) ≈ 2λ/(π³ D θ) < 1e-3 beyond ~65 λ/D
 MAX_PUPIL_SAMPLES = 1024
 
@@ -112,30 +114,26 @@ class PSFStack:
 # Ray methods
 # ---------------------------------------------------------------------------------------------
 @partial(jax.jit, static_argnames=("pupil_radius_mm", "pixel_mrad", "size", "n_side", "rows_per_chunk", "splat",
-                                   "sc_rho", "x_sign", "jitter"))
+                                   "sc_rho", "x_sign", "sampling"))
 def _ray_psfs(zernike_um, defocus_D, key, *, pupil_radius_mm, pixel_mrad, size, n_side, rows_per_chunk, splat,
-              sc_rho, x_sign, jitter):
+              sc_rho, x_sign, sampling):
     grad = zk.wavefront_gradient_fn(zernike_um, pupil_radius_mm)
     n_depths = defocus_D.shape[0]
     plane = size * size
-    dump = n_depths * plane  # index for rays off the grid
     centre = size // 2
-    offsets = (jnp.arange(n_depths) * plane)[:, None]
     dtype = zernike_um.dtype
-
     counting = not splat and not sc_rho  # unit weights: integer counts scatter ~3x faster on CPU
     acc_dtype = jnp.int32 if counting else dtype
 
-    def deposit(acc, col, row, weight):
+    def deposit(hist, col, row, weight):
         inside = (col >= 0) & (col < size) & (row >= 0) & (row < size)
-        idx = jnp.where(inside, offsets + row * size + col, dump).ravel()
-        if counting:
-            return acc.at[idx].add(1)
-        return acc.at[idx].add(jnp.broadcast_to(weight, inside.shape).ravel())
+        idx = jnp.where(inside, row * size + col, plane)  # slot `plane` collects the rays off the grid
+        return hist.at[idx].add(1 if counting else weight)
 
     def body(carry, chunk):
         acc, sums = carry
-        x, y = stratified_disc(key, n_side, rows=(chunk * rows_per_chunk, rows_per_chunk), jitter=jitter, dtype=dtype)
+        x, y = stratified_disc(key, n_side, rows=(chunk * rows_per_chunk, rows_per_chunk), dtype=dtype,
+                               jitter=sampling != "grid", stratify=sampling != "random")
         x, y = x * pupil_radius_mm, y * pupil_radius_mm
         w = stiles_crawford_intensity(jnp.hypot(x, y), sc_rho) if sc_rho else jnp.ones_like(x)
         gx, gy = grad(x, y)
@@ -143,25 +141,29 @@ def _ray_psfs(zernike_um, defocus_D, key, *, pupil_radius_mm, pixel_mrad, size, 
         # Pixel coordinates col = col0 + D·dcol, row = row0 + D·drow (per ray, shared by every depth).
         col0, dcol = gx / pixel_mrad + centre, x_ / pixel_mrad
         row0, drow = centre - gy / pixel_mrad, -y / pixel_mrad
-        col = col0[None, :] + defocus_D[:, None] * dcol[None, :]  # [L, n]
-        row = row0[None, :] + defocus_D[:, None] * drow[None, :]
-        if splat:
-            c0, r0 = jnp.floor(col), jnp.floor(row)
-            fc, fr = col - c0, row - r0
-            c0i, r0i = c0.astype(jnp.int32), r0.astype(jnp.int32)
-            for dc, dr, wt in ((0, 0, (1 - fc) * (1 - fr)), (1, 0, fc * (1 - fr)), (0, 1, (1 - fc) * fr), (1, 1, fc * fr)):
-                acc = deposit(acc, c0i + dc, r0i + dr, w[None, :] * wt)
-        else:
-            acc = deposit(acc, jnp.floor(col + 0.5).astype(jnp.int32), jnp.floor(row + 0.5).astype(jnp.int32),
-                          w[None, :])
+
+        def one_depth(d):  # one depth at a time: its histogram stays in cache (4x faster than one big scatter)
+            hist = jnp.zeros(plane + 1, acc_dtype)
+            col, row = col0 + d * dcol, row0 + d * drow
+            if splat:
+                c0, r0 = jnp.floor(col), jnp.floor(row)
+                fc, fr = col - c0, row - r0
+                c0i, r0i = c0.astype(jnp.int32), r0.astype(jnp.int32)
+                for dc, dr, wt in ((0, 0, (1 - fc) * (1 - fr)), (1, 0, fc * (1 - fr)), (0, 1, (1 - fc) * fr),
+                                   (1, 1, fc * fr)):
+                    hist = deposit(hist, c0i + dc, r0i + dr, w * wt)
+                return hist
+            return deposit(hist, jnp.floor(col + 0.5).astype(jnp.int32), jnp.floor(row + 0.5).astype(jnp.int32), w)
+
+        acc = acc + jax.lax.map(one_depth, defocus_D)
         # Per-ray sums from which every depth's moments follow (angle a = g + D u).
         s = jnp.stack([jnp.sum(w), w @ gx, w @ x_, w @ gy, w @ y, w @ (gx * gx + gy * gy), w @ (gx * x_ + gy * y),
                        w @ (x * x + y * y), w @ w])
         return (acc, sums + s), None
 
-    acc0 = jnp.zeros(dump + 1, acc_dtype)
+    acc0 = jnp.zeros((n_depths, plane + 1), acc_dtype)
     (acc, sums), _ = jax.lax.scan(body, (acc0, jnp.zeros(9, dtype)), jnp.arange(n_side // rows_per_chunk))
-    psf = acc[:dump].reshape(n_depths, size, size).astype(dtype)
+    psf = acc[:, :plane].reshape(n_depths, size, size).astype(dtype)
     total, sgx, sx_, sgy, sy_, sgg, sgu, suu, sww = sums
     d = defocus_D
     sx, sy = sgx + d * sx_, sgy + d * sy_
@@ -266,7 +268,7 @@ def psf_stack(
     on_clip: Literal["warn", "raise", "ignore"] = "warn",
     clip_tolerance: float = 1e-3,
     noise_tolerance: float = 0.25,
-    jitter: bool = True,
+    sampling: Literal["stratified", "random", "grid"] = "stratified",
 ) -> PSFStack:
     """Depth PSFs of ``eye`` for each ``defocus_D`` with diagnostics (see the module docstring).
 
@@ -278,6 +280,8 @@ def psf_stack(
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if sampling not in ("stratified", "random", "grid"):
+        raise ValueError(f"sampling must be 'stratified', 'random' or 'grid', got {sampling!r}")
     if frame not in ("pupil", "subject"):
         raise ValueError(f"frame must be 'pupil' or 'subject', got {frame!r}")
     if not (pixel_arcmin > 0 and math.isfinite(pixel_arcmin)):
@@ -315,12 +319,12 @@ def psf_stack(
         if n_rays < 16:
             raise ValueError(f"n_rays must be at least 16, got {n_rays}")
         n_side = max(4, int(round(math.sqrt(n_rays))))
-        rows_per_chunk = max(1, min(n_side, CHUNK_RAYS // (n_side * max(1, defocus.shape[0] // 4))))
+        rows_per_chunk = max(1, min(n_side, CHUNK_RAYS // n_side))
         n_side = int(math.ceil(n_side / rows_per_chunk) * rows_per_chunk)
         psf, lost, noise, rms = _ray_psfs(
             zern, defocus, key, pupil_radius_mm=float(eye.pupil_radius_mm), pixel_mrad=float(pixel_mrad), size=int(size),
             n_side=n_side, rows_per_chunk=rows_per_chunk, splat=(method == "splat"),
-            sc_rho=STILES_CRAWFORD_RHO_PER_MM2 if stiles_crawford else 0.0, x_sign=x_sign, jitter=jitter)
+            sc_rho=STILES_CRAWFORD_RHO_PER_MM2 if stiles_crawford else 0.0, x_sign=x_sign, sampling=sampling)
         result = PSFStack(psf, d_np, pixel_arcmin, method, frame, lost, noise, rms, n_rays=n_side * n_side)
     else:
         lams = (lam_nm,) if wavelengths_nm is None else tuple(float(v) for v in wavelengths_nm)

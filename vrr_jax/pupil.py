@@ -7,7 +7,7 @@ r"""Pupil sampling and pupil-plane physics shared by the PSF methods.
   exactly one ray, so no region of the pupil is over- or under-represented), the jitter avoids the
   moiré a regular grid prints into a histogram, and the samples follow from an explicit PRNG key
   (reproducible, and the same rays whatever the chunking). ``jitter=False`` gives the cell
-  centres (a deterministic, still uniform, layout).
+  centres (a deterministic, still uniform, layout); ``stratify=False`` i.i.d. points.
 * :func:`stiles_crawford_intensity` — η(r) = 10^(−ρ r²), ρ ≈ 0.05 mm⁻² (intensity efficiency; the
   wave method applies its square root to the amplitude).
 * :func:`chromatic_defocus_D` — the eye's longitudinal chromatic aberration, Thibos et al. (1992)
@@ -56,14 +56,16 @@ def _hash_uniform(seed, counter, dtype):
     return (h >> 8).astype(dtype) * (1.0 / (1 << 24))
 
 
-def stratified_disc(key, n_side: int, *, rows: tuple | None = None, jitter: bool = True, dtype=None):
+def stratified_disc(key, n_side: int, *, rows: tuple | None = None, jitter: bool = True, dtype=None,
+                    stratify: bool = True):
     """Jittered-stratified samples on the unit disc: ``n_side²`` points (or the strata ``rows``).
 
     ``rows=(start, count)`` returns only strata rows ``start .. start+count-1`` (for chunking; ``start``
     may be traced). The jitter of stratum ``k`` is a counter-based hash of ``k`` seeded by one draw
     from ``key``, so every stratum gets the same ray whatever the chunking, and generating 10^7
     jitters costs a few integer operations each (threefry for that many numbers dominated the
-    histogram's run time on the CPU). Returns flat ``(x, y)`` arrays.
+    histogram's run time on the CPU). ``stratify=False`` draws i.i.d. uniform points instead (for
+    comparison: the variance then falls only as 1/N). Returns flat ``(x, y)`` arrays.
     """
     dtype = dtype or jnp.result_type(float)
     start, count = (0, n_side) if rows is None else rows
@@ -76,6 +78,8 @@ def stratified_disc(key, n_side: int, *, rows: tuple | None = None, jitter: bool
         jv = _hash_uniform(seed, stratum + jnp.uint32(1), dtype)
     else:
         ju = jv = jnp.full((count, n_side), 0.5, dtype)
+    if not stratify:
+        return concentric_disc(ju.ravel(), jv.ravel())
     u = (j.astype(dtype) + ju) / n_side
     v = (i.astype(dtype) + jv) / n_side
     return concentric_disc(u.ravel(), v.ravel())
