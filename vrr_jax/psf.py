@@ -156,27 +156,28 @@ def _ray_psfs(zernike_um, defocus_D, key, *, pupil_radius_mm, pixel_mrad, size, 
             return deposit(hist, jnp.floor(col + 0.5).astype(jnp.int32), jnp.floor(row + 0.5).astype(jnp.int32), w)
 
         acc = acc + jax.lax.map(one_depth, defocus_D)
-        # Per-ray sums from which every depth's moments follow (angle a = g + D u).
-        s = jnp.stack([jnp.sum(w), w @ gx, w @ x_, w @ gy, w @ y, w @ (gx * gx + gy * gy), w @ (gx * x_ + gy * y),
-                       w @ (x * x + y * y), w @ w])
-        return (acc, sums + s), None
+        sums = sums + (jnp.stack([jnp.sum(w), jnp.sum(w * w)]) if sc_rho else 0.0)
+        return (acc, sums), None
 
     acc0 = jnp.zeros((n_depths, plane + 1), acc_dtype)
-    (acc, sums), _ = jax.lax.scan(body, (acc0, jnp.zeros(9, dtype)), jnp.arange(n_side // rows_per_chunk))
+    n_total = n_side * n_side
+    (acc, sums), _ = jax.lax.scan(body, (acc0, jnp.zeros(2, dtype)), jnp.arange(n_side // rows_per_chunk))
+    total, sum_w2 = (sums[0], sums[1]) if sc_rho else (jnp.asarray(n_total, dtype), jnp.asarray(n_total, dtype))
     psf = acc[:, :plane].reshape(n_depths, size, size).astype(dtype)
-    total, sgx, sx_, sgy, sy_, sgg, sgu, suu, sww = sums
-    d = defocus_D
-    sx, sy = sgx + d * sx_, sgy + d * sy_
-    sxx = sgg + 2 * d * sgu + d * d * suu
     captured = psf.sum(axis=(1, 2))
     psf = psf / jnp.where(captured > 0, captured, 1.0)[:, None, None]
     lost = 1.0 - captured / total
-    n_eff = total**2 / sww
+    n_eff = total**2 / sum_w2
     # Multinomial counts: E[sum p̂²] = sum p² + (1 - sum p²)/N, so de-bias before using it.
     p2_hat = jnp.sum(psf * psf, axis=(1, 2))
     p2 = jnp.maximum((p2_hat - 1.0 / n_eff) / (1.0 - 1.0 / n_eff), 1.0 / plane)
     rel_noise = jnp.sqrt(jnp.clip(1.0 - p2, 0.0) / n_eff / p2)
-    rms = jnp.sqrt(jnp.clip(sxx / total - (sx / total) ** 2 - (sy / total) ** 2, 0.0)) / ARCMIN_IN_MRAD
+    # Geometric RMS radius of the captured rays (grid moments, the pixel's own variance removed).
+    offsets = (jnp.arange(size, dtype=dtype) - centre) * pixel_mrad / ARCMIN_IN_MRAD
+    px = psf.sum(axis=1) @ offsets, psf.sum(axis=2) @ offsets
+    pxx = psf.sum(axis=1) @ offsets**2 + psf.sum(axis=2) @ offsets**2
+    pixel_var = (2.0 / 6.0 if splat else 2.0 / 12.0) * (pixel_mrad / ARCMIN_IN_MRAD) ** 2
+    rms = jnp.sqrt(jnp.clip(pxx - px[0] ** 2 - px[1] ** 2 - pixel_var, 0.0))
     return psf, lost, rel_noise, rms
 
 

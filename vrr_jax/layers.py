@@ -1,0 +1,124 @@
+r"""Depth → dioptric layers: the layer grid, soft (tent) assignment, and hidden-surface fill.
+
+Layers live at constant spacing in *vergence* ``v = 1/depth_m`` (diopters; infinity is 0 D),
+because blur is linear in diopters: ``defocus_D = 1/focus_m − v``. The grid spans the scene's
+actual vergence range ``[v_min, v_max]`` with spacing ``ΔD`` (default θ/p, see
+:mod:`vrr_jax.ospsf`), widened when more than ``max_layers`` would be needed.
+
+Assignment. ``soft=True`` gives each pixel tent weights on the two nearest layers,
+``w_k = max(0, 1 − |v − v_k|/ΔD)`` (they sum to 1), so a surface that crosses a layer boundary
+fades from one layer into the next instead of leaving a seam. The weights depend only on the
+pixel's own depth, so they never blend across a true depth discontinuity. ``soft=False`` is the
+nearest-layer (hard) assignment, for comparison.
+
+Fill. :func:`pull_push_fill` (Gortler et al. 1996) extends a partially covered premultiplied
+image into its uncovered pixels from the nearest covered ones, through an image pyramid — the
+renderer uses it to guess the background hidden behind nearer objects.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+__all__ = ["LayerPlan", "plan_layers", "vergence_D", "layer_weights", "pull_push_fill"]
+
+
+def vergence_D(depth_m) -> np.ndarray:
+    """1/depth in diopters (infinite depth → 0). Checks depth is positive and not NaN."""
+    d = np.asarray(depth_m, dtype=np.float64)
+    if d.ndim != 2:
+        raise ValueError(f"depth_m must be a 2-D map (H, W), got shape {d.shape}")
+    if np.isnan(d).any():
+        n = int(np.isnan(d).sum())
+        raise ValueError(f"depth_m has {n} NaN pixels (first at {tuple(np.argwhere(np.isnan(d))[0])}); "
+                         f"fill or mask them before rendering")
+    if (d <= 0).any():
+        raise ValueError(f"depth_m must be positive metres (inf allowed); min is {d.min():g}")
+    return 1.0 / d
+
+
+@dataclasses.dataclass(frozen=True)
+class LayerPlan:
+    """Layer vergences ``vergence_D[k]`` (increasing: far → near) at ``spacing_D``."""
+
+    vergence_D: np.ndarray
+    spacing_D: float
+
+    @property
+    def n_layers(self) -> int:
+        return int(self.vergence_D.size)
+
+    def defocus_D(self, focus_m: float) -> np.ndarray:
+        """Dioptric error of each layer for an eye focused at ``focus_m`` (1/focus − v)."""
+        return 1.0 / focus_m - self.vergence_D
+
+
+def plan_layers(vergence: np.ndarray, *, spacing_D: float, max_layers: int = 24) -> LayerPlan:
+    """Layers at constant ``spacing_D`` over ``[min, max]`` of ``vergence`` (widened past ``max_layers``)."""
+    if not spacing_D > 0:
+        raise ValueError(f"layer spacing must be positive, got {spacing_D}")
+    lo, hi = float(np.min(vergence)), float(np.max(vergence))
+    span = hi - lo
+    if span <= 1e-12:
+        return LayerPlan(np.array([lo]), float(spacing_D))
+    n = int(math.ceil(span / spacing_D - 1e-9)) + 1
+    if n > max_layers:
+        n = max_layers
+        spacing_D = span / (n - 1)
+    return LayerPlan(lo + spacing_D * np.arange(n), float(spacing_D))
+
+
+def layer_weights(vergence, plan: LayerPlan, *, soft: bool = True) -> Float[Array, "K H W"]:
+    """Per-layer coverage ``[K, H, W]`` (sums to 1 over k at every pixel)."""
+    v = jnp.asarray(vergence)
+    centres = jnp.asarray(plan.vergence_D, v.dtype)[:, None, None]
+    if plan.n_layers == 1:
+        return jnp.ones((1,) + v.shape, v.dtype)
+    if soft:
+        return jnp.clip(1.0 - jnp.abs(v[None] - centres) / plan.spacing_D, 0.0, 1.0)
+    nearest = jnp.clip(jnp.rint((v - plan.vergence_D[0]) / plan.spacing_D), 0, plan.n_layers - 1)
+    return (nearest[None] == jnp.arange(plan.n_layers)[:, None, None]).astype(v.dtype)
+
+
+def _down(x):
+    h, w = x.shape[:2]
+    x = jnp.pad(x, ((0, h % 2), (0, w % 2)) + ((0, 0),) * (x.ndim - 2))
+    return x.reshape(x.shape[0] // 2, 2, x.shape[1] // 2, 2, *x.shape[2:]).sum(axis=(1, 3))
+
+
+def _up(x, shape):
+    y = jnp.repeat(jnp.repeat(x, 2, axis=0), 2, axis=1)
+    return y[: shape[0], : shape[1]]
+
+
+def pull_push_fill(color, alpha, levels: int | None = None):
+    """Fill ``color`` (premultiplied ``[H, W, C]``) where ``alpha`` ``[H, W]`` < 1 from covered pixels.
+
+    Returns the *straight* (un-premultiplied) colour guess everywhere: equal to ``color/alpha``
+    where ``alpha = 1`` and an average of nearby covered pixels, weighted by their distance in the
+    pyramid, elsewhere. Pixels with no covered pixel anywhere get 0.
+    """
+    h, w = alpha.shape
+    levels = levels or max(1, int(math.ceil(math.log2(max(h, w)))))
+    cs, as_ = [color], [alpha]
+    for _ in range(levels):  # pull: sum colour and weight over 2x2 blocks, weight capped at 1
+        c, a = _down(cs[-1]), _down(as_[-1])
+        scale = jnp.where(a > 1.0, 1.0 / jnp.where(a > 0, a, 1.0), 1.0)
+        cs.append(c * scale[..., None])
+        as_.append(a * scale)
+    c, a = cs[-1], as_[-1]
+    for lvl in range(levels - 1, -1, -1):  # push: fill the uncovered part from the coarser level
+        coarse = c / jnp.where(a > 0, a, 1.0)[..., None]
+        fine_c, fine_a = cs[lvl], as_[lvl]
+        up_c = _up(coarse, fine_a.shape)
+        up_a = _up(jnp.minimum(a, 1.0), fine_a.shape)
+        missing = jnp.clip(1.0 - fine_a, 0.0, 1.0)
+        c = fine_c + missing[..., None] * up_c * up_a[..., None]
+        a = fine_a + missing * up_a
+    return c / jnp.where(a > 0, a, 1.0)[..., None]
