@@ -1,0 +1,165 @@
+r"""The exact reference: a stack of fronto-parallel RGBA planes seen through a sampled pupil.
+
+This is the yardstick for every accuracy number about rendering (Haeberli & Akeley 1990's
+accumulation buffer, applied to the eye). For each pupil sample ``u`` (jittered-stratified, the
+same rays :mod:`vrr_jax.psf` uses for the same ``key`` and ``n_rays``), every plane at depth
+``d_k`` is shifted by its ray angle ``∇W_eye(u) + (1/focus_m − 1/d_k) u`` (mrad; in the subject's
+frame, x mirrored — see :mod:`vrr_jax.psf`), rounded to whole pixels; the shifted planes are
+composited *front to back with exact occlusion* (``over``), and the images are averaged over
+``u``. Without occlusion this equals convolving each plane with its histogram PSF; with occlusion
+it shows what each pupil point really sees past an edge, including background that an
+image + depth map does not contain.
+
+:class:`LayeredScene` also produces the all-in-focus image and depth map that
+:func:`vrr_jax.render` takes, so ``render(scene.flatten())`` can be scored against
+``render_reference(scene)``. Score interior pixels (planes are not defined beyond the frame).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, PRNGKeyArray
+
+from . import zernike as zk
+from .eye import Eye
+from .psf import ARCMIN_IN_MRAD, _max_ray_angle_mrad
+from .pupil import stratified_disc
+
+__all__ = ["LayeredScene", "render_reference", "reference_rays"]
+
+
+@dataclasses.dataclass(frozen=True)
+class LayeredScene:
+    """Planes ``rgba[k]`` (straight colour, linear light, alpha in [0, 1]) at ``depth_m[k]``, nearest first.
+
+    ``fov_deg`` is the horizontal field of view the planes span.
+    """
+
+    rgba: np.ndarray  # [P, H, W, 4]
+    depth_m: np.ndarray  # [P]
+    fov_deg: float
+    name: str = ""
+
+    def __post_init__(self):
+        rgba = np.asarray(self.rgba)
+        if rgba.ndim != 4 or rgba.shape[-1] != 4:
+            raise ValueError(f"rgba must be [planes, H, W, 4], got {rgba.shape}")
+        d = np.asarray(self.depth_m, dtype=np.float64)
+        if d.shape != (rgba.shape[0],) or np.any(~(d > 0)):
+            raise ValueError("depth_m must hold one positive depth per plane")
+        if np.any(np.diff(1.0 / d) > 0):
+            raise ValueError("planes must be ordered nearest first")
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(self.rgba.shape[1:3])
+
+    @property
+    def pixel_arcmin(self) -> float:
+        return 60.0 * self.fov_deg / self.rgba.shape[2]
+
+    def flatten(self) -> tuple[np.ndarray, np.ndarray]:
+        """All-in-focus image (front-to-back ``over``) and depth of the front-most plane with α ≥ ½."""
+        color = np.zeros(self.shape + (3,))
+        alpha = np.zeros(self.shape)
+        depth = np.full(self.shape, np.inf)
+        for plane, d in zip(self.rgba, self.depth_m):
+            a = plane[..., 3]
+            color += ((1 - alpha) * a)[..., None] * plane[..., :3]
+            take = (a >= 0.5) & np.isinf(depth)
+            depth[take] = d
+            alpha += (1 - alpha) * a
+        if np.any(np.isinf(depth)):
+            raise ValueError("the farthest plane must be opaque where nothing nearer is (every pixel needs a depth)")
+        return color, depth
+
+    def occlusion_edges(self, width_px: int) -> np.ndarray:
+        """Pixels within ``width_px`` of an alpha edge of any plane but the farthest (the edge band)."""
+        from skimage.morphology import dilation, disk
+
+        band = np.zeros(self.shape, dtype=bool)
+        for plane in self.rgba[:-1]:
+            m = plane[..., 3] >= 0.5
+            edge = m ^ dilation(m, disk(1))
+            band |= dilation(edge, disk(max(1, int(width_px))))
+        return band
+
+
+def reference_rays(eye: Eye, key: PRNGKeyArray, n_side: int):
+    """The stratified pupil samples (mm) and the eye's ray angles there (mrad)."""
+    x, y = stratified_disc(key, n_side)
+    x, y = x * eye.pupil_radius_mm, y * eye.pupil_radius_mm
+    gx, gy = zk.wavefront_gradient_fn(eye.zernike_um, eye.pupil_radius_mm)(x, y)
+    return x, y, gx, gy
+
+
+@partial(jax.jit, static_argnames=("pad", "batch"))
+def _accumulate(planes, shifts, *, pad, batch):
+    """Average over samples of the front-to-back composite of integer-shifted planes.
+
+    planes: [P, H, W, 4] premultiplied; shifts: [N, P, 2] (d_row, d_col) integers, |shift| <= pad.
+    """
+    p, h, w, _ = planes.shape
+    padded = jnp.pad(planes, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+
+    def one(shift):
+        out = jnp.zeros((h, w, 4), planes.dtype)
+        for k in range(p):  # nearest first: out = out + (1 - a_out) * plane
+            # content moves by +shift: output pixel q shows plane pixel q - shift
+            tile = jax.lax.dynamic_slice(padded[k], (pad - shift[k, 0], pad - shift[k, 1], 0), (h, w, 4))
+            out = out + (1.0 - out[..., 3:4]) * tile
+        return out
+
+    def body(total, chunk):
+        return total + jnp.sum(jax.vmap(one)(chunk), axis=0), None
+
+    chunks = shifts.reshape(-1, batch, p, 2)
+    total, _ = jax.lax.scan(body, jnp.zeros((h, w, 4), planes.dtype), chunks)
+    return total / shifts.shape[0]
+
+
+def render_reference(
+    scene: LayeredScene,
+    eye: Eye,
+    *,
+    focus_m: float = math.inf,
+    key: PRNGKeyArray | None = None,
+    n_rays: int | None = None,
+    max_step_px: float = 0.5,
+) -> Float[Array, "H W 3"]:
+    """Exact layered render of ``scene`` through ``eye`` (see the module docstring).
+
+    ``n_rays`` pupil samples (default: enough that neighbouring samples move any plane by at most
+    ``max_step_px``; rounded to a square). Pass the same ``key``/``n_rays`` to
+    :func:`vrr_jax.render` (histogram PSFs) to share the rays and isolate compositing error.
+    """
+    key = jax.random.key(0) if key is None else key
+    pixel_mrad = scene.pixel_arcmin * ARCMIN_IN_MRAD
+    defocus = 1.0 / focus_m - 1.0 / np.asarray(scene.depth_m, dtype=np.float64)
+    max_angle = _max_ray_angle_mrad(eye, defocus)
+    if n_rays is None:
+        # Neighbouring samples are 2R/n apart; the shift changes by at most max|∂angle/∂u| times that.
+        slope = max_angle / eye.pupil_radius_mm  # mrad per mm, a bound for defocus-dominated blur
+        n_side = max(32, int(math.ceil(2 * eye.pupil_radius_mm * slope / (max_step_px * pixel_mrad))))
+        n_side += (-n_side) % 4  # a multiple of 4: whole batches of 16 samples
+    else:
+        n_side = max(4, int(round(math.sqrt(n_rays))))
+    batch = 16 if n_side % 4 == 0 else 1
+    x, y, gx, gy = (np.asarray(v, dtype=np.float64) for v in reference_rays(eye, key, n_side))
+    ax = -(gx[:, None] + defocus[None, :] * x[:, None])  # subject frame: x mirrored; [N, P]
+    ay = gy[:, None] + defocus[None, :] * y[:, None]
+    cols = np.floor(ax / pixel_mrad + 0.5).astype(np.int32)
+    rows = np.floor(-ay / pixel_mrad + 0.5).astype(np.int32)
+    shifts = np.stack([rows, cols], axis=-1)
+    pad = int(np.max(np.abs(shifts))) + 1
+    rgba = np.asarray(scene.rgba, dtype=np.float64)
+    premult = np.concatenate([rgba[..., :3] * rgba[..., 3:4], rgba[..., 3:4]], axis=-1)
+    dtype = jnp.result_type(float)
+    out = _accumulate(jnp.asarray(premult, dtype), jnp.asarray(shifts), pad=pad, batch=batch)
+    return out[..., :3]
