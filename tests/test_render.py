@@ -1,0 +1,156 @@
+"""The layered renderer against independent references: impulse response, convolution, exact layered
+reference, seams on slanted planes, gradients, bad input."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.signal import fftconvolve
+
+import vrr_jax as vrr
+from vrr_jax.psf import depth_psfs
+from vrr_jax.reference import LayeredScene, render_reference
+from vrr_jax.render import fast_fft_size, render, render_layers
+from vrr_jax.scenes import room
+
+KEY = jax.random.key(0)
+FREE = vrr.preset("aberration-free")
+
+
+def psnr(a, b, mask=None):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if mask is not None:
+        a, b = a[mask], b[mask]
+    return 10 * np.log10(1.0 / np.mean((a - b) ** 2))
+
+
+def test_fast_fft_size():
+    assert [fast_fft_size(n) for n in (1, 7, 97, 740, 1300)] == [1, 8, 100, 750, 1350]
+
+
+def test_impulse_response_is_the_subject_frame_psf():
+    eye = vrr.Eye.from_coefficients({(3, 1): 0.4, (2, 2): 0.2})  # asymmetric: catches flips and shifts
+    h, w = 41, 57
+    img = np.zeros((h, w, 1))
+    img[20, 25] = 1.0
+    depth = np.full((h, w), 2.0)
+    fov = w * 1.0 / 60  # 1 arcmin pixels
+    out = np.asarray(render(img, depth, eye, fov_deg=fov, focus_m=math.inf, key=KEY, psf_size=15, n_rays=200_000))
+    psf = np.asarray(depth_psfs(eye, [-0.5], pixel_arcmin=1.0, size=15, key=KEY, n_rays=200_000, frame="subject")[0])
+    np.testing.assert_allclose(out[13:28, 18:33, 0], psf, atol=1e-6)
+    assert out[..., 0].sum() == pytest.approx(1.0, abs=1e-5)
+
+
+def test_single_plane_equals_convolution_with_its_psf():
+    rng = np.random.default_rng(0)
+    img = rng.uniform(0.1, 0.9, (48, 64, 3))
+    depth = np.full((48, 64), 0.8)
+    eye = vrr.preset("lasik-post")
+    out, info = render_layers(img, depth, eye, fov_deg=64 * 2.0 / 60, focus_m=4.0, key=KEY, n_rays=100_000)
+    assert len(info.used_layers) == 1
+    psf = np.asarray(info.psfs.psfs[0])
+    ref = np.stack([fftconvolve(img[..., c], psf, mode="same") for c in range(3)], axis=-1)
+    m = psf.shape[0] // 2
+    np.testing.assert_allclose(np.asarray(out)[m:-m, m:-m], ref[m:-m, m:-m], atol=1e-5)
+
+
+def test_in_focus_plane_is_unchanged():
+    img = np.random.default_rng(1).uniform(0, 1, (32, 40, 3))
+    out = render(img, np.full((32, 40), 3.0), FREE, fov_deg=40 * 3.0 / 60, focus_m=3.0, key=KEY)
+    np.testing.assert_allclose(np.asarray(out), img, atol=1e-5)
+
+
+def test_slanted_uniform_plane_has_no_seams_with_soft_layers():
+    h, w = 40, 96
+    gray = 0.5
+    img = np.full((h, w, 3), gray)
+    depth = np.broadcast_to(1.0 / np.linspace(2.0, 0.25, w), (h, w)).copy()  # 2 D → 0.25 D across the image
+    kw = dict(fov_deg=w * 2.0 / 60, focus_m=math.inf, key=KEY, n_rays=50_000, layer_spacing_D=0.25)
+    good = np.asarray(render(img, depth, FREE, **kw))
+    naive = np.asarray(render(img, depth, FREE, soft_layers=False, normalize=False, fill_hidden=False, **kw))
+    interior = (slice(12, -12), slice(24, -24))
+    np.testing.assert_allclose(good[interior], gray, atol=2e-3)  # a uniform surface stays uniform
+    assert naive[interior].min() < 0.95 * gray  # hard layers + plain over-compositing: dark seams
+
+
+@pytest.fixture(scope="module")
+def small_room():
+    return room(shape=(96, 128), fov_deg=128 * 3.0 / 60)
+
+
+@pytest.mark.parametrize("focus_m", [4.0, 0.5])
+def test_render_matches_the_exact_reference_on_an_occluding_scene(small_room, focus_m):
+    eye = vrr.preset("lasik-post")
+    ref = np.asarray(render_reference(small_room, eye, focus_m=focus_m, key=KEY, n_rays=64 * 64))
+    img, depth = small_room.flatten()
+    kw = dict(fov_deg=small_room.fov_deg, focus_m=focus_m, key=KEY, n_rays=64 * 64, on_clip="ignore",
+              noise_tolerance=1.0)
+    fixed = np.asarray(render(img, depth, eye, **kw))
+    naive = np.asarray(render(img, depth, eye, soft_layers=False, normalize=False, fill_hidden=False, **kw))
+    interior = np.zeros(small_room.shape, bool)
+    interior[14:-14, 14:-14] = True
+    band = small_room.occlusion_edges(6) & interior
+    assert psnr(fixed, ref, interior) > 38.0
+    assert psnr(fixed, ref, band) > 32.0
+    assert psnr(fixed, ref, band) > psnr(naive, ref, band) + 3.0
+
+
+def test_reference_equals_convolution_without_occlusion():
+    rng = np.random.default_rng(2)
+    rgba = np.concatenate([rng.uniform(0.2, 0.8, (1, 48, 64, 3)), np.ones((1, 48, 64, 1))], axis=-1)
+    scene = LayeredScene(rgba, np.array([1.0]), fov_deg=64 * 2.0 / 60)
+    eye = vrr.preset("astigmatism")
+    ref = np.asarray(render_reference(scene, eye, focus_m=2.0, key=KEY, n_rays=48 * 48))
+    img, depth = scene.flatten()
+    out, info = render_layers(img, depth, eye, fov_deg=scene.fov_deg, focus_m=2.0, key=KEY, n_rays=48 * 48,
+                              noise_tolerance=1.0)
+    m = info.psfs.psfs.shape[-1] // 2  # beyond the frame the plane does not exist: score the interior
+    assert m < 20
+    np.testing.assert_allclose(np.asarray(out)[m:-m, m:-m], ref[m:-m, m:-m], atol=1e-4)
+
+
+def test_empty_layers_are_skipped_and_chunking_changes_nothing(small_room):
+    img, depth = small_room.flatten()
+    kw = dict(fov_deg=small_room.fov_deg, focus_m=1.0, key=KEY, n_rays=20_000, noise_tolerance=1.0, on_clip="ignore")
+    out, info = render_layers(img, depth, FREE, **kw)
+    assert info.plan.n_layers > len(info.used_layers) <= 6  # three planes touch at most six layers
+    chunked, _ = render_layers(img, depth, FREE, layer_chunk=1, **kw)
+    np.testing.assert_allclose(np.asarray(chunked), np.asarray(out), atol=1e-6)
+
+
+def test_render_is_differentiable_in_the_zernike_coefficients(x64):
+    rng = np.random.default_rng(3)
+    img = rng.uniform(0, 1, (24, 32, 1))
+    depth = np.where(np.arange(32)[None, :] < 16, 0.5, 2.0) * np.ones((24, 1))
+    eye = vrr.preset("lasik-post")
+    target = rng.uniform(0, 1, (24, 32, 1))
+
+    def loss(c):
+        out = render(img, depth, eye.with_zernike(c), fov_deg=32 * 2.0 / 60, focus_m=1.0, psf_method="splat",
+                     n_rays=20_000, key=KEY, psf_size=21)
+        return jnp.sum((out - target) ** 2)
+
+    c0 = jnp.asarray(eye.zernike_um, jnp.float64)
+    g = jax.grad(loss)(c0)
+    for j in (4, 12):
+        fd = (loss(c0.at[j].add(1e-3)) - loss(c0.at[j].add(-1e-3))) / 2e-3
+        assert float(g[j]) == pytest.approx(float(fd), rel=0.03, abs=1e-3)
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (dict(depth=np.where(np.eye(16, 20, dtype=bool), np.nan, 1.0)), "NaN"),
+        (dict(depth=-np.ones((16, 20))), "positive"),
+        (dict(depth=np.ones((15, 20))), "does not match"),
+        (dict(image=-np.ones((16, 20, 3))), "negative"),
+        (dict(fov_deg=0.0), "fov_deg"),
+    ],
+)
+def test_bad_inputs_raise_clear_errors(change, match):
+    args = dict(image=np.ones((16, 20, 3)) * 0.5, depth=np.ones((16, 20)), fov_deg=5.0)
+    args.update(change)
+    with pytest.raises(ValueError, match=match):
+        render(args["image"], args["depth"], FREE, fov_deg=args["fov_deg"], key=KEY)
