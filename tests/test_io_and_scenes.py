@@ -41,8 +41,8 @@ def test_exr_roundtrip_with_depth_and_blender_names(tmp_path):
 
 def test_png_is_srgb_encoded_and_decoded(tmp_path):
     img = np.linspace(0, 1, 64 * 3).reshape(8, 8, 3)
-    for bits, tol in ((8, 5e-3), (16, 2e-5)):  # one 8-bit sRGB step is up to 0.0047 in linear light
-        path = io.write_png(tmp_path / f"x{bits}.png", img, bits=bits)
+    for bits, tol, ext in ((8, 5e-3, "png"), (16, 2e-5, "tif")):  # an 8-bit sRGB step: up to 0.0047 linear
+        path = io.write_png(tmp_path / f"x{bits}.{ext}", img, bits=bits)
         np.testing.assert_allclose(io.read_image(path), img, atol=tol)
     raw = __import__("skimage.io").io.imread(tmp_path / "x8.png")
     assert raw[4, 0, 0] == round(255 * float(io.linear_to_srgb(np.array(img[4, 0, 0]))))

@@ -203,14 +203,24 @@ def read_rgbd(image_path: str | Path, depth_path: str | Path | None = None, *, d
 
 
 def write_png(path: str | Path, linear_image, *, bits: int = 8) -> Path:
-    """sRGB-encode a linear image and write an 8- or 16-bit PNG."""
-    import skimage.io
-
+    """sRGB-encode a linear image and write it: 8-bit PNG, or 8/16-bit TIFF (``.tif``/``.tiff``)."""
     path = Path(path)
+    if bits not in (8, 16):
+        raise ValueError(f"bits must be 8 or 16, got {bits}")
+    tiff = path.suffix.lower() in (".tif", ".tiff")
+    if bits == 16 and not tiff:
+        raise ValueError("16-bit output needs a .tif/.tiff path (Pillow writes only 8-bit RGB PNG)")
     img = linear_to_srgb(np.asarray(linear_image, dtype=np.float64))
     top = 255 if bits == 8 else 65535
     out = np.round(img * top).astype(np.uint8 if bits == 8 else np.uint16)
-    skimage.io.imsave(path, out, check_contrast=False)
+    if tiff:
+        import tifffile
+
+        tifffile.imwrite(path, out)
+    else:
+        import skimage.io
+
+        skimage.io.imsave(path, out, check_contrast=False)
     return path
 
 
