@@ -87,49 +87,86 @@ def _layer_masks(vergence, v_k, spacing, soft: bool, first: float, n_layers: int
     return (nearest == k).astype(vergence.dtype), (nearest <= k).astype(vergence.dtype)
 
 
-@partial(jax.jit, static_argnames=("spacing", "soft", "first", "n_layers", "normalize", "fill_hidden", "fft_shape"))
+@partial(jax.jit, static_argnames=("spacing", "soft", "first", "n_layers", "normalize", "fill_hidden",
+                                   "fill_downsample", "fill_levels"))
 def _composite(acc, image, vergence, layer_vergence, psfs, *, spacing, soft, first, n_layers, normalize,
-               fill_hidden, fft_shape):
+               fill_hidden, fill_downsample, fill_levels):
     """Blur and composite the given layers (far → near) over ``acc`` = (colour [H,W,C], alpha [H,W])."""
     h, w, c = image.shape
     size = psfs.shape[-1]
     pad = size // 2
-    fh, fw = fft_shape
+    # The image sits at the origin of the FFT buffer; zero padding of at least the kernel radius after
+    # it keeps the circular convolution from wrapping around.
+    fh, fw = fast_fft_size(h + pad), fast_fft_size(w + pad)
+    kernels = jnp.zeros((psfs.shape[0], fh, fw), psfs.dtype).at[:, :size, :size].set(psfs)
+    kernels = jnp.fft.rfft2(jnp.roll(kernels, (-pad, -pad), axis=(1, 2)))
+    image_c = jnp.moveaxis(image, -1, 0)
 
-    def padded(x):  # [..., H, W] -> [..., fh, fw] with the image at offset (pad, pad)
-        return jnp.pad(x, [(0, 0)] * (x.ndim - 2) + [(pad, fh - h - pad), (pad, fw - w - pad)])
+    # 1. Blur every layer of the run at once (one batched FFT: the blurred layers do not depend on acc).
+    alpha, cumulative = jax.vmap(lambda v: _layer_masks(vergence, v, spacing, soft, first, n_layers))(layer_vergence)
+    channels = [alpha[:, None] * image_c[None], alpha[:, None]]
+    if normalize:
+        channels.append(cumulative[:, None])
+    stack = jnp.concatenate(channels, axis=1)  # [L, ch, H, W]
+    blurred = jnp.fft.irfft2(jnp.fft.rfft2(stack, s=(fh, fw)) * kernels[:, None], s=(fh, fw))[..., :h, :w]
 
-    def kernel_fft(psf):
-        k = jnp.zeros((fh, fw), psf.dtype).at[:size, :size].set(psf)
-        return jnp.fft.rfft2(jnp.roll(k, (-pad, -pad), axis=(0, 1)))
-
+    # 2. Composite far → near (with the hidden-background fill before each layer).
     def step(carry, layer):
         acc_c, acc_a = carry
-        v_k, psf = layer
-        alpha, cumulative = _layer_masks(vergence, v_k, spacing, soft, first, n_layers)
         if fill_hidden:
-            guess = pull_push_fill(acc_c, acc_a)
-            covered_somewhere = jnp.max(acc_a) > 0
-            hole = jnp.where(covered_somewhere, 1.0 - acc_a, 0.0)
-            acc_c = acc_c + hole[..., None] * guess
-            acc_a = acc_a + hole
-        channels = [alpha[None] * jnp.moveaxis(image, -1, 0), alpha[None]]
+            acc_c, acc_a = _fill(acc_c, acc_a, fill_downsample, fill_levels)
+        color, a = layer[:c], layer[c]
         if normalize:
-            channels.append(cumulative[None])
-        stack = padded(jnp.concatenate(channels, axis=0))
-        blurred = jnp.fft.irfft2(jnp.fft.rfft2(stack) * kernel_fft(psf)[None], s=(fh, fw))
-        blurred = blurred[:, pad:pad + h, pad:pad + w]
-        color, a = jnp.moveaxis(blurred[:c], 0, -1), blurred[c]
-        if normalize:
-            s = blurred[c + 1]
+            s = layer[c + 1]
             inv = jnp.where(s > _EPS, 1.0 / jnp.where(s > _EPS, s, 1.0), 0.0)
-            color, a = color * inv[..., None], a * inv
-        color = jnp.maximum(color, 0.0)
+            color, a = color * inv[None], a * inv
         a = jnp.clip(a, 0.0, 1.0)
-        return (color + (1.0 - a)[..., None] * acc_c, a + (1.0 - a) * acc_a), None
+        return (jnp.maximum(color, 0.0) + (1.0 - a)[None] * acc_c, a + (1.0 - a) * acc_a), None
 
-    (acc_c, acc_a), _ = jax.lax.scan(step, acc, (layer_vergence, psfs))
-    return acc_c, acc_a
+    acc_c, acc_a = acc
+    (acc_c, acc_a), _ = jax.lax.scan(step, (jnp.moveaxis(acc_c, -1, 0), acc_a), blurred)  # colour-first inside
+    return jnp.moveaxis(acc_c, 0, -1), acc_a
+
+
+def _upsample_axis(x, f: int, axis: int):
+    """Linear interpolation by an integer factor with half-pixel centres (edges clamped)."""
+    x = jnp.moveaxis(x, axis, 0)
+    prev = jnp.concatenate([x[:1], x[:-1]], axis=0)
+    nxt = jnp.concatenate([x[1:], x[-1:]], axis=0)
+    phases = []
+    for p in range(f):
+        o = (p + 0.5) / f - 0.5
+        phases.append((1 + o) * x - o * prev if o < 0 else (1 - o) * x + o * nxt)
+    out = jnp.stack(phases, axis=1).reshape((x.shape[0] * f,) + x.shape[1:])
+    return jnp.moveaxis(out, 0, axis)
+
+
+def upsample(x, f: int, axes=(0, 1)):
+    """``f``-times bilinear upsampling (the inverse grid of an f×f block mean)."""
+    for axis in axes:
+        x = _upsample_axis(x, f, axis)
+    return x
+
+
+def _fill(acc_c, acc_a, downsample: int, levels: int):
+    """Fill what ``acc`` (colour-first ``[C, H, W]``) does not cover yet — the background hidden
+    behind nearer layers — by pull-push.
+
+    The guess only shows through blurred edges, so it is computed on a ``downsample``-times coarser
+    grid with ``levels`` pyramid levels (reach: 2^levels coarse pixels, about the blur radius).
+    """
+    c, h, w = acc_c.shape
+    f = downsample
+    hh, ww = -(-h // f) * f, -(-w // f) * f
+    pc = jnp.pad(acc_c, ((0, 0), (0, hh - h), (0, ww - w)))
+    pa = jnp.pad(acc_a, ((0, hh - h), (0, ww - w)))
+    small_c = pc.reshape(c, hh // f, f, ww // f, f).mean(axis=(2, 4))
+    small_a = pa.reshape(hh // f, f, ww // f, f).mean(axis=(1, 3))
+    guess = jnp.moveaxis(pull_push_fill(jnp.moveaxis(small_c, 0, -1), small_a, levels), -1, 0)
+    if f > 1:
+        guess = upsample(guess, f, axes=(1, 2))
+    hole = jnp.where(jnp.max(acc_a) > 0, 1.0 - acc_a, 0.0)
+    return acc_c + hole[None] * guess[:, :h, :w], acc_a + hole
 
 
 def _check_inputs(image, depth_m, fov_deg):
@@ -168,6 +205,7 @@ def render_layers(
     psf_size: int | None = None,
     pupil_diameter_mm: float | None = None,
     layer_chunk: int | None = None,
+    fill_downsample: int = 4,
     progress: bool = False,
     **psf_options,
 ) -> tuple[Float[Array, "H W C"], RenderInfo]:
@@ -181,33 +219,33 @@ def render_layers(
     # Which layers does any pixel touch?
     idx = (vergence - plan.vergence_D[0]) / plan.spacing_D
     if soft_layers:
-        touched = np.unique(np.concatenate([np.floor(idx).ravel(), np.ceil(idx).ravel()]))
+        hits = np.bincount(np.floor(idx).astype(int).ravel(), minlength=plan.n_layers + 1)
+        hits[1:] += np.bincount(np.ceil(idx).astype(int).ravel(), minlength=plan.n_layers + 1)[1:]
     else:
-        touched = np.unique(np.rint(idx).ravel())
-    used = touched[(touched >= 0) & (touched < plan.n_layers)].astype(int)
+        hits = np.bincount(np.rint(idx).astype(int).ravel(), minlength=plan.n_layers)
+    used = np.flatnonzero(hits[: plan.n_layers])
     layer_v = plan.vergence_D[used]
     defocus = 1.0 / focus_m - layer_v
     pixel_arcmin = 60.0 * fov_deg / w
     key = jax.random.key(0) if key is None else key
     stack = psf_stack(eye, defocus, pixel_arcmin=pixel_arcmin, size=psf_size, method=psf_method, n_rays=n_rays,
                       key=key, pupil_diameter_mm=pupil_diameter_mm, frame="subject", **psf_options)
-    size = stack.psfs.shape[-1]
-    fft_shape = (fast_fft_size(h + size - 1), fast_fft_size(w + size - 1))
     dtype = jnp.result_type(float)
     image_j = jnp.asarray(img, dtype)
     vergence_j = jnp.asarray(vergence, dtype)
     acc = (jnp.zeros((h, w, c), dtype), jnp.zeros((h, w), dtype))
     chunk = len(used) if layer_chunk is None else max(1, int(layer_chunk))
-    starts = range(0, len(used), chunk)
+    runs = [(a, min(a + chunk, len(used))) for a in range(0, len(used), chunk)]  # layers per compiled call
     if progress:
         from tqdm.auto import tqdm
 
-        starts = tqdm(starts, desc="layers", unit="chunk")
-    for s in starts:
-        acc = _composite(acc, image_j, vergence_j, jnp.asarray(layer_v[s:s + chunk], dtype), stack.psfs[s:s + chunk],
+        runs = tqdm(runs, desc="layers", unit="chunk")
+    for a, b in runs:
+        acc = _composite(acc, image_j, vergence_j, jnp.asarray(layer_v[a:b], dtype), stack.psfs[a:b],
                          spacing=float(plan.spacing_D), soft=bool(soft_layers), first=float(plan.vergence_D[0]),
                          n_layers=plan.n_layers, normalize=bool(normalize), fill_hidden=bool(fill_hidden),
-                         fft_shape=fft_shape)
+                         fill_downsample=int(fill_downsample),
+                         fill_levels=max(1, int(math.ceil(math.log2(max(2.0, stack.psfs.shape[-1] / fill_downsample)))) + 1))
     return acc[0], RenderInfo(plan, used, defocus, pixel_arcmin, stack)
 
 
