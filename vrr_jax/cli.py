@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
+
 __all__ = ["main"]
 
 
@@ -75,6 +77,25 @@ def _cmd_simulate_spots(args) -> int:
     return 0
 
 
+def _cmd_render(args) -> int:
+    from . import io
+    from .render import render_layers
+
+    eye = _load_eye(args.eye)
+    image, depth = io.read_rgbd(args.image, args.depth, depth_scale_m=args.depth_scale_m)
+    out, info = render_layers(image, depth, eye, fov_deg=args.fov_deg, focus_m=args.focus_m, psf_method=args.psf_method,
+                              pupil_diameter_mm=args.pupil_diameter_mm, max_layers=args.max_layers,
+                              n_rays=args.n_rays, progress=True)
+    out = np.asarray(out)
+    if args.output.lower().endswith(".exr"):
+        io.write_exr(args.output, out, depth)
+    else:
+        io.write_png(args.output, out)
+    print(f"wrote {args.output}: {len(info.used_layers)} layers of {info.plan.n_layers} at "
+          f"{info.plan.spacing_D:.3f} D, {info.pixel_arcmin:.2f} arcmin/pixel, PSFs {info.psfs.psfs.shape[-1]} px")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -117,7 +138,21 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--reference", required=True, help="where to write the flat reference image")
     s.set_defaults(func=_cmd_simulate_spots)
 
-    d = sub.add_parser("demo", help="the built-in demo: eyes, measurements and images into a folder")
+    r = sub.add_parser("render", help="render an image + depth as an eye sees it")
+    r.add_argument("--image", required=True, help="EXR with R,G,B(+Z), or PNG/TIFF (sRGB) with --depth")
+    r.add_argument("--depth", help="depth in metres: EXR (Z), .npy, or 16-bit PNG with --depth-scale-m")
+    r.add_argument("--depth-scale-m", type=float, help="metres per count of an integer depth image")
+    r.add_argument("--eye", required=True, help="eye JSON file or preset name")
+    r.add_argument("--fov-deg", type=float, required=True, help="horizontal field of view of the image")
+    r.add_argument("--focus-m", type=float, default=float("inf"), help="where the eye is focused (default: infinity)")
+    r.add_argument("--psf-method", default="histogram", choices=["histogram", "splat", "wave"])
+    r.add_argument("--pupil-diameter-mm", type=float, help="smaller than measured is fine; larger is refused")
+    r.add_argument("--max-layers", type=int, default=24)
+    r.add_argument("--n-rays", type=int)
+    r.add_argument("-o", "--output", required=True, help=".png (sRGB) or .exr (linear, with Z)")
+    r.set_defaults(func=_cmd_render)
+
+    d = sub.add_parser("demo", help="the main job on defaults: demo scenes as each preset eye sees them")
     d.add_argument("--out", default="demo_out")
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(func=_cmd_demo)

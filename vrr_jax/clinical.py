@@ -77,7 +77,7 @@ def refraction(zernike_um: ArrayLike, pupil_diameter_mm: float) -> Refraction:
     J45 = -2.0 * _SQRT6 * _coefficient(c, 3) / r2
     half_cyl = math.hypot(J0, J45)
     axis = 0.5 * math.degrees(math.atan2(J45, J0)) % 180.0 if half_cyl > 0 else 0.0
-    return Refraction(M, J0, J45, M + half_cyl, -2.0 * half_cyl, axis)
+    return Refraction(M + 0.0, J0 + 0.0, J45 + 0.0, M + half_cyl + 0.0, -2.0 * half_cyl + 0.0, axis)  # no -0.00
 
 
 def rms(zernike_um: ArrayLike) -> WavefrontRMS:

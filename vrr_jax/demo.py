@@ -1,69 +1,88 @@
-"""``vrr demo``: the built-in main job on defaults — measure a demo eye, fit it, write images.
+"""``vrr demo``: the built-in main job — render the demo scenes as each preset eye sees them.
 
-Stage by stage it shows the pipeline on built-in data: the keratoconus preset is "measured" with a
-simulated Shack–Hartmann sensor (photon and read noise), its slopes are fitted, and the demo writes
-the spot image, the fitted eye file, and wavefront maps of every preset eye.
+Writes into the output folder:
+
+* ``room_<eye>.png`` — the room scene (planes at 0.5, 1.5 and 4 m) with the eye focused on the
+  poster at 1.5 m; ``chart_<eye>.png`` — a tumbling-E chart at 6 m, the eye relaxed (focus at
+  infinity), so uncorrected refractive error shows;
+* ``contact_sheet.png`` — all of them, labelled with each eye's refraction;
+* ``shack_hartmann_spots.png``, ``fitted_eye.json`` — a simulated aberrometer measurement of the
+  LASIK-post eye and the eye fitted from it (the first stage of the pipeline).
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from .eye import PRESETS, preset
-from .io import write_sensor_image
+from .eye import preset
+from .io import write_png, write_sensor_image
+from .render import render
+from .scenes import eye_chart, room
 from .shack_hartmann import LensletArray, simulate_spots, slopes_from_spots
-from .zernike import wavefront_um
 
-__all__ = ["run_demo"]
+__all__ = ["run_demo", "DEMO_EYES"]
+
+DEMO_EYES = ("aberration-free", "astigmatism", "lasik-pre", "lasik-post", "keratoconus")
 
 
-def _wavefront_maps(path: Path, eyes: dict) -> Path:
+def _contact_sheet(path: Path, images: dict[tuple[str, str], np.ndarray], eyes, scenes) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    n = 101
-    fig, axes = plt.subplots(1, len(eyes), figsize=(3 * len(eyes), 3.2), constrained_layout=True)
-    for ax, (name, eye) in zip(np.atleast_1d(axes), eyes.items()):
-        r = eye.pupil_radius_mm
-        x = np.linspace(-r, r, n)
-        xx, yy = np.meshgrid(x, x[::-1])  # rows grow downward: first row is +y
-        w = np.array(wavefront_um(eye.zernike_um, xx, yy, r))
-        w[xx**2 + yy**2 > r**2] = np.nan
-        im = ax.imshow(w, extent=(-r, r, -r, r), cmap="RdBu_r")
-        ax.set_title(f"{name}\n{eye.refraction().sphere:+.2f}/{eye.refraction().cylinder:+.2f}x{eye.refraction().axis_deg:.0f}",
-                     fontsize=9)
-        ax.set_xlabel("x (mm)")
-        fig.colorbar(im, ax=ax, shrink=0.7, label="W (µm)")
-    fig.savefig(path, dpi=110)
+    from .io import linear_to_srgb
+
+    fig, axes = plt.subplots(len(scenes), len(eyes), figsize=(2.6 * len(eyes), 2.3 * len(scenes)),
+                             constrained_layout=True, squeeze=False)
+    for i, scene in enumerate(scenes):
+        for j, name in enumerate(eyes):
+            ax = axes[i, j]
+            ax.imshow(linear_to_srgb(np.asarray(images[(scene, name)])))
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0:
+                r = preset(name).refraction()
+                ax.set_title(f"{name}\n{r.sphere:+.2f}/{r.cylinder:+.2f}x{r.axis_deg:.0f}, "
+                             f"HOA {preset(name).rms().higher_order_um:.2f} µm", fontsize=8)
+            if j == 0:
+                ax.set_ylabel(scene, fontsize=9)
+    fig.suptitle("vrr_jax demo: what each eye sees (6 mm pupil)", fontsize=10)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
 
 
-def run_demo(out: Path, *, seed: int = 0) -> list[Path]:
+def run_demo(out: Path, *, seed: int = 0, progress: bool = True) -> list[Path]:
     """Run the demo into ``out`` (created if needed) and return the files written."""
     out.mkdir(parents=True, exist_ok=True)
-    written = []
+    key = jax.random.key(seed)
+    written: list[Path] = []
+    scenes = {"room": (room(), 1.5), "chart": (eye_chart(pixel_arcmin=1.0, distance_m=6.0), math.inf)}
+    images = {}
+    jobs = [(s, e) for s in scenes for e in DEMO_EYES]
+    if progress:
+        from tqdm.auto import tqdm
+
+        jobs = tqdm(jobs, desc="vrr demo", unit="image")
+    for scene_name, eye_name in jobs:
+        scene, focus = scenes[scene_name]
+        image, depth = scene.flatten()
+        images[(scene_name, eye_name)] = render(image, depth, preset(eye_name), fov_deg=scene.fov_deg, focus_m=focus,
+                                                key=key, on_clip="ignore")
+        written.append(write_png(out / f"{scene_name}_{eye_name}.png", images[(scene_name, eye_name)]))
+    written.append(_contact_sheet(out / "contact_sheet.png", images, DEMO_EYES, tuple(scenes)))
+
     lenslets = LensletArray()
     truth = preset("lasik-post")
-    spots = simulate_spots(truth, lenslets, key=jax.random.key(seed), photons_per_spot=5000.0, read_noise_e=3.0)
+    spots = simulate_spots(truth, lenslets, key=key, photons_per_spot=5000.0, read_noise_e=3.0)
     ref = simulate_spots(preset("aberration-free"), lenslets, illuminated_diameter_mm=lenslets.sensor_size_mm)
     written.append(write_sensor_image(out / "shack_hartmann_spots.png", spots))
     meas = slopes_from_spots(spots, ref, pixel_size_um=lenslets.pixel_size_um, lenslet_pitch_mm=lenslets.pitch_mm,
                              focal_length_mm=lenslets.focal_length_mm, pupil_diameter_mm=truth.pupil_diameter_mm)
-    fit = meas.fit(n_max=6, id="demo-fit")
-    written.append(fit.eye.save(out / "fitted_eye.json"))
-    eyes = {name: make() for name, make in PRESETS.items()}
-    eyes["fitted (lasik-post)"] = fit.eye
-    written.append(_wavefront_maps(out / "wavefronts.png", eyes))
-    err = np.asarray(fit.eye.zernike_um[3:15]) - np.asarray(np.pad(truth.zernike_um, (0, 28))[3:15])
-    (out / "summary.txt").write_text(
-        f"{meas.report()}\nfit residual {fit.residual_rms_mrad:.4f} mrad, condition {fit.condition_number:.2f}\n"
-        f"coefficient error j=3..14: {np.sqrt(np.mean(err**2)):.4f} µm RMS\n"
-        f"true refraction   {truth.refraction()}\nfitted refraction {fit.eye.refraction()}\n")
-    written.append(out / "summary.txt")
+    written.append(meas.fit(n_max=6, id="demo-fit").eye.save(out / "fitted_eye.json"))
     return written
