@@ -61,13 +61,14 @@ def numpy_pull_push(color, alpha, levels):
 def scipy_render(image, depth, psfs, layer_vergence, spacing):
     """The same soft layers + normalized compositing + pull-push fill, with SciPy FFT convolutions."""
     vergence = 1.0 / depth
+    levels = max(1, int(np.ceil(np.log2(max(2.0, psfs.shape[-1])))) + 1)
     acc_c = np.zeros_like(image)
     acc_a = np.zeros(depth.shape)
     for v_k, psf in zip(layer_vergence, psfs):
         alpha = np.clip(1 - np.abs(vergence - v_k) / spacing, 0, 1)
         cumulative = np.clip(1 - (vergence - v_k) / spacing, 0, 1)
         if acc_a.max() > 0:
-            guess = numpy_pull_push(acc_c, acc_a, 6)
+            guess = numpy_pull_push(acc_c, acc_a, levels)
             hole = 1 - acc_a
             acc_c = acc_c + hole[..., None] * guess
             acc_a = acc_a + hole
@@ -79,6 +80,17 @@ def scipy_render(image, depth, psfs, layer_vergence, spacing):
         acc_c = np.maximum(color, 0) + (1 - a)[..., None] * acc_c
         acc_a = a + (1 - a) * acc_a
     return acc_c
+
+
+def _fft_floor(n_layers, shape, psf_size):
+    import jax.numpy as jnp
+
+    from vrr_jax.render import fast_fft_size
+
+    h, w = shape
+    s = (fast_fft_size(h + psf_size // 2), fast_fft_size(w + psf_size // 2))
+    x = jnp.ones((n_layers * 5, h, w), jnp.float32)
+    return jax.jit(lambda x: jnp.fft.irfft2(jnp.fft.rfft2(x, s=s), s=s)[..., :h, :w])(x)
 
 
 def best_of(fn, repeats=3):
@@ -111,8 +123,9 @@ def main():
     image, depth = scene_720p()
     eye = vrr.preset("lasik-post")
     results = {"machine": machine(), "frame": "1280x720 RGB, Middlebury motorcycle, focus 0.6 m, lasik-post eye"}
-    for name, options in {"default (multi-resolution on)": {},
-                          "full resolution (downsample_threshold_px=None)": {"downsample_threshold_px": None}}.items():
+    variants = {"all occlusion fixes": {}, "no hidden fill": {"fill_hidden": False},
+                "naive (no fixes)": {"fill_hidden": False, "normalize": False, "soft_layers": False}}
+    for name, options in variants.items():
         fn = lambda: render_layers(image, depth, eye, fov_deg=FOV_DEG, focus_m=FOCUS_M, max_layers=11,  # noqa: E731
                                    on_clip="ignore", **options)[0]
         t = best_of(fn)
@@ -127,10 +140,12 @@ def main():
     scipy_out = scipy_render(image, depth, psfs, layer_v, info.plan.spacing_D)
     results["scipy s"] = time.perf_counter() - t0
     exact = np.asarray(render_layers(image, depth, eye, fov_deg=FOV_DEG, focus_m=FOCUS_M, max_layers=11,
-                                     on_clip="ignore", downsample_threshold_px=None, fill_downsample=1)[0])
-    results["max |scipy - vrr_jax full-res| (same algorithm check)"] = float(np.abs(scipy_out - exact)[40:-40, 40:-40].max())
-    for name in ("default (multi-resolution on)", "full resolution (downsample_threshold_px=None)"):
-        results[f"speed-up vs scipy, {name}"] = results["scipy s"] / results[f"vrr_jax {name} s"]
+                                     on_clip="ignore", fill_downsample=1)[0])
+    results["max |scipy - vrr_jax (fill at full resolution)| (same-algorithm check)"] = float(
+        np.abs(scipy_out - exact)[40:-40, 40:-40].max())
+    results["speed-up vs scipy (all fixes)"] = results["scipy s"] / results["vrr_jax all occlusion fixes s"]
+    t_fft = best_of(lambda: _fft_floor(len(layer_v), image.shape[:2], psfs.shape[-1]))
+    results["FFT floor: 11 layers x 5 channels forward+inverse rfft2 s"] = t_fft
     results["peak RSS this process MB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     results["4K (3840x2160) in 2-layer chunks: peak RSS MB"] = peak_rss_4k()
     print(json.dumps(results, indent=2))

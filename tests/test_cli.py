@@ -44,3 +44,32 @@ def test_cli_errors_are_clear(tmp_path, capsys):
     assert main(["fit-slopes", str(bad), "--pupil-diameter-mm", "6", "-o", str(tmp_path / "e.json")]) == 2
     assert "missing columns ['slope_x_mrad', 'slope_y_mrad']" in capsys.readouterr().err
     assert main(["eye", str(tmp_path / "nope.json")]) == 2
+
+
+def test_render_command_reads_exr_and_writes_png(tmp_path, capsys):
+    from vrr_jax.scenes import room
+
+    scene = room(shape=(48, 64), fov_deg=64 * 3.0 / 60)
+    image, depth = scene.flatten()
+    exr = io.write_exr(tmp_path / "scene.exr", image, depth)
+    out = tmp_path / "seen.png"
+    assert main(["render", "--image", str(exr), "--eye", "keratoconus", "--fov-deg", str(scene.fov_deg),
+                 "--focus-m", "1.5", "--n-rays", "20000", "-o", str(out)]) == 0
+    seen = io.read_image(out)
+    assert seen.shape == (48, 64, 3) and 0 < seen.mean() < 1
+    assert "layers" in capsys.readouterr().out
+    io.write_exr(tmp_path / "flat.exr", image)
+    assert main(["render", "--image", str(tmp_path / "flat.exr"), "--eye", "keratoconus", "--fov-deg", "3",
+                 "-o", str(out)]) == 2
+    assert "no depth channel" in capsys.readouterr().err
+
+
+def test_demo_writes_the_contact_sheet(tmp_path):
+    from vrr_jax.demo import run_demo
+
+    written = run_demo(tmp_path, progress=False)
+    names = {p.name for p in written}
+    assert {"contact_sheet.png", "room_keratoconus.png", "chart_lasik-pre.png", "fitted_eye.json"} <= names
+    chart_free = io.read_image(tmp_path / "chart_aberration-free.png")
+    chart_myope = io.read_image(tmp_path / "chart_lasik-pre.png")
+    assert chart_free.std() > 2 * chart_myope.std()  # the uncorrected -4 D myope sees the chart washed out
