@@ -1,0 +1,88 @@
+"""Inverse fitting through the renderer: recovery, the single-depth twin, covariance, bad input."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import vrr_jax as vrr
+from vrr_jax.inverse import fit_image, fourier_shift, twin_coefficients
+from vrr_jax.psf import depth_psfs
+from vrr_jax.render import render
+from vrr_jax.scenes import room
+
+KEY = jax.random.key(0)
+FOCUS = 1.5
+
+
+def test_twin_has_the_same_psf_and_fourier_shift_moves_images():
+    c = np.zeros(10)
+    c[3:] = [0.1, 0.3, -0.15, 0.05, -0.2, 0.1, 0.0]
+    eye = vrr.Eye(jnp.asarray(c, jnp.float32))
+    d = 0.8  # D at the layer: its c20 flips with the eye's
+    c20 = d * 9 / (4 * math.sqrt(3))
+    twin = vrr.Eye(jnp.asarray(twin_coefficients(c, c20), jnp.float32))
+    kw = dict(pixel_arcmin=1.0, size=41, method="wave", on_clip="ignore")
+    np.testing.assert_allclose(depth_psfs(eye, [d], **kw), depth_psfs(twin, [d], **kw), atol=1e-6)
+    assert twin_coefficients(c)[7] == c[7] and twin_coefficients(c)[4] == -c[4]
+    img = np.zeros((16, 16, 1))
+    img[5, 7] = 1.0
+    moved = np.asarray(fourier_shift(jnp.asarray(img), jnp.asarray([2.0, -1.0])))
+    assert np.unravel_index(np.argmax(moved[..., 0]), (16, 16)) == (4, 9)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    s = room(shape=(48, 64), fov_deg=64 * 3.0 / 60)
+    return (*s.flatten(), s.fov_deg)
+
+
+def observe(sharp, depth, coefficients, fov, noise, seed=0):
+    eye = vrr.Eye(jnp.asarray(coefficients, jnp.float32))
+    clean = np.asarray(render(sharp, depth, eye, fov_deg=fov, focus_m=FOCUS, psf_method="splat", n_rays=20_000,
+                              key=KEY, psf_size=41))
+    return clean + noise * np.random.default_rng(seed).normal(size=clean.shape)
+
+
+def test_recovers_coefficients_from_a_blurred_photo_with_depth(scene):
+    sharp, depth, fov = scene
+    truth = np.zeros(10)
+    truth[3:] = [0.1, 0.3, -0.15, 0.05, -0.2, 0.1, 0.0]
+    obs = observe(sharp, depth, truth, fov, noise=0.01)
+    fit = fit_image(sharp, depth, obs, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=3, key=KEY,
+                    psf_size=41)
+    err = np.sqrt(np.mean((fit.zernike_um - truth)[3:] ** 2))
+    assert fit.converged and err < 0.02
+    assert not fit.ambiguous  # depth diversity resolves the twin
+    assert fit.noise_sigma == pytest.approx(0.01, rel=0.1)
+    # The Laplace errors are honest: the truth lies within ~4σ of every estimate.
+    assert np.all(np.abs(fit.zernike_um - truth)[3:] < 4 * fit.standard_error_um + 1e-3)
+    assert np.all(np.linalg.eigvalsh(0.5 * (fit.covariance + fit.covariance.T)) > 0)
+
+
+def test_single_depth_twin_is_reported(scene):
+    sharp, _, fov = scene
+    flat = np.full(sharp.shape[:2], 0.8)  # one plane: defocus -0.58 D at focus 1.5 m
+    truth = np.zeros(6)
+    truth[3:] = [0.15, 0.25, -0.2]
+    obs = observe(sharp, flat, truth, fov, noise=0.005)
+    with pytest.warns(UserWarning, match="single depth"):
+        fit = fit_image(sharp, flat, obs, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=2, key=KEY,
+                        psf_size=41)
+    assert fit.ambiguous and len(fit.alternatives) == 1
+    both = [fit.zernike_um, fit.alternatives[0].zernike_um]
+    assert min(np.abs(b - truth)[3:].max() for b in both) < 0.03  # one of the two is the truth
+
+
+def test_fit_inputs_are_checked(scene):
+    sharp, depth, fov = scene
+    with pytest.raises(ValueError, match="differ in size"):
+        fit_image(sharp, depth, sharp[:-1], fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=3, key=KEY)
+    with pytest.raises(ValueError, match="NaN"):
+        fit_image(sharp, depth, np.full_like(sharp, np.nan), fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0,
+                  n_max=3, key=KEY)
+    with pytest.raises(ValueError, match="noise_model"):
+        fit_image(sharp, depth, sharp, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=3, key=KEY,
+                  noise_model="laplace")

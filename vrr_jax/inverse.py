@@ -1,0 +1,212 @@
+r"""Inverse fitting: recover an eye's Zernike coefficients from a photo blurred by that eye.
+
+Model. ``observed ≈ gain · shift_s(render(sharp, depth_m, eye(c))) + offset`` with
+
+* ``c_j`` for j = 3 … J−1 (piston and tilt are invisible: tilt is a pure image shift, which the
+  sub-pixel registration ``s = (s_col, s_row)`` in pixels absorbs instead);
+* ``gain`` and ``offset`` (exposure and black level);
+* noise: Gaussian with known ``noise_sigma`` or, when it is ``None``, fitted (σ̂² = RSS/(N − P));
+  or Poisson (``noise_model="poisson"``, observed in counts).
+
+Gaussian fits are solved with optimistix's Levenberg–Marquardt on the residuals, Poisson fits with
+BFGS on the negative log-likelihood. The Laplace (Fisher) covariance of the fitted parameters is
+the inverse of ``jax.hessian`` of the negative log-likelihood at the optimum.
+
+The twin. At a single depth ``W(x)`` and ``−W(−x)`` give the same PSF (rotated by π), so every
+even-order coefficient (defocus, astigmatism, spherical …) can flip sign unseen; under
+``x → −x`` Zernike ``Z_n^m`` picks up ``(−1)^m = (−1)^n``, so the twin is
+``c_j → −(−1)^n c_j`` — of the *total* wavefront, the layer's defocus included. Every fit is
+restarted from the twin of its solution (about the scene's median dioptric error); when both reach
+minima whose negative log-likelihoods differ by less than ``twin_tolerance`` (default 1, a
+likelihood ratio of e) at clearly different coefficients, ``result.ambiguous`` is set and both
+solutions are returned — the data cannot tell them apart. Depth diversity (several depths, so
+defocus differs in sign across the scene) breaks the twin.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import ArrayLike, PRNGKeyArray
+
+from .eye import Eye
+from .layers import vergence_D
+from .psf import ARCMIN_IN_MRAD
+from .render import render
+from .zernike import n_modes, nm_from_osa
+
+__all__ = ["ImageFit", "fit_image", "twin_coefficients", "fourier_shift"]
+
+
+def twin_coefficients(zernike_um, defocus_um: float = 0.0):
+    """The eye whose total wavefront at a layer with defocus c(2,0) = ``defocus_um`` is ``−W_total(−x)``.
+
+    Even radial orders change sign, odd ones do not; the layer's own defocus is flipped with the rest,
+    so the eye's c(2,0) becomes ``−c20 − 2·defocus_um``.
+    """
+    c = np.array(zernike_um, dtype=np.float64)
+    sign = np.array([1.0 if nm_from_osa(j)[0] % 2 else -1.0 for j in range(c.shape[-1])])
+    c[..., 4] += defocus_um
+    c = c * sign
+    c[..., 4] -= defocus_um
+    return c
+
+
+def fourier_shift(image, shift_px):
+    """Shift ``image`` [H, W, C] by ``shift_px = (cols, rows)`` pixels (sub-pixel, periodic, differentiable)."""
+    h, w = image.shape[:2]
+    fy = jnp.fft.fftfreq(h)[:, None]
+    fx = jnp.fft.rfftfreq(w)[None, :]
+    phase = jnp.exp(-2j * jnp.pi * (fx * shift_px[0] + fy * shift_px[1]))
+    return jnp.fft.irfft2(jnp.fft.rfft2(image, axes=(0, 1)) * phase[..., None], s=(h, w), axes=(0, 1))
+
+
+@dataclasses.dataclass(frozen=True)
+class ImageFit:
+    """Result of :func:`fit_image`. Parameter vector: ``c_3 … c_{J-1}``, shift (2), gain, offset."""
+
+    eye: Eye
+    zernike_um: np.ndarray
+    shift_px: np.ndarray
+    gain: float
+    offset: float
+    noise_sigma: float
+    neg_log_likelihood: float
+    iterations: int
+    converged: bool
+    covariance: np.ndarray
+    parameter_names: tuple[str, ...]
+    ambiguous: bool = False
+    alternatives: tuple["ImageFit", ...] = ()
+
+    @property
+    def standard_error_um(self) -> np.ndarray:
+        """1-σ Laplace errors of c_3 … c_{J-1} (µm)."""
+        n = len(self.zernike_um) - 3
+        return np.sqrt(np.clip(np.diag(self.covariance)[:n], 0.0, None))
+
+
+def _psf_size_for(depth_m, focus_m, pupil_diameter_mm, pixel_arcmin, aberration_mrad):
+    v = vergence_D(depth_m)
+    defocus = np.abs(1.0 / focus_m - np.array([v.min(), v.max()])).max()
+    radius_mrad = defocus * pupil_diameter_mm / 2 + aberration_mrad
+    return int(2 * math.ceil(radius_mrad / (pixel_arcmin * ARCMIN_IN_MRAD)) + 3)
+
+
+def fit_image(
+    sharp: ArrayLike,
+    depth_m: ArrayLike,
+    observed: ArrayLike,
+    *,
+    fov_deg: float,
+    focus_m: float,
+    pupil_diameter_mm: float,
+    n_max: int,
+    key: PRNGKeyArray,
+    psf_method: str = "splat",
+    n_rays: int = 20_000,
+    psf_size: int | None = None,
+    noise_sigma: float | None = None,
+    noise_model: str = "gaussian",
+    start_um: ArrayLike | None = None,
+    wavelength_nm: float = 550.0,
+    max_steps: int = 100,
+    twin_tolerance: float = 1.0,
+    aberration_mrad: float = 3.0,
+    **render_options,
+) -> ImageFit:
+    """Fit c_3 … c_{J−1} (plus shift, gain, offset) so that ``render(sharp)`` matches ``observed``.
+
+    ``start_um`` (full OSA vector) is the first start, e.g. a population mean; default zeros.
+    ``psf_size`` defaults to the scene's largest defocus blur plus ``aberration_mrad``.
+    """
+    sharp = np.asarray(sharp, dtype=np.float64)
+    observed = np.asarray(observed, dtype=np.float64)
+    depth_np = np.asarray(depth_m, dtype=np.float64)
+    if sharp.ndim == 2:
+        sharp = sharp[..., None]
+    if observed.ndim == 2:
+        observed = observed[..., None]
+    if observed.shape != sharp.shape:
+        raise ValueError(f"observed {observed.shape} and sharp {sharp.shape} images differ in size")
+    if depth_np.shape != sharp.shape[:2]:
+        raise ValueError(f"depth_m {depth_np.shape} does not match the images {sharp.shape[:2]}")
+    if not np.all(np.isfinite(observed)):
+        raise ValueError("observed image has NaN/inf pixels")
+    if noise_model not in ("gaussian", "poisson"):
+        raise ValueError(f"noise_model must be 'gaussian' or 'poisson', got {noise_model!r}")
+    if n_max < 2:
+        raise ValueError("n_max must be at least 2 (tilt and piston are not fitted)")
+    v = vergence_D(depth_np)
+    if np.ptp(v) < 1e-9:
+        warnings.warn("the scene has a single depth: even-order terms (defocus, astigmatism, spherical) can flip "
+                      "sign undetectably (the W(x) / -W(-x) twin); expect result.ambiguous", stacklevel=2)
+    n_coef = n_modes(n_max)
+    n_fit = n_coef - 3
+    h, w, _ = sharp.shape
+    pixel_arcmin = 60.0 * fov_deg / w
+    size = psf_size or _psf_size_for(depth_np, focus_m, pupil_diameter_mm, pixel_arcmin, aberration_mrad)
+    dtype = jnp.result_type(float)
+    obs = jnp.asarray(observed, dtype)
+    base = Eye(jnp.zeros(n_coef, dtype), float(pupil_diameter_mm), float(wavelength_nm))
+
+    def predict(theta):
+        c = jnp.concatenate([jnp.zeros(3, theta.dtype), theta[:n_fit]])
+        img = render(sharp, depth_np, base.with_zernike(c), fov_deg=fov_deg, focus_m=focus_m, psf_method=psf_method,
+                     n_rays=n_rays, key=key, psf_size=size, **render_options)
+        img = fourier_shift(img, theta[n_fit:n_fit + 2])
+        return theta[n_fit + 2] * img + theta[n_fit + 3]
+
+    sigma = 1.0 if noise_sigma is None else float(noise_sigma)
+
+    def neg_log_likelihood(theta, sigma_value):
+        pred = predict(theta)
+        if noise_model == "poisson":
+            pred = jnp.maximum(pred, 1e-9)
+            return jnp.sum(pred - obs * jnp.log(pred))
+        return 0.5 * jnp.sum((pred - obs) ** 2) / sigma_value**2
+
+    @jax.jit
+    def solve(theta0):
+        if noise_model == "gaussian":
+            solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-8)
+            sol = optx.least_squares(lambda t, _: (predict(t) - obs).ravel() / sigma, solver, theta0,
+                                     max_steps=max_steps, throw=False)
+        else:
+            sol = optx.minimise(lambda t, _: neg_log_likelihood(t, 1.0), optx.BFGS(rtol=1e-6, atol=1e-8), theta0,
+                                max_steps=max_steps, throw=False)
+        return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+
+    def finish(theta, ok, steps) -> ImageFit:
+        theta = jnp.asarray(theta)
+        rss = float(jnp.sum((predict(theta) - obs) ** 2))
+        n_data, n_par = obs.size, theta.size
+        sig = math.sqrt(rss / max(n_data - n_par, 1)) if noise_sigma is None else sigma
+        nll = float(neg_log_likelihood(theta, sig))
+        hess = np.asarray(jax.hessian(lambda t: neg_log_likelihood(t, sig))(theta), dtype=np.float64)
+        cov = np.linalg.pinv(0.5 * (hess + hess.T))
+        c = np.concatenate([np.zeros(3), np.asarray(theta[:n_fit], dtype=np.float64)])
+        names = tuple(f"c{j}" for j in range(3, n_coef)) + ("shift_col_px", "shift_row_px", "gain", "offset")
+        return ImageFit(base.with_zernike(jnp.asarray(c, dtype)), c, np.asarray(theta[n_fit:n_fit + 2]),
+                        float(theta[n_fit + 2]), float(theta[n_fit + 3]), sig, nll, int(steps), bool(ok), cov, names)
+
+    start = np.zeros(n_coef) if start_um is None else np.asarray(start_um, dtype=np.float64)
+    if start.shape != (n_coef,):
+        start = np.pad(start, (0, max(0, n_coef - start.size)))[:n_coef]
+    theta0 = jnp.asarray(np.concatenate([start[3:], [0.0, 0.0, 1.0, 0.0]]), dtype)
+    first = finish(*solve(theta0))
+    # The twin about the scene's median dioptric error (exact for a single depth).
+    median_defocus_D = 1.0 / focus_m - float(np.median(v))
+    twin = twin_coefficients(first.zernike_um, median_defocus_D * (pupil_diameter_mm / 2) ** 2 / (4 * math.sqrt(3)))
+    twin_start = np.concatenate([twin[3:], first.shift_px, [first.gain, first.offset]])
+    second = finish(*solve(jnp.asarray(twin_start, dtype)))
+    best, other = (first, second) if first.neg_log_likelihood <= second.neg_log_likelihood else (second, first)
+    distinct = np.linalg.norm(best.zernike_um - other.zernike_um) > 0.25 * max(np.linalg.norm(best.zernike_um), 1e-3)
+    ambiguous = bool(distinct and other.neg_log_likelihood - best.neg_log_likelihood < twin_tolerance)
+    return dataclasses.replace(best, ambiguous=ambiguous, alternatives=(other,) if distinct else ())
