@@ -96,6 +96,14 @@ def _cmd_render(args) -> int:
     return 0
 
 
+def _cmd_run(args) -> int:
+    from .config import load_config, run_config
+
+    folder = run_config(load_config(args.config, args.overrides), overwrite=args.overwrite)
+    print(f"wrote {folder}")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -152,6 +160,12 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("-o", "--output", required=True, help=".png (sRGB) or .exr (linear, with Z)")
     r.set_defaults(func=_cmd_render)
 
+    c = sub.add_parser("run", help="run a YAML config (with key=value overrides and sweeps) into a folder")
+    c.add_argument("config", help="configs/*.yaml")
+    c.add_argument("overrides", nargs="*", help="dotted key=value, e.g. rendering.focus_m=0.5")
+    c.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    c.set_defaults(func=_cmd_run)
+
     d = sub.add_parser("demo", help="the main job on defaults: demo scenes as each preset eye sees them")
     d.add_argument("--out", default="demo_out")
     d.add_argument("--seed", type=int, default=0)
@@ -163,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError) as err:
+    except (ValueError, FileNotFoundError, FileExistsError) as err:
         print(f"vrr {args.command}: error: {err}", file=sys.stderr)
         return 2
 
