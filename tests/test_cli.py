@@ -73,3 +73,28 @@ def test_demo_writes_the_contact_sheet(tmp_path):
     chart_free = io.read_image(tmp_path / "chart_aberration-free.png")
     chart_myope = io.read_image(tmp_path / "chart_lasik-pre.png")
     assert chart_free.std() > 2 * chart_myope.std()  # the uncorrected -4 D myope sees the chart washed out
+
+
+def test_fit_image_then_sample(tmp_path):
+    import jax
+    import jax.numpy as jnp
+
+    from vrr_jax.render import render
+    from vrr_jax.scenes import room
+
+    scene = room(shape=(40, 56), fov_deg=56 * 3.0 / 60)
+    sharp, depth = scene.flatten()
+    eye = vrr.Eye(jnp.asarray([0, 0, 0, 0.1, 0.3, -0.15], jnp.float32))
+    seen = render(sharp, depth, eye, fov_deg=scene.fov_deg, focus_m=1.5, psf_method="splat", n_rays=20_000,
+                  key=jax.random.key(0), psf_size=41)
+    io.write_exr(tmp_path / "sharp.exr", sharp, depth)
+    io.write_exr(tmp_path / "seen.exr", np.asarray(seen))
+    fit_json = tmp_path / "fit.json"
+    assert main(["fit-image", "--sharp", str(tmp_path / "sharp.exr"), "--observed", str(tmp_path / "seen.exr"),
+                 "--fov-deg", str(scene.fov_deg), "--focus-m", "1.5", "--eye-pupil-mm", "6", "--n-max", "2",
+                 "-o", str(fit_json)]) == 0
+    saved = json.loads(fit_json.read_text())
+    np.testing.assert_allclose(saved["zernike_um"][3:6], [0.1, 0.3, -0.15], atol=0.02)
+    assert main(["sample", str(fit_json), "--walkers", "14", "--steps", "60", "-o", str(tmp_path / "post.h5")]) == 0
+    summary = json.loads((tmp_path / "post_summary.json").read_text())
+    assert len(summary["interval_95"]) == 7 and (tmp_path / "post_corner.png").exists()

@@ -96,6 +96,67 @@ def _cmd_render(args) -> int:
     return 0
 
 
+def _fit_from_settings(settings: dict, start_um=None):
+    import jax
+
+    from . import io
+    from .inverse import fit_image
+
+    sharp, depth = io.read_rgbd(settings["sharp"], settings.get("depth"))
+    observed = io.read_image(settings["observed"])
+    return fit_image(sharp, depth, observed, fov_deg=settings["fov_deg"], focus_m=settings["focus_m"],
+                     pupil_diameter_mm=settings["pupil_diameter_mm"], n_max=settings["n_max"],
+                     key=jax.random.key(settings["seed"]), psf_method=settings["psf_method"],
+                     n_rays=settings["n_rays"], noise_sigma=settings.get("noise_sigma"), start_um=start_um)
+
+
+def _cmd_fit_image(args) -> int:
+    import json
+
+    settings = {"sharp": args.sharp, "depth": args.depth, "observed": args.observed, "fov_deg": args.fov_deg,
+                "focus_m": args.focus_m, "pupil_diameter_mm": args.eye_pupil_mm, "n_max": args.n_max,
+                "psf_method": args.psf_method, "n_rays": args.n_rays, "noise_sigma": args.noise_sigma,
+                "seed": args.seed}
+    fit = _fit_from_settings(settings)
+    out = {"format": "vrr_jax.image_fit/1", "settings": settings, "eye": fit.eye.to_dict(),
+           "zernike_um": fit.zernike_um.tolist(), "standard_error_um": fit.standard_error_um.tolist(),
+           "parameter_names": list(fit.parameter_names), "covariance": fit.covariance.tolist(),
+           "noise_sigma": fit.noise_sigma, "neg_log_likelihood": fit.neg_log_likelihood,
+           "converged": fit.converged, "ambiguous": fit.ambiguous,
+           "alternatives": [{"zernike_um": a.zernike_um.tolist(), "neg_log_likelihood": a.neg_log_likelihood}
+                            for a in fit.alternatives]}
+    Path(args.output).write_text(json.dumps(out, indent=2))
+    print(f"wrote {args.output}: {fit.eye.refraction()}" + ("  (AMBIGUOUS: twin fits equally well)" if fit.ambiguous else ""))
+    return 0
+
+
+def _cmd_sample(args) -> int:
+    import json
+
+    import jax
+
+    from .posterior import corner_plot, population_prior, sample_posterior
+
+    saved = json.loads(Path(args.fit).read_text())
+    if saved.get("format") != "vrr_jax.image_fit/1":
+        raise ValueError(f"{args.fit}: not a 'vrr fit-image' result")
+    fit = _fit_from_settings(saved["settings"], start_um=saved["zernike_um"])
+    prior = population_prior(args.prior, pupil_diameter_mm=saved["settings"]["pupil_diameter_mm"]) if args.prior else None
+    result = sample_posterior(fit, n_walkers=args.walkers, n_steps=args.steps, prior=prior,
+                              key=jax.random.key(saved["settings"]["seed"]), backend_path=args.output,
+                              resume=args.resume)
+    stem = Path(args.output).with_suffix("")
+    corner_plot(result, f"{stem}_corner.png")
+    summary = {"parameter_names": list(result.parameter_names), "mean": result.mean.tolist(),
+               "interval_68": result.interval(0.68).tolist(), "interval_95": result.interval(0.95).tolist(),
+               "tau": result.tau.tolist(), "acceptance_fraction": result.acceptance_fraction,
+               "n_steps": result.n_steps, "burn": result.burn, "thin": result.thin, "converged": result.converged}
+    Path(f"{stem}_summary.json").write_text(json.dumps(summary, indent=2))
+    print(f"wrote {args.output}, {stem}_corner.png, {stem}_summary.json (τ_max {max(result.tau):.1f}, "
+          f"acceptance {result.acceptance_fraction:.2f})")
+    return 0
+
+
 def _cmd_run(args) -> int:
     from .config import load_config, run_config
 
@@ -159,6 +220,30 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--n-rays", type=int)
     r.add_argument("-o", "--output", required=True, help=".png (sRGB) or .exr (linear, with Z)")
     r.set_defaults(func=_cmd_render)
+
+    fi = sub.add_parser("fit-image", help="recover Zernike coefficients from a blurred photo of a known scene")
+    fi.add_argument("--sharp", required=True, help="the sharp scene: EXR with Z, or an image with --depth")
+    fi.add_argument("--depth", help="depth in metres (EXR/.npy) when --sharp has none")
+    fi.add_argument("--observed", required=True, help="the photo as blurred by the eye (PNG/TIFF sRGB or EXR)")
+    fi.add_argument("--fov-deg", type=float, required=True)
+    fi.add_argument("--focus-m", type=float, default=float("inf"))
+    fi.add_argument("--eye-pupil-mm", type=float, required=True)
+    fi.add_argument("--n-max", type=int, default=4)
+    fi.add_argument("--psf-method", default="splat", choices=["splat", "wave"])
+    fi.add_argument("--n-rays", type=int, default=20_000)
+    fi.add_argument("--noise-sigma", type=float, help="known Gaussian noise (linear units); default: fitted")
+    fi.add_argument("--seed", type=int, default=0)
+    fi.add_argument("-o", "--output", required=True, help="fit.json")
+    fi.set_defaults(func=_cmd_fit_image)
+
+    sp = sub.add_parser("sample", help="emcee posterior of a fit-image result (HDF5 chain + corner plot)")
+    sp.add_argument("fit", help="fit.json from 'vrr fit-image'")
+    sp.add_argument("--walkers", type=int, default=32)
+    sp.add_argument("--steps", type=int, default=2000)
+    sp.add_argument("--prior", help="population statistics JSON (Thibos 2002 format, see README)")
+    sp.add_argument("--resume", action="store_true", help="continue the chain saved in --output")
+    sp.add_argument("-o", "--output", required=True, help="posterior.h5")
+    sp.set_defaults(func=_cmd_sample)
 
     c = sub.add_parser("run", help="run a YAML config (with key=value overrides and sweeps) into a folder")
     c.add_argument("config", help="configs/*.yaml")

@@ -5,8 +5,9 @@ Model. ``observed ≈ gain · shift_s(render(sharp, depth_m, eye(c))) + offset``
 * ``c_j`` for j = 3 … J−1 (piston and tilt are invisible: tilt is a pure image shift, which the
   sub-pixel registration ``s = (s_col, s_row)`` in pixels absorbs instead);
 * ``gain`` and ``offset`` (exposure and black level);
-* noise: Gaussian with known ``noise_sigma`` or, when it is ``None``, fitted (σ̂² = RSS/(N − P));
-  or Poisson (``noise_model="poisson"``, observed in counts).
+* noise: Gaussian with known ``noise_sigma`` or, when it is ``None``, fitted (σ̂² = RSS/(N − P);
+  solutions are then compared by the profile likelihood ``N/2 (log(2π RSS/N) + 1)``); or Poisson
+  (``noise_model="poisson"``, observed in counts).
 
 Gaussian fits are solved with optimistix's Levenberg–Marquardt on the residuals, Poisson fits with
 BFGS on the negative log-likelihood. The Laplace (Fisher) covariance of the fitted parameters is
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 import warnings
 
 import jax
@@ -84,6 +86,8 @@ class ImageFit:
     parameter_names: tuple[str, ...]
     ambiguous: bool = False
     alternatives: tuple["ImageFit", ...] = ()
+    theta: np.ndarray = dataclasses.field(default=None, repr=False)
+    neg_log_likelihood_fn: typing.Callable = dataclasses.field(default=None, repr=False, compare=False)
 
     @property
     def standard_error_um(self) -> np.ndarray:
@@ -183,18 +187,29 @@ def fit_image(
                                 max_steps=max_steps, throw=False)
         return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
 
+    nll_jit = jax.jit(neg_log_likelihood)
+    hessian_jit = jax.jit(jax.hessian(neg_log_likelihood))
+    rss_jit = jax.jit(lambda t: jnp.sum((predict(t) - obs) ** 2))
+
     def finish(theta, ok, steps) -> ImageFit:
         theta = jnp.asarray(theta)
-        rss = float(jnp.sum((predict(theta) - obs) ** 2))
+        rss = float(rss_jit(theta))
         n_data, n_par = obs.size, theta.size
         sig = math.sqrt(rss / max(n_data - n_par, 1)) if noise_sigma is None else sigma
-        nll = float(neg_log_likelihood(theta, sig))
-        hess = np.asarray(jax.hessian(lambda t: neg_log_likelihood(t, sig))(theta), dtype=np.float64)
+        sig_j = jnp.asarray(sig, dtype)
+        if noise_sigma is None and noise_model == "gaussian":
+            # σ fitted: the profile (concentrated) likelihood, comparable between solutions.
+            nll = 0.5 * n_data * (math.log(2 * math.pi * max(rss, 1e-300) / n_data) + 1.0)
+        else:
+            nll = float(nll_jit(theta, sig_j))
+        hess = np.asarray(hessian_jit(theta, sig_j), dtype=np.float64)
         cov = np.linalg.pinv(0.5 * (hess + hess.T))
         c = np.concatenate([np.zeros(3), np.asarray(theta[:n_fit], dtype=np.float64)])
         names = tuple(f"c{j}" for j in range(3, n_coef)) + ("shift_col_px", "shift_row_px", "gain", "offset")
+        nll_fn = lambda t: nll_jit(t, sig_j.astype(t.dtype))  # noqa: E731
         return ImageFit(base.with_zernike(jnp.asarray(c, dtype)), c, np.asarray(theta[n_fit:n_fit + 2]),
-                        float(theta[n_fit + 2]), float(theta[n_fit + 3]), sig, nll, int(steps), bool(ok), cov, names)
+                        float(theta[n_fit + 2]), float(theta[n_fit + 3]), sig, nll, int(steps), bool(ok), cov, names,
+                        theta=np.asarray(theta, dtype=np.float64), neg_log_likelihood_fn=nll_fn)
 
     start = np.zeros(n_coef) if start_um is None else np.asarray(start_um, dtype=np.float64)
     if start.shape != (n_coef,):

@@ -1,0 +1,74 @@
+"""emcee posterior around an image fit: agrees with the Laplace covariance; priors; diagnostics."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import vrr_jax as vrr
+from vrr_jax.inverse import fit_image
+from vrr_jax.posterior import GaussianPrior, corner_plot, population_prior, sample_posterior
+from vrr_jax.render import render
+from vrr_jax.scenes import room
+
+KEY = jax.random.key(0)
+
+
+@pytest.fixture(scope="module")
+def fit():
+    s = room(shape=(48, 64), fov_deg=64 * 3.0 / 60)
+    sharp, depth = s.flatten()
+    truth = np.array([0, 0, 0, 0.1, 0.3, -0.15])
+    clean = render(sharp, depth, vrr.Eye(jnp.asarray(truth, jnp.float32)), fov_deg=s.fov_deg, focus_m=1.5,
+                   psf_method="splat", n_rays=20_000, key=KEY, psf_size=41)
+    obs = np.asarray(clean) + 0.01 * np.random.default_rng(1).normal(size=clean.shape)
+    return fit_image(sharp, depth, obs, fov_deg=s.fov_deg, focus_m=1.5, pupil_diameter_mm=6.0, n_max=2, key=KEY,
+                     psf_size=41)
+
+
+def test_mcmc_agrees_with_the_laplace_covariance(fit, tmp_path):
+    with pytest.warns(UserWarning, match="shorter than 50"):
+        res = sample_posterior(fit, n_walkers=16, n_steps=400, key=KEY, progress=False,
+                               backend_path=tmp_path / "chain.h5")
+    assert 0.15 < res.acceptance_fraction < 0.7
+    assert np.all(np.isfinite(res.tau)) and res.tau.max() > 1
+    sd = res.samples[:, :3].std(axis=0)
+    np.testing.assert_allclose(sd, fit.standard_error_um, rtol=0.4)
+    np.testing.assert_allclose(res.mean[:3], fit.zernike_um[3:], atol=3 * fit.standard_error_um.max())
+    lo, hi = res.interval(0.95)[:3].T
+    assert np.all(lo < fit.zernike_um[3:]) and np.all(fit.zernike_um[3:] < hi)
+    assert corner_plot(res, tmp_path / "corner.png").exists()
+    # The chain was saved to HDF5: resuming continues it.
+    with pytest.warns(UserWarning, match="shorter than 50"):
+        more = sample_posterior(fit, n_walkers=16, n_steps=100, key=KEY, progress=False,
+                                backend_path=tmp_path / "chain.h5", resume=True)
+    assert more.n_steps == 500
+
+
+def test_population_prior_file_and_pupil_check(tmp_path):
+    c = np.eye(15) * 0.01
+    path = tmp_path / "pop.json"
+    path.write_text(json.dumps({"mean": list(np.arange(15) * 0.01), "cov": c.tolist(), "pupil_diameter_mm": 6.0}))
+    prior = population_prior(path, pupil_diameter_mm=6.0)
+    assert prior.mean_um[0] == pytest.approx(0.03) and prior.cov_um2.shape == (12, 12)
+    with pytest.raises(ValueError, match="5.0 mm"):
+        population_prior(path, pupil_diameter_mm=5.0)
+    with pytest.raises(ValueError, match="modes"):
+        GaussianPrior(np.zeros(2), np.eye(2)).for_modes(3)
+
+
+def test_log_probability_is_finite_with_finite_gradients_at_zero_aberration(fit):
+    from vrr_jax.posterior import _log_prob_fn
+
+    lp = _log_prob_fn(fit, GaussianPrior(np.zeros(3), np.eye(3) * 0.04))
+    theta = jnp.asarray(np.concatenate([np.zeros(3), [0.0, 0.0, 1.0, 0.0]]), jnp.float32)[None]
+    value = lp(theta)
+    grad = jax.grad(lambda t: lp(t)[0])(theta)
+    assert bool(jnp.all(jnp.isfinite(value))) and bool(jnp.all(jnp.isfinite(grad)))
+
+
+def test_too_few_walkers_is_refused(fit):
+    with pytest.raises(ValueError, match="walkers"):
+        sample_posterior(fit, n_walkers=4, n_steps=10, key=KEY, progress=False)

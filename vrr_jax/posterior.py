@@ -1,0 +1,172 @@
+r"""Posterior sampling of an :class:`~vrr_jax.inverse.ImageFit` with emcee.
+
+``log p(θ | data) = −NLL(θ) + log prior(θ)`` over the fit's parameters (c_3 … c_{J−1}, shift, gain,
+offset). The log-probability is jitted and vectorized over walkers (``jax.vmap``; emcee's
+``vectorize=True``). Priors on the Zernike coefficients:
+
+* ``GaussianPrior(mean_um, cov_um2)`` over c_3 … c_{J−1};
+* :func:`population_prior` — the normal-population statistics of Thibos et al. (2002) (Indiana
+  Aberration Study) read from a JSON file the user points to (keys ``mean``, ``cov``,
+  ``pupil_diameter_mm``; OSA j from 0, µm — the format of ``shared/data/thibos2002/*.json``; the
+  package ships no data);
+* ``None`` — flat.
+
+Shift, gain and offset always get flat priors. Walkers start in a small ball around the fit,
+scaled by its Laplace standard errors. Burn-in is 2 τ_max and thinning τ_max/2, with τ the
+integrated autocorrelation time per parameter; a chain shorter than 50 τ_max gets a warning.
+``backend_path`` (HDF5) saves the chain and resumes it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import warnings
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .inverse import ImageFit
+
+__all__ = ["GaussianPrior", "population_prior", "PosteriorResult", "sample_posterior", "corner_plot"]
+
+
+@dataclasses.dataclass(frozen=True)
+class GaussianPrior:
+    """Gaussian prior on c_3 … c_{J−1} (µm)."""
+
+    mean_um: np.ndarray
+    cov_um2: np.ndarray
+
+    def for_modes(self, n_fit: int) -> "GaussianPrior":
+        m = np.asarray(self.mean_um, dtype=np.float64)
+        c = np.asarray(self.cov_um2, dtype=np.float64)
+        if m.size < n_fit:
+            raise ValueError(f"prior covers {m.size} modes, the fit has {n_fit} (j = 3 … {n_fit + 2})")
+        return GaussianPrior(m[:n_fit], c[:n_fit, :n_fit])
+
+
+def population_prior(path: str | Path, *, pupil_diameter_mm: float | None = None) -> GaussianPrior:
+    """Population mean and covariance of c_3 … (OSA j from 0 in the file; piston and tilt dropped)."""
+    path = Path(path)
+    data = json.loads(path.read_text())
+    for key in ("mean", "cov"):
+        if key not in data:
+            raise ValueError(f"{path}: missing {key!r} (expected the Thibos-2002 JSON format, see README)")
+    if pupil_diameter_mm is not None and "pupil_diameter_mm" in data and \
+            abs(float(data["pupil_diameter_mm"]) - pupil_diameter_mm) > 1e-6:
+        raise ValueError(f"{path}: statistics are for a {data['pupil_diameter_mm']} mm pupil, the fit uses "
+                         f"{pupil_diameter_mm} mm; use the file for that pupil")
+    mean = np.asarray(data["mean"], dtype=np.float64)[3:]
+    cov = np.asarray(data["cov"], dtype=np.float64)[3:, 3:]
+    return GaussianPrior(mean, cov)
+
+
+@dataclasses.dataclass(frozen=True)
+class PosteriorResult:
+    samples: np.ndarray  # [n, P] after burn-in and thinning
+    parameter_names: tuple[str, ...]
+    tau: np.ndarray  # [P] integrated autocorrelation time (steps)
+    acceptance_fraction: float
+    n_steps: int
+    burn: int
+    thin: int
+    converged: bool  # chain ≥ 50 τ_max
+
+    def interval(self, level: float = 0.68) -> np.ndarray:
+        """Central credible intervals ``[P, 2]``."""
+        lo, hi = 50 * (1 - level), 50 * (1 + level)
+        return np.percentile(self.samples, [lo, hi], axis=0).T
+
+    @property
+    def mean(self) -> np.ndarray:
+        return self.samples.mean(axis=0)
+
+
+def _log_prob_fn(fit: ImageFit, prior: GaussianPrior | None):
+    n_fit = len(fit.zernike_um) - 3
+    nll = fit.neg_log_likelihood_fn
+    if prior is not None:
+        p = prior.for_modes(n_fit)
+        mean = jnp.asarray(p.mean_um)
+        prec = jnp.asarray(np.linalg.inv(p.cov_um2))
+    else:
+        mean = prec = None
+
+    def log_prob(theta):
+        lp = -nll(theta)
+        if mean is not None:
+            d = theta[:n_fit] - mean.astype(theta.dtype)
+            lp = lp - 0.5 * d @ prec.astype(theta.dtype) @ d
+        return jnp.where(jnp.isfinite(lp), lp, -jnp.inf)
+
+    return jax.jit(jax.vmap(log_prob))
+
+
+def sample_posterior(
+    fit: ImageFit,
+    *,
+    n_walkers: int = 32,
+    n_steps: int = 2000,
+    prior: GaussianPrior | None = None,
+    key: jax.Array,
+    backend_path: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    init_scale: float = 0.5,
+) -> PosteriorResult:
+    """Sample ``p(θ | data)`` around ``fit`` with emcee (see the module docstring)."""
+    import emcee
+
+    if fit.neg_log_likelihood_fn is None:
+        raise ValueError("this ImageFit carries no likelihood (was it loaded from a file?); refit with fit_image")
+    n_par = fit.theta.size
+    if n_walkers < 2 * n_par:
+        raise ValueError(f"emcee needs at least 2 x {n_par} walkers for {n_par} parameters, got {n_walkers}")
+    log_prob = _log_prob_fn(fit, prior)
+    dtype = jnp.result_type(float)
+
+    def lp(thetas):
+        return np.asarray(log_prob(jnp.asarray(thetas, dtype)), dtype=np.float64)
+
+    scale = np.sqrt(np.clip(np.diag(fit.covariance), 1e-12, None))
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel()[-1])
+    backend = None
+    start = fit.theta + init_scale * scale * rng.normal(size=(n_walkers, n_par))
+    if backend_path is not None:
+        backend = emcee.backends.HDFBackend(str(backend_path))
+        if resume and Path(backend_path).exists() and backend.iteration > 0:
+            start = None  # continue from the saved state
+        else:
+            backend.reset(n_walkers, n_par)
+    sampler = emcee.EnsembleSampler(n_walkers, n_par, lp, vectorize=True, backend=backend)
+    sampler.random_state = rng.bit_generator.state  # reproducible from the key
+    sampler.run_mcmc(start, n_steps, progress=progress)
+    chain_len = sampler.iteration
+    tau = np.asarray(sampler.get_autocorr_time(tol=0), dtype=np.float64)
+    tau_max = float(np.nanmax(tau))
+    converged = chain_len >= 50 * tau_max
+    if not converged:
+        warnings.warn(f"chain of {chain_len} steps is shorter than 50 τ = {50 * tau_max:.0f} steps "
+                      f"(τ_max = {tau_max:.1f}); intervals may be unreliable — run longer", stacklevel=2)
+    burn = int(min(2 * tau_max, chain_len // 2))
+    thin = max(1, int(tau_max / 2))
+    samples = sampler.get_chain(discard=burn, thin=thin, flat=True)
+    return PosteriorResult(samples, fit.parameter_names, tau, float(np.mean(sampler.acceptance_fraction)),
+                           int(chain_len), burn, thin, bool(converged))
+
+
+def corner_plot(result: PosteriorResult, path: str | Path, *, truths=None, n_modes: int | None = None) -> Path:
+    """Corner plot (the ``corner`` package) of the coefficients (first ``n_modes`` parameters)."""
+    import corner
+    import matplotlib
+
+    matplotlib.use("Agg")
+    n = n_modes or sum(name.startswith("c") for name in result.parameter_names)
+    fig = corner.corner(result.samples[:, :n], labels=list(result.parameter_names[:n]),
+                        truths=None if truths is None else list(truths)[:n], quantiles=[0.16, 0.5, 0.84],
+                        show_titles=True, title_fmt=".3f")
+    fig.savefig(path, dpi=90)
+    return Path(path)
