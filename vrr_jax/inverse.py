@@ -43,7 +43,7 @@ from .psf import ARCMIN_IN_MRAD
 from .render import render
 from .zernike import n_modes, nm_from_osa
 
-__all__ = ["ImageFit", "fit_image", "twin_coefficients", "fourier_shift"]
+__all__ = ["ImageFit", "ImageFitter", "fit_image", "twin_coefficients", "fourier_shift"]
 
 
 def twin_coefficients(zernike_um, defocus_um: float = 0.0):
@@ -103,125 +103,140 @@ def _psf_size_for(depth_m, focus_m, pupil_diameter_mm, pixel_arcmin, aberration_
     return int(2 * math.ceil(radius_mrad / (pixel_arcmin * ARCMIN_IN_MRAD)) + 3)
 
 
-def fit_image(
-    sharp: ArrayLike,
-    depth_m: ArrayLike,
-    observed: ArrayLike,
-    *,
-    fov_deg: float,
-    focus_m: float,
-    pupil_diameter_mm: float,
-    n_max: int,
-    key: PRNGKeyArray,
-    psf_method: str = "splat",
-    n_rays: int = 20_000,
-    psf_size: int | None = None,
-    noise_sigma: float | None = None,
-    noise_model: str = "gaussian",
-    start_um: ArrayLike | None = None,
-    wavelength_nm: float = 550.0,
-    max_steps: int = 100,
-    twin_tolerance: float = 1.0,
-    aberration_mrad: float = 3.0,
-    **render_options,
-) -> ImageFit:
-    """Fit c_3 … c_{J−1} (plus shift, gain, offset) so that ``render(sharp)`` matches ``observed``.
+class ImageFitter:
+    """Compiled fitting machinery for one scene: fit many observations without recompiling.
 
-    ``start_um`` (full OSA vector) is the first start, e.g. a population mean; default zeros.
-    ``psf_size`` defaults to the scene's largest defocus blur plus ``aberration_mrad``.
+    ``ImageFitter(sharp, depth_m, fov_deg=..., ...).fit(observed)`` is :func:`fit_image`; the
+    observation is an argument of the compiled solver, so a study over many eyes of the same scene
+    (e.g. the calibration experiment) compiles once.
     """
-    sharp = np.asarray(sharp, dtype=np.float64)
-    observed = np.asarray(observed, dtype=np.float64)
-    depth_np = np.asarray(depth_m, dtype=np.float64)
-    if sharp.ndim == 2:
-        sharp = sharp[..., None]
-    if observed.ndim == 2:
-        observed = observed[..., None]
-    if observed.shape != sharp.shape:
-        raise ValueError(f"observed {observed.shape} and sharp {sharp.shape} images differ in size")
-    if depth_np.shape != sharp.shape[:2]:
-        raise ValueError(f"depth_m {depth_np.shape} does not match the images {sharp.shape[:2]}")
-    if not np.all(np.isfinite(observed)):
-        raise ValueError("observed image has NaN/inf pixels")
-    if noise_model not in ("gaussian", "poisson"):
-        raise ValueError(f"noise_model must be 'gaussian' or 'poisson', got {noise_model!r}")
-    if n_max < 2:
-        raise ValueError("n_max must be at least 2 (tilt and piston are not fitted)")
-    v = vergence_D(depth_np)
-    if np.ptp(v) < 1e-9:
-        warnings.warn("the scene has a single depth: even-order terms (defocus, astigmatism, spherical) can flip "
-                      "sign undetectably (the W(x) / -W(-x) twin); expect result.ambiguous", stacklevel=2)
-    n_coef = n_modes(n_max)
-    n_fit = n_coef - 3
-    h, w, _ = sharp.shape
-    pixel_arcmin = 60.0 * fov_deg / w
-    size = psf_size or _psf_size_for(depth_np, focus_m, pupil_diameter_mm, pixel_arcmin, aberration_mrad)
-    dtype = jnp.result_type(float)
-    obs = jnp.asarray(observed, dtype)
-    base = Eye(jnp.zeros(n_coef, dtype), float(pupil_diameter_mm), float(wavelength_nm))
 
-    def predict(theta):
-        c = jnp.concatenate([jnp.zeros(3, theta.dtype), theta[:n_fit]])
-        img = render(sharp, depth_np, base.with_zernike(c), fov_deg=fov_deg, focus_m=focus_m, psf_method=psf_method,
-                     n_rays=n_rays, key=key, psf_size=size, **render_options)
-        img = fourier_shift(img, theta[n_fit:n_fit + 2])
-        return theta[n_fit + 2] * img + theta[n_fit + 3]
+    def __init__(self, sharp, depth_m, *, fov_deg: float, focus_m: float, pupil_diameter_mm: float, n_max: int,
+                 key: PRNGKeyArray, psf_method: str = "splat", n_rays: int = 20_000, psf_size: int | None = None,
+                 noise_sigma: float | None = None, noise_model: str = "gaussian", wavelength_nm: float = 550.0,
+                 max_steps: int = 100, twin_tolerance: float = 1.0, aberration_mrad: float = 3.0, **render_options):
+        sharp = np.asarray(sharp, dtype=np.float64)
+        if sharp.ndim == 2:
+            sharp = sharp[..., None]
+        depth_np = np.asarray(depth_m, dtype=np.float64)
+        if depth_np.shape != sharp.shape[:2]:
+            raise ValueError(f"depth_m {depth_np.shape} does not match the images {sharp.shape[:2]}")
+        if noise_model not in ("gaussian", "poisson"):
+            raise ValueError(f"noise_model must be 'gaussian' or 'poisson', got {noise_model!r}")
+        if n_max < 2:
+            raise ValueError("n_max must be at least 2 (tilt and piston are not fitted)")
+        self.vergence = vergence_D(depth_np)
+        self.single_depth = bool(np.ptp(self.vergence) < 1e-9)
+        self.shape = sharp.shape
+        self.n_coef = n_modes(n_max)
+        n_fit = self.n_fit = self.n_coef - 3
+        self.focus_m, self.pupil_diameter_mm = focus_m, pupil_diameter_mm
+        self.noise_sigma, self.noise_model, self.twin_tolerance = noise_sigma, noise_model, twin_tolerance
+        pixel_arcmin = 60.0 * fov_deg / sharp.shape[1]
+        size = psf_size or _psf_size_for(depth_np, focus_m, pupil_diameter_mm, pixel_arcmin, aberration_mrad)
+        self.dtype = dtype = jnp.result_type(float)
+        self.base = base = Eye(jnp.zeros(self.n_coef, dtype), float(pupil_diameter_mm), float(wavelength_nm))
+        sigma = 1.0 if noise_sigma is None else float(noise_sigma)
 
-    sigma = 1.0 if noise_sigma is None else float(noise_sigma)
+        def predict(theta):
+            c = jnp.concatenate([jnp.zeros(3, theta.dtype), theta[:n_fit]])
+            img = render(sharp, depth_np, base.with_zernike(c), fov_deg=fov_deg, focus_m=focus_m,
+                         psf_method=psf_method, n_rays=n_rays, key=key, psf_size=size, **render_options)
+            img = fourier_shift(img, theta[n_fit:n_fit + 2])
+            return theta[n_fit + 2] * img + theta[n_fit + 3]
 
-    def neg_log_likelihood(theta, sigma_value):
-        pred = predict(theta)
-        if noise_model == "poisson":
-            pred = jnp.maximum(pred, 1e-9)
-            return jnp.sum(pred - obs * jnp.log(pred))
-        return 0.5 * jnp.sum((pred - obs) ** 2) / sigma_value**2
+        def neg_log_likelihood(theta, obs, sigma_value):
+            pred = predict(theta)
+            if noise_model == "poisson":
+                pred = jnp.maximum(pred, 1e-9)
+                return jnp.sum(pred - obs * jnp.log(pred))
+            return 0.5 * jnp.sum((pred - obs) ** 2) / sigma_value**2
 
-    @jax.jit
-    def solve(theta0):
-        if noise_model == "gaussian":
-            solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-8)
-            sol = optx.least_squares(lambda t, _: (predict(t) - obs).ravel() / sigma, solver, theta0,
-                                     max_steps=max_steps, throw=False)
-        else:
-            sol = optx.minimise(lambda t, _: neg_log_likelihood(t, 1.0), optx.BFGS(rtol=1e-6, atol=1e-8), theta0,
-                                max_steps=max_steps, throw=False)
-        return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+        @jax.jit
+        def solve(theta0, obs):
+            if noise_model == "gaussian":
+                sol = optx.least_squares(lambda t, o: (predict(t) - o).ravel() / sigma,
+                                         optx.LevenbergMarquardt(rtol=1e-6, atol=1e-8), theta0, args=obs,
+                                         max_steps=max_steps, throw=False)
+            else:
+                sol = optx.minimise(lambda t, o: neg_log_likelihood(t, o, 1.0), optx.BFGS(rtol=1e-6, atol=1e-8),
+                                    theta0, args=obs, max_steps=max_steps, throw=False)
+            return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
 
-    nll_jit = jax.jit(neg_log_likelihood)
-    hessian_jit = jax.jit(jax.hessian(neg_log_likelihood))
-    rss_jit = jax.jit(lambda t: jnp.sum((predict(t) - obs) ** 2))
+        self._solve = solve
+        self._predict = jax.jit(predict)
+        self._nll = jax.jit(neg_log_likelihood)
+        self._hessian = jax.jit(jax.hessian(neg_log_likelihood))
+        self._rss = jax.jit(lambda t, o: jnp.sum((predict(t) - o) ** 2))
 
-    def finish(theta, ok, steps) -> ImageFit:
+    def predict(self, theta) -> jax.Array:
+        """The model image for a parameter vector (c_3 … c_{J−1}, shift, gain, offset)."""
+        return self._predict(jnp.asarray(theta, self.dtype))
+
+    def _finish(self, theta, ok, steps, obs) -> ImageFit:
         theta = jnp.asarray(theta)
-        rss = float(rss_jit(theta))
+        rss = float(self._rss(theta, obs))
         n_data, n_par = obs.size, theta.size
-        sig = math.sqrt(rss / max(n_data - n_par, 1)) if noise_sigma is None else sigma
-        sig_j = jnp.asarray(sig, dtype)
-        if noise_sigma is None and noise_model == "gaussian":
+        sig = math.sqrt(rss / max(n_data - n_par, 1)) if self.noise_sigma is None else float(self.noise_sigma)
+        sig_j = jnp.asarray(sig, self.dtype)
+        if self.noise_sigma is None and self.noise_model == "gaussian":
             # σ fitted: the profile (concentrated) likelihood, comparable between solutions.
             nll = 0.5 * n_data * (math.log(2 * math.pi * max(rss, 1e-300) / n_data) + 1.0)
         else:
-            nll = float(nll_jit(theta, sig_j))
-        hess = np.asarray(hessian_jit(theta, sig_j), dtype=np.float64)
+            nll = float(self._nll(theta, obs, sig_j))
+        hess = np.asarray(self._hessian(theta, obs, sig_j), dtype=np.float64)
         cov = np.linalg.pinv(0.5 * (hess + hess.T))
+        n_fit = self.n_fit
         c = np.concatenate([np.zeros(3), np.asarray(theta[:n_fit], dtype=np.float64)])
-        names = tuple(f"c{j}" for j in range(3, n_coef)) + ("shift_col_px", "shift_row_px", "gain", "offset")
-        nll_fn = lambda t: nll_jit(t, sig_j.astype(t.dtype))  # noqa: E731
-        return ImageFit(base.with_zernike(jnp.asarray(c, dtype)), c, np.asarray(theta[n_fit:n_fit + 2]),
+        names = tuple(f"c{j}" for j in range(3, self.n_coef)) + ("shift_col_px", "shift_row_px", "gain", "offset")
+        nll_fn = lambda t: self._nll(t, obs.astype(t.dtype), sig_j.astype(t.dtype))  # noqa: E731
+        return ImageFit(self.base.with_zernike(jnp.asarray(c, self.dtype)), c, np.asarray(theta[n_fit:n_fit + 2]),
                         float(theta[n_fit + 2]), float(theta[n_fit + 3]), sig, nll, int(steps), bool(ok), cov, names,
                         theta=np.asarray(theta, dtype=np.float64), neg_log_likelihood_fn=nll_fn)
 
-    start = np.zeros(n_coef) if start_um is None else np.asarray(start_um, dtype=np.float64)
-    if start.shape != (n_coef,):
-        start = np.pad(start, (0, max(0, n_coef - start.size)))[:n_coef]
-    theta0 = jnp.asarray(np.concatenate([start[3:], [0.0, 0.0, 1.0, 0.0]]), dtype)
-    first = finish(*solve(theta0))
-    # The twin about the scene's median dioptric error (exact for a single depth).
-    median_defocus_D = 1.0 / focus_m - float(np.median(v))
-    twin = twin_coefficients(first.zernike_um, median_defocus_D * (pupil_diameter_mm / 2) ** 2 / (4 * math.sqrt(3)))
-    twin_start = np.concatenate([twin[3:], first.shift_px, [first.gain, first.offset]])
-    second = finish(*solve(jnp.asarray(twin_start, dtype)))
-    best, other = (first, second) if first.neg_log_likelihood <= second.neg_log_likelihood else (second, first)
-    distinct = np.linalg.norm(best.zernike_um - other.zernike_um) > 0.25 * max(np.linalg.norm(best.zernike_um), 1e-3)
-    ambiguous = bool(distinct and other.neg_log_likelihood - best.neg_log_likelihood < twin_tolerance)
-    return dataclasses.replace(best, ambiguous=ambiguous, alternatives=(other,) if distinct else ())
+    def fit(self, observed, *, start_um=None) -> ImageFit:
+        """Fit one observation (same size as the scene), from ``start_um`` and from the twin of that fit."""
+        observed = np.asarray(observed, dtype=np.float64)
+        if observed.ndim == 2:
+            observed = observed[..., None]
+        if observed.shape != self.shape:
+            raise ValueError(f"observed {observed.shape} and sharp {self.shape} images differ in size")
+        if not np.all(np.isfinite(observed)):
+            raise ValueError("observed image has NaN/inf pixels")
+        if self.single_depth:
+            warnings.warn("the scene has a single depth: even-order terms (defocus, astigmatism, spherical) can "
+                          "flip sign undetectably (the W(x) / -W(-x) twin); expect result.ambiguous", stacklevel=2)
+        obs = jnp.asarray(observed, self.dtype)
+        start = np.zeros(self.n_coef) if start_um is None else np.asarray(start_um, dtype=np.float64)
+        start = np.pad(start, (0, max(0, self.n_coef - start.size)))[: self.n_coef]
+        theta0 = jnp.asarray(np.concatenate([start[3:], [0.0, 0.0, 1.0, 0.0]]), self.dtype)
+        first = self._finish(*self._solve(theta0, obs), obs)
+        # The twin about the scene's median dioptric error (exact for a single depth).
+        median_defocus_D = 1.0 / self.focus_m - float(np.median(self.vergence))
+        c20 = median_defocus_D * (self.pupil_diameter_mm / 2) ** 2 / (4 * math.sqrt(3))
+        twin = twin_coefficients(first.zernike_um, c20)
+        twin_start = np.concatenate([twin[3:], first.shift_px, [first.gain, first.offset]])
+        second = self._finish(*self._solve(jnp.asarray(twin_start, self.dtype), obs), obs)
+        best, other = (first, second) if first.neg_log_likelihood <= second.neg_log_likelihood else (second, first)
+        distinct = np.linalg.norm(best.zernike_um - other.zernike_um) > 0.25 * max(np.linalg.norm(best.zernike_um), 1e-3)
+        ambiguous = bool(distinct and other.neg_log_likelihood - best.neg_log_likelihood < self.twin_tolerance)
+        return dataclasses.replace(best, ambiguous=ambiguous, alternatives=(other,) if distinct else ())
+
+
+def fit_image(sharp: ArrayLike, depth_m: ArrayLike, observed: ArrayLike, *, fov_deg: float, focus_m: float,
+              pupil_diameter_mm: float, n_max: int, key: PRNGKeyArray, start_um: ArrayLike | None = None,
+              **options) -> ImageFit:
+    """Fit c_3 … c_{J−1} (plus shift, gain, offset) so that ``render(sharp)`` matches ``observed``.
+
+    ``start_um`` (full OSA vector) is the first start, e.g. a population mean; default zeros.
+    Options (see :class:`ImageFitter`): ``psf_method`` ("splat" | "wave"), ``n_rays``, ``psf_size``
+    (default: the scene's largest defocus blur plus ``aberration_mrad``), ``noise_sigma`` (None =
+    fitted), ``noise_model`` ("gaussian" | "poisson"), ``max_steps``, ``twin_tolerance``, render options.
+    """
+    observed = np.asarray(observed, dtype=np.float64)
+    sharp = np.asarray(sharp, dtype=np.float64)
+    if observed.shape != sharp.shape:
+        raise ValueError(f"observed {observed.shape} and sharp {sharp.shape} images differ in size")
+    fitter = ImageFitter(sharp, depth_m, fov_deg=fov_deg, focus_m=focus_m, pupil_diameter_mm=pupil_diameter_mm,
+                         n_max=n_max, key=key, **options)
+    return fitter.fit(observed, start_um=start_um)
