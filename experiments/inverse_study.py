@@ -94,11 +94,11 @@ def main():
         errs = [rms_error(f.fit(observe(scene, e, 0.01, i)), e) for i, e in enumerate(draw_eyes(3, n_max, 3))]
         rows.append(dict(study="n_max", value=n_max, rms_error_um=float(np.mean(errs))))
         print(rows[-1])
-    wave = fitter(scene, 3, method="wave", pupil_samples=128, oversample=2)
+    wave = fitter(scene, 3, method="wave", pupil_samples=448, oversample=2)
     for method, f in (("splat", base3), ("wave", wave)):
         t0 = time.perf_counter()
         errs = [rms_error(f.fit(observe(scene, e, 0.01, i, method=method,
-                                        **({"pupil_samples": 128, "oversample": 2} if method == "wave" else {}))), e)
+                                        **({"pupil_samples": 448, "oversample": 2} if method == "wave" else {}))), e)
                 for i, e in enumerate(draw_eyes(2, 3, 4))]
         rows.append(dict(study="psf method", value=method, rms_error_um=float(np.mean(errs)),
                          seconds_per_fit=(time.perf_counter() - t0) / 2))

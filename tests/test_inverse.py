@@ -86,3 +86,15 @@ def test_fit_inputs_are_checked(scene):
     with pytest.raises(ValueError, match="noise_model"):
         fit_image(sharp, depth, sharp, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=3, key=KEY,
                   noise_model="laplace")
+
+
+def test_poisson_noise_model_recovers_from_photon_counts(scene):
+    sharp, depth, fov = scene
+    truth = np.zeros(6)
+    truth[3:] = [0.05, 0.25, -0.1]
+    clean = observe(sharp, depth, truth, fov, noise=0.0)
+    counts = np.random.default_rng(3).poisson(2000.0 * np.clip(clean, 0, None)).astype(np.float64)
+    fit = fit_image(sharp, depth, counts, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=2, key=KEY,
+                    psf_size=41, noise_model="poisson", max_steps=200)
+    assert fit.gain == pytest.approx(2000.0, rel=0.05)
+    assert np.abs(fit.zernike_um - truth)[3:].max() < 0.03

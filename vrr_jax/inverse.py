@@ -156,10 +156,10 @@ class ImageFitter:
         def solve(theta0, obs):
             if noise_model == "gaussian":
                 sol = optx.least_squares(lambda t, o: (predict(t) - o).ravel() / sigma,
-                                         optx.LevenbergMarquardt(rtol=1e-6, atol=1e-8), theta0, args=obs,
+                                         optx.LevenbergMarquardt(rtol=1e-4, atol=1e-6), theta0, args=obs,
                                          max_steps=max_steps, throw=False)
             else:
-                sol = optx.minimise(lambda t, o: neg_log_likelihood(t, o, 1.0), optx.BFGS(rtol=1e-6, atol=1e-8),
+                sol = optx.minimise(lambda t, o: neg_log_likelihood(t, o, 1.0), optx.BFGS(rtol=1e-5, atol=1e-7),
                                     theta0, args=obs, max_steps=max_steps, throw=False)
             return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
 
@@ -210,6 +210,8 @@ class ImageFitter:
         start = np.zeros(self.n_coef) if start_um is None else np.asarray(start_um, dtype=np.float64)
         start = np.pad(start, (0, max(0, self.n_coef - start.size)))[: self.n_coef]
         theta0 = jnp.asarray(np.concatenate([start[3:], [0.0, 0.0, 1.0, 0.0]]), self.dtype)
+        gain0 = float(jnp.mean(obs) / jnp.maximum(jnp.mean(self._predict(theta0)), 1e-12))  # exposure guess
+        theta0 = theta0.at[self.n_fit + 2].set(gain0)
         first = self._finish(*self._solve(theta0, obs), obs)
         # The twin about the scene's median dioptric error (exact for a single depth).
         median_defocus_D = 1.0 / self.focus_m - float(np.median(self.vergence))
