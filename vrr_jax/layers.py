@@ -5,11 +5,11 @@ because blur is linear in diopters: ``defocus_D = 1/focus_m − v``. The grid sp
 actual vergence range ``[v_min, v_max]`` with spacing ``ΔD`` (default θ/p, see
 :mod:`vrr_jax.ospsf`), widened when more than ``max_layers`` would be needed.
 
-Assignment. ``soft=True`` gives each pixel tent weights on the two nearest layers,
+Assignment (evaluated inside the renderer, :func:`vrr_jax.render._layer_masks`). Soft layers give each pixel tent weights on the two nearest layers,
 ``w_k = max(0, 1 − |v − v_k|/ΔD)`` (they sum to 1), so a surface that crosses a layer boundary
 fades from one layer into the next instead of leaving a seam. The weights depend only on the
-pixel's own depth, so they never blend across a true depth discontinuity. ``soft=False`` is the
-nearest-layer (hard) assignment, for comparison.
+pixel's own depth, so they never blend across a true depth discontinuity. Hard layers are the
+nearest-layer assignment, for comparison.
 
 Fill. :func:`pull_push_fill` (Gortler et al. 1996) extends a partially covered premultiplied
 image into its uncovered pixels from the nearest covered ones, through an image pyramid — the
@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-__all__ = ["LayerPlan", "plan_layers", "vergence_D", "layer_weights", "pull_push_fill"]
+__all__ = ["LayerPlan", "plan_layers", "vergence_D", "pull_push_fill"]
 
 
 def vergence_D(depth_m) -> np.ndarray:
@@ -72,18 +72,6 @@ def plan_layers(vergence: np.ndarray, *, spacing_D: float, max_layers: int = 24)
         n = max_layers
         spacing_D = span / (n - 1)
     return LayerPlan(lo + spacing_D * np.arange(n), float(spacing_D))
-
-
-def layer_weights(vergence, plan: LayerPlan, *, soft: bool = True) -> Float[Array, "K H W"]:
-    """Per-layer coverage ``[K, H, W]`` (sums to 1 over k at every pixel)."""
-    v = jnp.asarray(vergence)
-    centres = jnp.asarray(plan.vergence_D, v.dtype)[:, None, None]
-    if plan.n_layers == 1:
-        return jnp.ones((1,) + v.shape, v.dtype)
-    if soft:
-        return jnp.clip(1.0 - jnp.abs(v[None] - centres) / plan.spacing_D, 0.0, 1.0)
-    nearest = jnp.clip(jnp.rint((v - plan.vergence_D[0]) / plan.spacing_D), 0, plan.n_layers - 1)
-    return (nearest[None] == jnp.arange(plan.n_layers)[:, None, None]).astype(v.dtype)
 
 
 def _down(x):
