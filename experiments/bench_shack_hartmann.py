@@ -6,6 +6,7 @@ Writes ``results/shack_hartmann.csv``, ``results/shack_hartmann.png`` and a mark
 
 from __future__ import annotations
 
+import functools
 import time
 
 import jax
@@ -39,14 +40,10 @@ def run_case(lenslets, photons, read_noise, seed, method="windowed"):
     return meas, fit, t_slopes, t_fit
 
 
-_refs = {}
-
-
+@functools.cache
 def simulate_ref(lenslets):
-    if lenslets not in _refs:
-        _refs[lenslets] = vrr.simulate_spots(vrr.preset("aberration-free"), lenslets,
-                                             illuminated_diameter_mm=lenslets.sensor_size_mm)
-    return _refs[lenslets]
+    """The flat-wavefront reference image of a lattice (one per lattice)."""
+    return vrr.simulate_spots(vrr.preset("aberration-free"), lenslets, illuminated_diameter_mm=lenslets.sensor_size_mm)
 
 
 def main():

@@ -13,7 +13,6 @@ Run: ``python experiments/inverse_study.py``.
 from __future__ import annotations
 
 import json
-import math
 import pathlib
 import time
 import warnings

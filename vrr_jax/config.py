@@ -30,6 +30,7 @@ import itertools
 import json
 import math
 import time
+import types
 import typing
 from pathlib import Path
 from typing import Any
@@ -88,7 +89,7 @@ class RunConfig:
 def _coerce(value: Any, kind: Any, path: str) -> Any:
     origin = typing.get_origin(kind)
     args = typing.get_args(kind)
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+    if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
         inner = [a for a in args if a is not type(None)]

@@ -235,10 +235,6 @@ def fit_image(sharp: ArrayLike, depth_m: ArrayLike, observed: ArrayLike, *, fov_
     (default: the scene's largest defocus blur plus ``aberration_mrad``), ``noise_sigma`` (None =
     fitted), ``noise_model`` ("gaussian" | "poisson"), ``max_steps``, ``twin_tolerance``, render options.
     """
-    observed = np.asarray(observed, dtype=np.float64)
-    sharp = np.asarray(sharp, dtype=np.float64)
-    if observed.shape != sharp.shape:
-        raise ValueError(f"observed {observed.shape} and sharp {sharp.shape} images differ in size")
     fitter = ImageFitter(sharp, depth_m, fov_deg=fov_deg, focus_m=focus_m, pupil_diameter_mm=pupil_diameter_mm,
                          n_max=n_max, key=key, **options)
     return fitter.fit(observed, start_um=start_um)

@@ -21,10 +21,8 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
 
 __all__ = ["LayerPlan", "plan_layers", "vergence_D", "pull_push_fill"]
 
