@@ -10,8 +10,16 @@ Model. ``observed ≈ gain · shift_s(render(sharp, depth_m, eye(c))) + offset``
   (``noise_model="poisson"``, observed in counts).
 
 Gaussian fits are solved with optimistix's Levenberg–Marquardt on the residuals, Poisson fits with
-BFGS on the negative log-likelihood. The Laplace (Fisher) covariance of the fitted parameters is
-the inverse of ``jax.hessian`` of the negative log-likelihood at the optimum.
+BFGS on the negative log-likelihood. The covariance of the fitted parameters is the inverse of
+
+* ``covariance="fisher"`` (default): the Fisher information ``F = Jᵀ J / σ²`` (Gaussian) or
+  ``Jᵀ diag(1/μ) J`` (Poisson), ``J = ∂ prediction / ∂θ`` by forward-mode ``jax.jacfwd`` — the
+  expected Hessian of the negative log-likelihood, one compile of a Jacobian the solver already
+  needs; or
+* ``covariance="hessian"``: ``jax.hessian`` of the negative log-likelihood at the optimum (the
+  observed information, the Laplace approximation proper). It differs from ``F`` by
+  ``Σ rᵢ ∇²rᵢ / σ²``, which averages to zero; tests hold the two within a few per cent, but the
+  forward-over-reverse program takes ~3× longer to compile than the whole fit (16 s at 256²).
 
 The twin. At a single depth ``W(x)`` and ``−W(−x)`` give the same PSF (rotated by π), so every
 even-order coefficient (defocus, astigmatism, spherical …) can flip sign unseen; under
@@ -40,10 +48,26 @@ from jaxtyping import ArrayLike, PRNGKeyArray
 from .eye import Eye
 from .layers import vergence_D
 from .psf import ARCMIN_IN_MRAD
-from .render import render
+from .render import plan_render, render_planned
 from .zernike import n_modes, nm_from_osa
 
 __all__ = ["ImageFit", "ImageFitter", "fit_image", "twin_coefficients", "fourier_shift"]
+
+
+class _LevenbergMarquardt(optx.LevenbergMarquardt):
+    """Levenberg–Marquardt that also stops when ``stall_steps`` steps in a row are rejected.
+
+    In float32 the loss of a 256² image carries ~1e-5 relative rounding noise (the sum of 10⁵
+    squared residuals), about ΔNLL ≈ 0.5 at 1% noise: once the minimum is reached to that precision,
+    the trust region shrinks by 4× per rejected step and never accepts again. Four rejections in a
+    row (a 256× smaller region) mean the loss can no longer resolve the minimum: the fit is done.
+    """
+
+    stall_steps: int = 4
+
+    def terminate(self, fn, y, args, options, state, tags):
+        done, result = super().terminate(fn, y, args, options, state, tags)
+        return done | (state.num_steps_since_acceptance >= self.stall_steps), result
 
 
 def twin_coefficients(zernike_um, defocus_um: float = 0.0):
@@ -114,7 +138,8 @@ class ImageFitter:
     def __init__(self, sharp, depth_m, *, fov_deg: float, focus_m: float, pupil_diameter_mm: float, n_max: int,
                  key: PRNGKeyArray, psf_method: str = "splat", n_rays: int = 20_000, psf_size: int | None = None,
                  noise_sigma: float | None = None, noise_model: str = "gaussian", wavelength_nm: float = 550.0,
-                 max_steps: int = 100, twin_tolerance: float = 1.0, aberration_mrad: float = 3.0, **render_options):
+                 max_steps: int = 100, rtol: float = 1e-3, atol: float = 1e-3, twin_tolerance: float = 1.0,
+                 covariance: str = "fisher", aberration_mrad: float = 3.0, **render_options):
         sharp = np.asarray(sharp, dtype=np.float64)
         if sharp.ndim == 2:
             sharp = sharp[..., None]
@@ -123,6 +148,8 @@ class ImageFitter:
             raise ValueError(f"depth_m {depth_np.shape} does not match the images {sharp.shape[:2]}")
         if noise_model not in ("gaussian", "poisson"):
             raise ValueError(f"noise_model must be 'gaussian' or 'poisson', got {noise_model!r}")
+        if covariance not in ("fisher", "hessian"):
+            raise ValueError(f"covariance must be 'fisher' or 'hessian', got {covariance!r}")
         if n_max < 2:
             raise ValueError("n_max must be at least 2 (tilt and piston are not fitted)")
         self.vergence = vergence_D(depth_np)
@@ -138,58 +165,82 @@ class ImageFitter:
         self.base = base = Eye(jnp.zeros(self.n_coef, dtype), float(pupil_diameter_mm), float(wavelength_nm))
         sigma = 1.0 if noise_sigma is None else float(noise_sigma)
 
-        def predict(theta):
+        # The scene enters the compiled functions as arguments, not as constants baked into the program
+        # (XLA would otherwise constant-fold the layer FFTs at compile time).
+        setup = plan_render(depth_np, fov_deg=fov_deg, width_px=sharp.shape[1], pupil_diameter_mm=pupil_diameter_mm,
+                            focus_m=focus_m, **{k: render_options.pop(k) for k in ("layer_spacing_D", "max_layers",
+                                                                                  "soft_layers") if k in render_options})
+        self._scene = (jnp.asarray(sharp, dtype), jnp.asarray(self.vergence, dtype))
+
+        def predict(theta, scene):
             c = jnp.concatenate([jnp.zeros(3, theta.dtype), theta[:n_fit]])
-            img = render(sharp, depth_np, base.with_zernike(c), fov_deg=fov_deg, focus_m=focus_m,
-                         psf_method=psf_method, n_rays=n_rays, key=key, psf_size=size, **render_options)
+            img, _ = render_planned(scene[0], scene[1], base.with_zernike(c), setup, psf_method=psf_method,
+                                    n_rays=n_rays, key=key, psf_size=size, **render_options)
             img = fourier_shift(img, theta[n_fit:n_fit + 2])
             return theta[n_fit + 2] * img + theta[n_fit + 3]
 
-        def neg_log_likelihood(theta, obs, sigma_value):
-            pred = predict(theta)
+        def neg_log_likelihood(theta, obs, sigma_value, scene):
+            pred = predict(theta, scene)
             if noise_model == "poisson":
                 pred = jnp.maximum(pred, 1e-9)
                 return jnp.sum(pred - obs * jnp.log(pred))
             return 0.5 * jnp.sum((pred - obs) ** 2) / sigma_value**2
 
         @jax.jit
-        def solve(theta0, obs):
+        def solve(theta0, obs, scene):
             if noise_model == "gaussian":
-                sol = optx.least_squares(lambda t, o: (predict(t) - o).ravel() / sigma,
-                                         optx.LevenbergMarquardt(rtol=1e-4, atol=1e-6), theta0, args=obs,
+                sol = optx.least_squares(lambda t, a: (predict(t, a[1]) - a[0]).ravel() / sigma,
+                                         _LevenbergMarquardt(rtol=rtol, atol=atol, norm=optx.rms_norm), theta0, args=(obs, scene),
                                          max_steps=max_steps, throw=False)
             else:
-                sol = optx.minimise(lambda t, o: neg_log_likelihood(t, o, 1.0), optx.BFGS(rtol=1e-5, atol=1e-7),
-                                    theta0, args=obs, max_steps=max_steps, throw=False)
+                sol = optx.minimise(lambda t, a: neg_log_likelihood(t, a[0], 1.0, a[1]),
+                                    optx.BFGS(rtol=rtol, atol=atol), theta0, args=(obs, scene),
+                                    max_steps=max_steps, throw=False)
             return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
 
         self._solve = solve
         self._predict = jax.jit(predict)
         self._nll = jax.jit(neg_log_likelihood)
-        self._hessian = jax.jit(jax.hessian(neg_log_likelihood))
-        self._rss = jax.jit(lambda t, o: jnp.sum((predict(t) - o) ** 2))
+        self.covariance_method = covariance
+
+        @jax.jit
+        def summary(theta, obs, sigma_value, scene):
+            """RSS, NLL and the information matrix (Fisher or Hessian) at ``theta``, in one program."""
+            pred = predict(theta, scene)
+            rss = jnp.sum((pred - obs) ** 2)
+            nll = neg_log_likelihood(theta, obs, sigma_value, scene)
+            if covariance == "hessian":
+                return rss, nll, jax.hessian(neg_log_likelihood)(theta, obs, sigma_value, scene)
+            jac = jax.jacfwd(lambda t: predict(t, scene).ravel())(theta)  # [N, P]
+            weight = 1.0 / jnp.maximum(pred.ravel(), 1e-9) if noise_model == "poisson" else 1.0 / sigma_value**2
+            return rss, nll, jac.T @ (jac * (weight[:, None] if noise_model == "poisson" else weight))
+
+        self._summary = summary
 
     def predict(self, theta) -> jax.Array:
         """The model image for a parameter vector (c_3 … c_{J−1}, shift, gain, offset)."""
-        return self._predict(jnp.asarray(theta, self.dtype))
+        return self._predict(jnp.asarray(theta, self.dtype), self._scene)
 
     def _finish(self, theta, ok, steps, obs) -> ImageFit:
         theta = jnp.asarray(theta)
-        rss = float(self._rss(theta, obs))
         n_data, n_par = obs.size, theta.size
-        sig = math.sqrt(rss / max(n_data - n_par, 1)) if self.noise_sigma is None else float(self.noise_sigma)
-        sig_j = jnp.asarray(sig, self.dtype)
-        if self.noise_sigma is None and self.noise_model == "gaussian":
-            # σ fitted: the profile (concentrated) likelihood, comparable between solutions.
-            nll = 0.5 * n_data * (math.log(2 * math.pi * max(rss, 1e-300) / n_data) + 1.0)
+        # Evaluated at σ = 1; the Gaussian NLL and information scale as 1/σ².
+        rss, nll, info = self._summary(theta, obs, jnp.asarray(1.0, self.dtype), self._scene)
+        rss, nll, info = float(rss), float(nll), np.asarray(info, dtype=np.float64)
+        if self.noise_model == "poisson":
+            sig = 1.0
         else:
-            nll = float(self._nll(theta, obs, sig_j))
-        hess = np.asarray(self._hessian(theta, obs, sig_j), dtype=np.float64)
-        cov = np.linalg.pinv(0.5 * (hess + hess.T))
+            sig = math.sqrt(rss / max(n_data - n_par, 1)) if self.noise_sigma is None else float(self.noise_sigma)
+            nll, info = nll / sig**2, info / sig**2
+            if self.noise_sigma is None:  # σ fitted: the profile (concentrated) likelihood, comparable between fits
+                nll = 0.5 * n_data * (math.log(2 * math.pi * max(rss, 1e-300) / n_data) + 1.0)
+        sig_j = jnp.asarray(sig, self.dtype)
+        cov = np.linalg.pinv(0.5 * (info + info.T))
         n_fit = self.n_fit
         c = np.concatenate([np.zeros(3), np.asarray(theta[:n_fit], dtype=np.float64)])
         names = tuple(f"c{j}" for j in range(3, self.n_coef)) + ("shift_col_px", "shift_row_px", "gain", "offset")
-        nll_fn = lambda t: self._nll(t, obs.astype(t.dtype), sig_j.astype(t.dtype))  # noqa: E731
+        scene = self._scene
+        nll_fn = lambda t: self._nll(t, obs.astype(t.dtype), sig_j.astype(t.dtype), scene)  # noqa: E731
         return ImageFit(self.base.with_zernike(jnp.asarray(c, self.dtype)), c, np.asarray(theta[n_fit:n_fit + 2]),
                         float(theta[n_fit + 2]), float(theta[n_fit + 3]), sig, nll, int(steps), bool(ok), cov, names,
                         theta=np.asarray(theta, dtype=np.float64), neg_log_likelihood_fn=nll_fn)
@@ -210,15 +261,15 @@ class ImageFitter:
         start = np.zeros(self.n_coef) if start_um is None else np.asarray(start_um, dtype=np.float64)
         start = np.pad(start, (0, max(0, self.n_coef - start.size)))[: self.n_coef]
         theta0 = jnp.asarray(np.concatenate([start[3:], [0.0, 0.0, 1.0, 0.0]]), self.dtype)
-        gain0 = float(jnp.mean(obs) / jnp.maximum(jnp.mean(self._predict(theta0)), 1e-12))  # exposure guess
+        gain0 = float(jnp.mean(obs) / jnp.maximum(jnp.mean(self.predict(theta0)), 1e-12))  # exposure guess
         theta0 = theta0.at[self.n_fit + 2].set(gain0)
-        first = self._finish(*self._solve(theta0, obs), obs)
+        first = self._finish(*self._solve(theta0, obs, self._scene), obs)
         # The twin about the scene's median dioptric error (exact for a single depth).
         median_defocus_D = 1.0 / self.focus_m - float(np.median(self.vergence))
         c20 = median_defocus_D * (self.pupil_diameter_mm / 2) ** 2 / (4 * math.sqrt(3))
         twin = twin_coefficients(first.zernike_um, c20)
         twin_start = np.concatenate([twin[3:], first.shift_px, [first.gain, first.offset]])
-        second = self._finish(*self._solve(jnp.asarray(twin_start, self.dtype), obs), obs)
+        second = self._finish(*self._solve(jnp.asarray(twin_start, self.dtype), obs, self._scene), obs)
         best, other = (first, second) if first.neg_log_likelihood <= second.neg_log_likelihood else (second, first)
         distinct = np.linalg.norm(best.zernike_um - other.zernike_um) > 0.25 * max(np.linalg.norm(best.zernike_um), 1e-3)
         ambiguous = bool(distinct and other.neg_log_likelihood - best.neg_log_likelihood < self.twin_tolerance)

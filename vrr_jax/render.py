@@ -40,7 +40,7 @@ from .layers import LayerPlan, plan_layers, pull_push_fill, vergence_D
 from .ospsf import default_spacing_D
 from .psf import PSFStack, psf_stack
 
-__all__ = ["render", "render_layers", "RenderInfo", "fast_fft_size", "MAX_LAYERS"]
+__all__ = ["render", "render_layers", "render_planned", "plan_render", "LayerSetup", "RenderInfo", "fast_fft_size", "MAX_LAYERS"]
 
 MAX_LAYERS = 24
 _EPS = 1e-6
@@ -187,6 +187,73 @@ def _check_inputs(image, depth_m, fov_deg):
     return img
 
 
+@dataclasses.dataclass(frozen=True)
+class LayerSetup:
+    """The concrete (NumPy) part of a render: which layers exist and where they focus.
+
+    Built once per scene by :func:`plan_render`; :func:`render_planned` then runs with the image
+    and vergence as (possibly traced) arrays — inside ``jax.jit``, ``jax.grad`` or ``jax.vmap``
+    over eyes, with nothing recompiled between calls of the same shapes.
+    """
+
+    plan: LayerPlan
+    used_layers: np.ndarray
+    layer_vergence_D: np.ndarray
+    defocus_D: np.ndarray
+    pixel_arcmin: float
+    soft_layers: bool
+
+
+def plan_render(depth_m: ArrayLike, *, fov_deg: float, width_px: int, pupil_diameter_mm: float,
+                focus_m: float = math.inf, layer_spacing_D: float | None = None, max_layers: int = MAX_LAYERS,
+                soft_layers: bool = True) -> LayerSetup:
+    """Layers at constant dioptric spacing (default θ/p) over the vergences present in ``depth_m``."""
+    vergence = vergence_D(depth_m)  # checks NaN / non-positive depth
+    spacing = default_spacing_D(pupil_diameter_mm) if layer_spacing_D is None else float(layer_spacing_D)
+    plan = plan_layers(vergence, spacing_D=spacing, max_layers=max_layers)
+    # Which layers does any pixel touch?
+    idx = (vergence - plan.vergence_D[0]) / plan.spacing_D
+    if soft_layers:
+        hits = np.bincount(np.floor(idx).astype(int).ravel(), minlength=plan.n_layers + 1)
+        hits[1:] += np.bincount(np.ceil(idx).astype(int).ravel(), minlength=plan.n_layers + 1)[1:]
+    else:
+        hits = np.bincount(np.rint(idx).astype(int).ravel(), minlength=plan.n_layers)
+    used = np.flatnonzero(hits[: plan.n_layers])
+    layer_v = plan.vergence_D[used]
+    return LayerSetup(plan, used, layer_v, 1.0 / focus_m - layer_v, 60.0 * fov_deg / width_px, bool(soft_layers))
+
+
+def render_planned(image: Float[Array, "H W C"], vergence_D: Float[Array, "H W"], eye: Eye, setup: LayerSetup, *,
+                   psf_method: str = "histogram", n_rays: int | None = None, key: PRNGKeyArray | None = None,
+                   psf_size: int | None = None, pupil_diameter_mm: float | None = None, fill_hidden: bool = True,
+                   normalize: bool = True, layer_chunk: int | None = None, fill_downsample: int = 4,
+                   progress: bool = False, **psf_options) -> tuple[Float[Array, "H W C"], PSFStack]:
+    """Steps 2–4 of the pipeline for a planned scene; traceable (give ``psf_size`` under jit)."""
+    h, w, c = image.shape
+    key = jax.random.key(0) if key is None else key
+    stack = psf_stack(eye, setup.defocus_D, pixel_arcmin=setup.pixel_arcmin, size=psf_size, method=psf_method,
+                      n_rays=n_rays, key=key, pupil_diameter_mm=pupil_diameter_mm, frame="subject", **psf_options)
+    dtype = jnp.result_type(float)
+    image_j = jnp.asarray(image, dtype)
+    vergence_j = jnp.asarray(vergence_D, dtype)
+    acc = (jnp.zeros((h, w, c), dtype), jnp.zeros((h, w), dtype))
+    n_used = len(setup.used_layers)
+    chunk = n_used if layer_chunk is None else max(1, int(layer_chunk))
+    runs = [(a, min(a + chunk, n_used)) for a in range(0, n_used, chunk)]  # layers per compiled call
+    if progress:
+        from tqdm.auto import tqdm
+
+        runs = tqdm(runs, desc="layers", unit="chunk")
+    fill_levels = max(1, int(math.ceil(math.log2(max(2.0, stack.psfs.shape[-1] / fill_downsample)))) + 1)
+    for a, b in runs:
+        acc = _composite(acc, image_j, vergence_j, jnp.asarray(setup.layer_vergence_D[a:b], dtype), stack.psfs[a:b],
+                         spacing=float(setup.plan.spacing_D), soft=setup.soft_layers,
+                         first=float(setup.plan.vergence_D[0]), n_layers=setup.plan.n_layers,
+                         normalize=bool(normalize), fill_hidden=bool(fill_hidden),
+                         fill_downsample=int(fill_downsample), fill_levels=fill_levels)
+    return acc[0], stack
+
+
 def render_layers(
     image: ArrayLike,
     depth_m: ArrayLike,
@@ -198,55 +265,17 @@ def render_layers(
     layer_spacing_D: float | None = None,
     max_layers: int = MAX_LAYERS,
     soft_layers: bool = True,
-    fill_hidden: bool = True,
-    normalize: bool = True,
-    n_rays: int | None = None,
-    key: PRNGKeyArray | None = None,
-    psf_size: int | None = None,
     pupil_diameter_mm: float | None = None,
-    layer_chunk: int | None = None,
-    fill_downsample: int = 4,
-    progress: bool = False,
-    **psf_options,
+    **options,
 ) -> tuple[Float[Array, "H W C"], RenderInfo]:
     """:func:`render` that also returns the :class:`RenderInfo` it used."""
     img = _check_inputs(image, depth_m, fov_deg)
-    h, w, c = img.shape
-    vergence = vergence_D(depth_m)  # checks NaN / non-positive depth
     pupil = eye.pupil_diameter_mm if pupil_diameter_mm is None else pupil_diameter_mm
-    spacing = default_spacing_D(pupil) if layer_spacing_D is None else float(layer_spacing_D)
-    plan = plan_layers(vergence, spacing_D=spacing, max_layers=max_layers)
-    # Which layers does any pixel touch?
-    idx = (vergence - plan.vergence_D[0]) / plan.spacing_D
-    if soft_layers:
-        hits = np.bincount(np.floor(idx).astype(int).ravel(), minlength=plan.n_layers + 1)
-        hits[1:] += np.bincount(np.ceil(idx).astype(int).ravel(), minlength=plan.n_layers + 1)[1:]
-    else:
-        hits = np.bincount(np.rint(idx).astype(int).ravel(), minlength=plan.n_layers)
-    used = np.flatnonzero(hits[: plan.n_layers])
-    layer_v = plan.vergence_D[used]
-    defocus = 1.0 / focus_m - layer_v
-    pixel_arcmin = 60.0 * fov_deg / w
-    key = jax.random.key(0) if key is None else key
-    stack = psf_stack(eye, defocus, pixel_arcmin=pixel_arcmin, size=psf_size, method=psf_method, n_rays=n_rays,
-                      key=key, pupil_diameter_mm=pupil_diameter_mm, frame="subject", **psf_options)
-    dtype = jnp.result_type(float)
-    image_j = jnp.asarray(img, dtype)
-    vergence_j = jnp.asarray(vergence, dtype)
-    acc = (jnp.zeros((h, w, c), dtype), jnp.zeros((h, w), dtype))
-    chunk = len(used) if layer_chunk is None else max(1, int(layer_chunk))
-    runs = [(a, min(a + chunk, len(used))) for a in range(0, len(used), chunk)]  # layers per compiled call
-    if progress:
-        from tqdm.auto import tqdm
-
-        runs = tqdm(runs, desc="layers", unit="chunk")
-    for a, b in runs:
-        acc = _composite(acc, image_j, vergence_j, jnp.asarray(layer_v[a:b], dtype), stack.psfs[a:b],
-                         spacing=float(plan.spacing_D), soft=bool(soft_layers), first=float(plan.vergence_D[0]),
-                         n_layers=plan.n_layers, normalize=bool(normalize), fill_hidden=bool(fill_hidden),
-                         fill_downsample=int(fill_downsample),
-                         fill_levels=max(1, int(math.ceil(math.log2(max(2.0, stack.psfs.shape[-1] / fill_downsample)))) + 1))
-    return acc[0], RenderInfo(plan, used, defocus, pixel_arcmin, stack)
+    setup = plan_render(depth_m, fov_deg=fov_deg, width_px=img.shape[1], pupil_diameter_mm=pupil, focus_m=focus_m,
+                        layer_spacing_D=layer_spacing_D, max_layers=max_layers, soft_layers=soft_layers)
+    out, stack = render_planned(img, vergence_D(depth_m), eye, setup, psf_method=psf_method,
+                                pupil_diameter_mm=pupil_diameter_mm, **options)
+    return out, RenderInfo(setup.plan, setup.used_layers, setup.defocus_D, setup.pixel_arcmin, stack)
 
 
 def render(image: ArrayLike, depth_m: ArrayLike, eye: Eye, *, fov_deg: float, focus_m: float = math.inf,
