@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import vrr_jax as vrr
-from vrr_jax.inverse import fit_image, fourier_shift, twin_coefficients
+from vrr_jax.inverse import ImageFitter, fit_image, fourier_shift, twin_coefficients
 from vrr_jax.psf import depth_psfs
 from vrr_jax.render import render
 from vrr_jax.scenes import room
@@ -74,6 +74,23 @@ def test_single_depth_twin_is_reported(scene):
     assert fit.ambiguous and len(fit.alternatives) == 1
     both = [fit.zernike_um, fit.alternatives[0].zernike_um]
     assert min(np.abs(b - truth)[3:].max() for b in both) < 0.03  # one of the two is the truth
+
+
+def test_fisher_information_agrees_with_the_hessian_of_the_log_likelihood(scene):
+    """Default covariance (Fisher JᵀJ/σ²) vs ``covariance="hessian"`` (jax.hessian of the NLL)."""
+    sharp, depth, fov = scene
+    truth = np.zeros(6)
+    truth[3:] = [0.1, 0.3, -0.15]
+    obs = observe(sharp, depth, truth, fov, noise=0.01, seed=4)
+    fitter = ImageFitter(sharp, depth, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=2, key=KEY,
+                         psf_size=41, noise_sigma=0.01, covariance="hessian")
+    fit = fitter.fit(obs)
+    jac = np.asarray(jax.jacfwd(lambda t: fitter.predict(t).ravel())(jnp.asarray(fit.theta, jnp.float32)))
+    fisher_cov = np.linalg.inv(jac.T @ jac / 0.01**2)
+    np.testing.assert_allclose(np.sqrt(np.diag(fit.covariance)), np.sqrt(np.diag(fisher_cov)), rtol=0.1)
+    with pytest.raises(ValueError, match="covariance"):
+        ImageFitter(sharp, depth, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=2, key=KEY,
+                    covariance="bootstrap")
 
 
 def test_fit_inputs_are_checked(scene):
