@@ -44,16 +44,16 @@ def draw_eyes(n, n_max, seed):
     return eyes[:, : n_modes(n_max)]
 
 
-def observe(scene, coefficients, noise, seed, method="splat", **opts):
+def observe(scene, coefficients, noise, seed, method="splat", pupil=6.0, **opts):
     sharp, depth, fov = scene
-    eye = vrr.Eye(jnp.asarray(coefficients, jnp.float32))
+    eye = vrr.Eye(jnp.asarray(coefficients, jnp.float32), pupil)
     clean = np.asarray(render(sharp, depth, eye, fov_deg=fov, focus_m=FOCUS, psf_method=method, n_rays=20_000,
                               key=KEY, psf_size=PSF_SIZE, **opts))
     return clean + noise * np.random.default_rng(seed).normal(size=clean.shape)
 
 
-def make_scene(shape, single_depth=False):
-    s = room(shape=shape, fov_deg=shape[1] * 3.0 / 60)
+def make_scene(shape, single_depth=False, pixel_arcmin=3.0):
+    s = room(shape=shape, fov_deg=shape[1] * pixel_arcmin / 60)
     sharp, depth = s.flatten()
     if single_depth:
         depth = np.full_like(depth, 0.8)
@@ -70,9 +70,9 @@ def main():
     scene = make_scene((64, 80))
     flat = make_scene((64, 80), single_depth=True)
 
-    def fitter(sc, n_max, method="splat", **opts):
+    def fitter(sc, n_max, method="splat", pupil=6.0, **opts):
         sharp, depth, fov = sc
-        return ImageFitter(sharp, depth, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=n_max, key=KEY,
+        return ImageFitter(sharp, depth, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=pupil, n_max=n_max, key=KEY,
                            psf_method=method, psf_size=PSF_SIZE, **opts)
 
     rows = []
@@ -93,14 +93,18 @@ def main():
         errs = [rms_error(f.fit(observe(scene, e, 0.01, i)), e) for i, e in enumerate(draw_eyes(3, n_max, 3))]
         rows.append(dict(study="n_max", value=n_max, rms_error_um=float(np.mean(errs))))
         print(rows[-1])
-    wave = fitter(scene, 3, method="wave", pupil_samples=448, oversample=2)
-    for method, f in (("splat", base3), ("wave", wave)):
+    # PSF method where it matters: 1-arcmin pixels and a 3 mm pupil (Airy radius 0.77 arcmin), the
+    # truth rendered with wave optics; at the 3-arcmin pixels above diffraction is invisible.
+    fine = make_scene((64, 80), pixel_arcmin=1.0)
+    wave_opts = {"pupil_samples": 128, "oversample": 4}
+    small_pupil = [np.asarray(vrr.Eye(jnp.asarray(e), 6.0).with_pupil(3.0).zernike_um) for e in draw_eyes(2, 3, 4)]
+    for method in ("splat", "wave"):
+        f = fitter(fine, 3, method=method, pupil=3.0, **(wave_opts if method == "wave" else {}))
         t0 = time.perf_counter()
-        errs = [rms_error(f.fit(observe(scene, e, 0.01, i, method=method,
-                                        **({"pupil_samples": 448, "oversample": 2} if method == "wave" else {}))), e)
-                for i, e in enumerate(draw_eyes(2, 3, 4))]
-        rows.append(dict(study="psf method", value=method, rms_error_um=float(np.mean(errs)),
-                         seconds_per_fit=(time.perf_counter() - t0) / 2))
+        errs = [rms_error(f.fit(observe(fine, e, 0.01, i, method="wave", pupil=3.0, **wave_opts)), e)
+                for i, e in enumerate(small_pupil)]
+        rows.append(dict(study="psf method (1 arcmin px, 3 mm pupil, wave truth)", value=method,
+                         rms_error_um=float(np.mean(errs)), seconds_per_fit=(time.perf_counter() - t0) / 2))
         print(rows[-1])
     out["recovery"] = rows
 
@@ -121,8 +125,12 @@ def main():
     f2 = fitter(scene, 2)
     fit2 = f2.fit(observe(scene, truth2, 0.01, 7))
     t0 = time.perf_counter()
-    post = sample_posterior(fit2, n_walkers=32, n_steps=1500, key=KEY, progress=False)
-    out["mcmc"] = {"walkers": 32, "steps": post.n_steps, "seconds": time.perf_counter() - t0,
+    post = sample_posterior(fit2, n_walkers=32, n_steps=1500, key=KEY, progress=False)  # DE moves (default)
+    seconds = time.perf_counter() - t0
+    stretch = sample_posterior(fit2, n_walkers=32, n_steps=1000, key=KEY, progress=False, moves="stretch")
+    out["mcmc"] = {"walkers": 32, "steps": post.n_steps, "seconds": seconds, "moves": "de",
+                   "seconds_to_50_tau": seconds / post.n_steps * 50 * float(post.tau.max()),
+                   "stretch_tau_max": float(stretch.tau.max()),
                    "tau_max": float(post.tau.max()), "reached_50_tau": post.converged,
                    "acceptance": post.acceptance_fraction,
                    "mcmc_sd_um": post.samples[:, :3].std(axis=0).tolist(),
@@ -143,7 +151,7 @@ def main():
     # (h) timings: one loss + gradient; a 256 x 256 scene, 12 coefficients (j = 3..14), 1% noise
     big = make_scene((256, 256))
     t0 = time.perf_counter()
-    f4 = fitter(big, 4)
+    f4 = ImageFitter(*big[:2], fov_deg=big[2], focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=4, key=KEY)  # auto PSF size
     truth4 = draw_eyes(1, 4, 9)[0]
     obs4 = observe(big, truth4, 0.01, 10)
     fit4 = f4.fit(obs4)
@@ -166,7 +174,7 @@ def main():
 
     fig, axes = plt.subplots(1, 4, figsize=(15, 3.6), constrained_layout=True)
     for ax, study in zip(axes, ("noise", "depth diversity", "n_max", "psf method")):
-        sel = [r for r in rows if r["study"] == study]
+        sel = [r for r in rows if r["study"].startswith(study)]
         ax.bar([str(r["value"]) for r in sel], [r["rms_error_um"] for r in sel])
         ax.axhline(0.02, color="k", ls=":", lw=1)
         ax.set_title(study)

@@ -54,8 +54,9 @@ class Eye(eqx.Module):
         if self.eye not in ("", "OD", "OS"):
             raise ValueError(f"eye must be 'OD', 'OS' or '', got {self.eye!r}")
         shape = jnp.shape(self.zernike_um)
-        if len(shape) != 1 or shape[0] < 1:
-            raise ValueError(f"zernike_um must be a non-empty 1-D vector (OSA j from 0), got shape {shape}")
+        if len(shape) not in (1, 2) or shape[-1] < 1:  # [J], or [N, J] for a cohort (vrr_jax.cohort)
+            raise ValueError(f"zernike_um must be a non-empty 1-D vector (OSA j from 0) or [N, J] for a cohort, "
+                             f"got shape {shape}")
         if not isinstance(self.zernike_um, jax.core.Tracer):
             values = np.asarray(self.zernike_um)
             if not np.all(np.isfinite(values)):

@@ -14,6 +14,12 @@ offset). The log-probability is jitted and vectorized over walkers (``jax.vmap``
 Shift, gain and offset always get flat priors. Walkers start in a small ball around the fit,
 scaled by its Laplace standard errors. Burn-in is 2 τ_max and thinning τ_max/2, with τ the
 integrated autocorrelation time per parameter; a chain shorter than 50 τ_max gets a warning.
+
+Moves: ``moves="de"`` (default) mixes emcee's differential-evolution move (80%, Ter Braak 2006)
+with its snooker variant (20%, Ter Braak & Vrugt 2008, which also jumps between the modes of the
+twin posterior); on the 7-parameter posterior of ``experiments/inverse_study.py`` it halves τ
+against the affine-invariant stretch move (τ ≈ 24 vs 50–58 steps), so 50 τ comes twice as soon.
+``moves="stretch"`` is emcee's default; any emcee move list is passed through.
 ``backend_path`` (HDF5) saves the chain and resumes it.
 """
 
@@ -116,6 +122,7 @@ def sample_posterior(
     resume: bool = False,
     progress: bool = True,
     init_scale: float = 0.5,
+    moves="de",
 ) -> PosteriorResult:
     """Sample ``p(θ | data)`` around ``fit`` with emcee (see the module docstring)."""
     import emcee
@@ -141,7 +148,12 @@ def sample_posterior(
             start = None  # continue from the saved state
         else:
             backend.reset(n_walkers, n_par)
-    sampler = emcee.EnsembleSampler(n_walkers, n_par, lp, vectorize=True, backend=backend)
+    if isinstance(moves, str):
+        if moves not in ("de", "stretch"):
+            raise ValueError(f"moves must be 'de', 'stretch' or a list of emcee moves, got {moves!r}")
+        moves = ([(emcee.moves.DEMove(), 0.8), (emcee.moves.DESnookerMove(), 0.2)] if moves == "de"
+                 else emcee.moves.StretchMove())
+    sampler = emcee.EnsembleSampler(n_walkers, n_par, lp, vectorize=True, backend=backend, moves=moves)
     sampler.random_state = rng.bit_generator.state  # reproducible from the key
     sampler.run_mcmc(start, n_steps, progress=progress)
     chain_len = sampler.iteration
