@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import sys
 import time
 import warnings
 
@@ -66,7 +67,14 @@ def rms_error(fit, truth):
 
 def main():
     warnings.simplefilter("ignore", UserWarning)
-    out = {"machine": machine()}
+    only = set(sys.argv[1:])  # sections to (re)run, merged into the saved results; default all
+    unknown = only - {"recovery", "calibration", "mcmc", "twin", "big"}
+    if unknown:
+        raise SystemExit(f"unknown sections {sorted(unknown)}")
+    want = lambda name: not only or name in only  # noqa: E731
+    saved = RESULTS / "inverse_study.json"
+    out = json.loads(saved.read_text()) if only and saved.exists() else {}
+    out["machine"] = machine()
     scene = make_scene((64, 80))
     flat = make_scene((64, 80), single_depth=True)
 
@@ -75,98 +83,105 @@ def main():
         return ImageFitter(sharp, depth, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=pupil, n_max=n_max, key=KEY,
                            psf_method=method, psf_size=PSF_SIZE, **opts)
 
-    rows = []
-    # (a) noise, (b) depth diversity, (c) n_max, (d) PSF method
-    base3 = fitter(scene, 3)
-    for noise in (0.003, 0.01, 0.03):
-        errs = [rms_error(base3.fit(observe(scene, e, noise, i)), e) for i, e in enumerate(draw_eyes(3, 3, 1))]
-        rows.append(dict(study="noise", value=noise, rms_error_um=float(np.mean(errs))))
-        print(rows[-1])
-    flat3 = fitter(flat, 3)
-    for name, sc, f in (("3 depths", scene, base3), ("1 depth", flat, flat3)):
-        fits = [(f.fit(observe(sc, e, 0.01, i)), e) for i, e in enumerate(draw_eyes(4, 3, 2))]
-        rows.append(dict(study="depth diversity", value=name, rms_error_um=float(np.mean([rms_error(a, e) for a, e in fits])),
-                         ambiguous_fraction=float(np.mean([a.ambiguous for a, _ in fits]))))
-        print(rows[-1])
-    for n_max in (2, 3, 4):
-        f = base3 if n_max == 3 else fitter(scene, n_max)
-        errs = [rms_error(f.fit(observe(scene, e, 0.01, i)), e) for i, e in enumerate(draw_eyes(3, n_max, 3))]
-        rows.append(dict(study="n_max", value=n_max, rms_error_um=float(np.mean(errs))))
-        print(rows[-1])
-    # PSF method where it matters: 1-arcmin pixels and a 3 mm pupil (Airy radius 0.77 arcmin), the
-    # truth rendered with wave optics; at the 3-arcmin pixels above diffraction is invisible.
-    fine = make_scene((64, 80), pixel_arcmin=1.0)
-    wave_opts = {"pupil_samples": 128, "oversample": 4}
-    small_pupil = [np.asarray(vrr.Eye(jnp.asarray(e), 6.0).with_pupil(3.0).zernike_um) for e in draw_eyes(2, 3, 4)]
-    for method in ("splat", "wave"):
-        f = fitter(fine, 3, method=method, pupil=3.0, **(wave_opts if method == "wave" else {}))
+    if want("recovery"):
+        rows = []
+        # (a) noise, (b) depth diversity, (c) n_max, (d) PSF method
+        base3 = fitter(scene, 3)
+        for noise in (0.003, 0.01, 0.03):
+            errs = [rms_error(base3.fit(observe(scene, e, noise, i)), e) for i, e in enumerate(draw_eyes(3, 3, 1))]
+            rows.append(dict(study="noise", value=noise, rms_error_um=float(np.mean(errs))))
+            print(rows[-1])
+        flat3 = fitter(flat, 3)
+        for name, sc, f in (("3 depths", scene, base3), ("1 depth", flat, flat3)):
+            fits = [(f.fit(observe(sc, e, 0.01, i)), e) for i, e in enumerate(draw_eyes(4, 3, 2))]
+            rows.append(dict(study="depth diversity", value=name, rms_error_um=float(np.mean([rms_error(a, e) for a, e in fits])),
+                             ambiguous_fraction=float(np.mean([a.ambiguous for a, _ in fits]))))
+            print(rows[-1])
+        for n_max in (2, 3, 4):
+            f = base3 if n_max == 3 else fitter(scene, n_max)
+            errs = [rms_error(f.fit(observe(scene, e, 0.01, i)), e) for i, e in enumerate(draw_eyes(3, n_max, 3))]
+            rows.append(dict(study="n_max", value=n_max, rms_error_um=float(np.mean(errs))))
+            print(rows[-1])
+        # PSF method where it matters: 1-arcmin pixels and a 3 mm pupil (Airy radius 0.77 arcmin), the
+        # truth rendered with wave optics; at the 3-arcmin pixels above diffraction is invisible.
+        fine = make_scene((64, 80), pixel_arcmin=1.0)
+        wave_opts = {"pupil_samples": 128, "oversample": 4}
+        small_pupil = [np.asarray(vrr.Eye(jnp.asarray(e), 6.0).with_pupil(3.0).zernike_um) for e in draw_eyes(2, 3, 4)]
+        for method in ("splat", "wave"):
+            f = fitter(fine, 3, method=method, pupil=3.0, **(wave_opts if method == "wave" else {}))
+            t0 = time.perf_counter()
+            errs = [rms_error(f.fit(observe(fine, e, 0.01, i, method="wave", pupil=3.0, **wave_opts)), e)
+                    for i, e in enumerate(small_pupil)]
+            rows.append(dict(study="psf method (1 arcmin px, 3 mm pupil, wave truth)", value=method,
+                             rms_error_um=float(np.mean(errs)), seconds_per_fit=(time.perf_counter() - t0) / 2))
+            print(rows[-1])
+        out["recovery"] = rows
+
+    if want("calibration"):
+        # (e) calibration over 50 virtual eyes (Laplace intervals)
+        inside68, inside95, cal_err = [], [], []
+        calibration_fitter = fitter(scene, 3)
+        for i, e in enumerate(draw_eyes(50, 3, 5)):
+            fit = calibration_fitter.fit(observe(scene, e, 0.01, 100 + i))
+            z = np.abs(fit.zernike_um[3:] - e[3:]) / np.maximum(fit.standard_error_um, 1e-12)
+            inside68.append(np.mean(z < 0.9945))
+            inside95.append(np.mean(z < 1.96))
+            cal_err.append(rms_error(fit, e))
+        out["calibration"] = {"eyes": 50, "coefficients_per_eye": 7, "inside_68": float(np.mean(inside68)),
+                              "inside_95": float(np.mean(inside95)), "mean_rms_error_um": float(np.mean(cal_err))}
+        print(out["calibration"])
+
+    if want("mcmc"):
+        # (f) MCMC vs Fisher, and emcee speed to 50 τ (32 walkers)
+        truth2 = draw_eyes(1, 2, 6)[0]
+        f2 = fitter(scene, 2)
+        fit2 = f2.fit(observe(scene, truth2, 0.01, 7))
         t0 = time.perf_counter()
-        errs = [rms_error(f.fit(observe(fine, e, 0.01, i, method="wave", pupil=3.0, **wave_opts)), e)
-                for i, e in enumerate(small_pupil)]
-        rows.append(dict(study="psf method (1 arcmin px, 3 mm pupil, wave truth)", value=method,
-                         rms_error_um=float(np.mean(errs)), seconds_per_fit=(time.perf_counter() - t0) / 2))
-        print(rows[-1])
-    out["recovery"] = rows
+        post = sample_posterior(fit2, n_walkers=32, n_steps=2000, key=KEY, progress=False)  # DE moves (default)
+        seconds = time.perf_counter() - t0
+        stretch = sample_posterior(fit2, n_walkers=32, n_steps=1000, key=KEY, progress=False, moves="stretch")
+        out["mcmc"] = {"walkers": 32, "steps": post.n_steps, "seconds": seconds, "moves": "de",
+                       "seconds_to_50_tau": seconds / post.n_steps * 50 * float(post.tau.max()),
+                       "stretch_tau_max": float(stretch.tau.max()),
+                       "tau_max": float(post.tau.max()), "reached_50_tau": post.converged,
+                       "acceptance": post.acceptance_fraction,
+                       "mcmc_sd_um": post.samples[:, :3].std(axis=0).tolist(),
+                       "laplace_sd_um": fit2.standard_error_um.tolist()}
+        corner_plot(post, RESULTS / "inverse_corner.png", truths=list(truth2[3:]) + [None] * 4)
+        print(out["mcmc"])
 
-    # (e) calibration over 50 virtual eyes (Laplace intervals)
-    inside68, inside95, cal_err = [], [], []
-    for i, e in enumerate(draw_eyes(50, 3, 5)):
-        fit = base3.fit(observe(scene, e, 0.01, 100 + i))
-        z = np.abs(fit.zernike_um[3:] - e[3:]) / np.maximum(fit.standard_error_um, 1e-12)
-        inside68.append(np.mean(z < 0.9945))
-        inside95.append(np.mean(z < 1.96))
-        cal_err.append(rms_error(fit, e))
-    out["calibration"] = {"eyes": 50, "coefficients_per_eye": 7, "inside_68": float(np.mean(inside68)),
-                          "inside_95": float(np.mean(inside95)), "mean_rms_error_um": float(np.mean(cal_err))}
-    print(out["calibration"])
+    if want("twin"):
+        # (g) the single-depth twin: walkers over both modes give a bimodal posterior
+        flat2 = fitter(flat, 2)
+        twin_fit = flat2.fit(observe(flat, truth2, 0.005, 8))
+        out["twin"] = {"ambiguous": twin_fit.ambiguous, "best_um": twin_fit.zernike_um[3:].tolist(),
+                       "alternatives_um": [a.zernike_um[3:].tolist() for a in twin_fit.alternatives],
+                       "delta_neg_log_likelihood": [a.neg_log_likelihood - twin_fit.neg_log_likelihood
+                                                    for a in twin_fit.alternatives],
+                       "truth_um": truth2[3:].tolist()}
+        print(out["twin"])
 
-    # (f) MCMC vs Fisher, and emcee speed to 50 τ (32 walkers)
-    truth2 = draw_eyes(1, 2, 6)[0]
-    f2 = fitter(scene, 2)
-    fit2 = f2.fit(observe(scene, truth2, 0.01, 7))
-    t0 = time.perf_counter()
-    post = sample_posterior(fit2, n_walkers=32, n_steps=1500, key=KEY, progress=False)  # DE moves (default)
-    seconds = time.perf_counter() - t0
-    stretch = sample_posterior(fit2, n_walkers=32, n_steps=1000, key=KEY, progress=False, moves="stretch")
-    out["mcmc"] = {"walkers": 32, "steps": post.n_steps, "seconds": seconds, "moves": "de",
-                   "seconds_to_50_tau": seconds / post.n_steps * 50 * float(post.tau.max()),
-                   "stretch_tau_max": float(stretch.tau.max()),
-                   "tau_max": float(post.tau.max()), "reached_50_tau": post.converged,
-                   "acceptance": post.acceptance_fraction,
-                   "mcmc_sd_um": post.samples[:, :3].std(axis=0).tolist(),
-                   "laplace_sd_um": fit2.standard_error_um.tolist()}
-    corner_plot(post, RESULTS / "inverse_corner.png", truths=list(truth2[3:]) + [None] * 4)
-    print(out["mcmc"])
-
-    # (g) the single-depth twin: walkers over both modes give a bimodal posterior
-    flat2 = fitter(flat, 2)
-    twin_fit = flat2.fit(observe(flat, truth2, 0.005, 8))
-    alt = twin_fit.alternatives[0] if twin_fit.alternatives else twin_fit
-    out["twin"] = {"ambiguous": twin_fit.ambiguous, "best_um": twin_fit.zernike_um[3:].tolist(),
-                   "alternative_um": alt.zernike_um[3:].tolist(),
-                   "delta_neg_log_likelihood": alt.neg_log_likelihood - twin_fit.neg_log_likelihood,
-                   "truth_um": truth2[3:].tolist()}
-    print(out["twin"])
-
-    # (h) timings: one loss + gradient; a 256 x 256 scene, 12 coefficients (j = 3..14), 1% noise
-    big = make_scene((256, 256))
-    t0 = time.perf_counter()
-    f4 = ImageFitter(*big[:2], fov_deg=big[2], focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=4, key=KEY)  # auto PSF size
-    truth4 = draw_eyes(1, 4, 9)[0]
-    obs4 = observe(big, truth4, 0.01, 10)
-    fit4 = f4.fit(obs4)
-    out["big_fit"] = {"size": "256x256", "coefficients": 12, "seconds_including_compilation": time.perf_counter() - t0,
-                      "rms_error_um": rms_error(fit4, truth4), "ambiguous": fit4.ambiguous}
-    loss_grad = jax.jit(jax.value_and_grad(lambda t: fit4.neg_log_likelihood_fn(t)))
-    theta = jnp.asarray(fit4.theta, jnp.float32)
-    jax.block_until_ready(loss_grad(theta))
-    t0 = time.perf_counter()
-    for _ in range(5):
+    if want("big"):
+        # (h) timings: one loss + gradient; a 256 x 256 scene, 12 coefficients (j = 3..14), 1% noise
+        big = make_scene((256, 256))
+        t0 = time.perf_counter()
+        f4 = ImageFitter(*big[:2], fov_deg=big[2], focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=4, key=KEY)  # auto PSF size
+        truth4 = draw_eyes(1, 4, 9)[0]
+        obs4 = observe(big, truth4, 0.01, 10)
+        fit4 = f4.fit(obs4)
+        out["big_fit"] = {"size": "256x256", "coefficients": 12, "seconds_including_compilation": time.perf_counter() - t0,
+                          "rms_error_um": rms_error(fit4, truth4), "ambiguous": fit4.ambiguous}
+        loss_grad = jax.jit(jax.value_and_grad(lambda t: fit4.neg_log_likelihood_fn(t)))
+        theta = jnp.asarray(fit4.theta, jnp.float32)
         jax.block_until_ready(loss_grad(theta))
-    out["big_fit"]["loss_and_gradient_s"] = (time.perf_counter() - t0) / 5
-    print(out["big_fit"])
+        t0 = time.perf_counter()
+        for _ in range(5):
+            jax.block_until_ready(loss_grad(theta))
+        out["big_fit"]["loss_and_gradient_s"] = (time.perf_counter() - t0) / 5
+        print(out["big_fit"])
 
-    (RESULTS / "inverse_study.json").write_text(json.dumps(out, indent=2))
+    saved.write_text(json.dumps(out, indent=2))
+    rows = out["recovery"]
     import matplotlib
 
     matplotlib.use("Agg")

@@ -3,6 +3,7 @@
 import json
 import math
 
+import numpy as np
 import pytest
 
 from vrr_jax.cli import main
@@ -56,3 +57,49 @@ def test_vrr_run_command(tmp_path, capsys):
     assert (tmp_path / "one" / "image.exr").exists()
     assert main(["run", str(path)]) == 2  # exists: refuses
     assert "exists" in capsys.readouterr().err
+
+
+def test_unions_accept_auto_and_name_bad_values():
+    cfg = load_config({"optics": {"psf_method": "auto", "n_rays": "auto"}, "rendering": {"layer_spacing_D": "auto"}})
+    assert cfg.optics.n_rays == "auto" and cfg.rendering.layer_spacing_D == "auto"
+    assert load_config({"optics": {"n_rays": 5000}}).optics.n_rays == 5000
+    with pytest.raises(ConfigError, match="optics.n_rays: expected an integer or expected 'auto'"):
+        load_config({"optics": {"n_rays": "lots"}})
+
+
+def test_auto_run_records_its_choice_and_charts(tmp_path):
+    cfg = load_config({"name": "a", "output_dir": str(tmp_path), "scene": {"name": "room", "downsample": 4},
+                       "optics": {"psf_method": "auto", "n_rays": "auto", "tolerance": 0.01},
+                       "rendering": {"focus_m": 1.5, "layer_spacing_D": "auto"}})
+    root = run_config(cfg)
+    metrics = json.loads((root / "metrics.json").read_text())
+    auto = metrics["auto"]
+    assert auto["psf_method"] == metrics["psf_method"] and auto["predicted_error"]["total"] <= 0.01
+    assert metrics["layer_spacing_D"] == pytest.approx(auto["layer_spacing_D"], rel=0.2)  # plan may round
+    assert (root / "psfs.png").exists()
+
+
+def test_fitting_and_sampling_sections(tmp_path):
+    cfg = load_config({"name": "f", "output_dir": str(tmp_path), "seed": 3, "eye": {"preset": "astigmatism"},
+                       "scene": {"name": "room", "downsample": 5}, "optics": {"n_rays": 20000},
+                       "rendering": {"focus_m": 1.5}, "fitting": {"enabled": True, "n_max": 2},
+                       "sampling": {"n_steps": 60, "n_walkers": 16}})
+    root = run_config(cfg)
+    fit = json.loads((root / "fit.json").read_text())
+    assert fit["converged"] and fit["rms_error_um"] < 0.03 and not fit["ambiguous"]
+    assert (root / "fit.png").exists() and (root / "corner.png").exists() and (root / "posterior.npz").exists()
+    with pytest.raises(ConfigError, match="fitting.enabled"):
+        run_config(load_config({"name": "g", "output_dir": str(tmp_path), "sampling": {"n_steps": 10}}))
+
+
+def test_population_cohort_run(tmp_path):
+    pop = tmp_path / "pop.json"
+    pop.write_text(json.dumps({"pupil_diameter_mm": 6.0, "mean": [0] * 6, "cov": (0.01 * np.eye(6)).tolist()}))
+    cfg = load_config({"name": "c", "output_dir": str(tmp_path), "eye": {"population": str(pop), "population_size": 3},
+                       "scene": {"name": "room", "downsample": 5}, "optics": {"n_rays": 10000},
+                       "rendering": {"focus_m": 1.5}})
+    root = run_config(cfg)
+    assert json.loads((root / "metrics.json").read_text())["eyes"] == 3
+    assert (root / "eye_002.png").exists() and (root / "contact_sheet.png").exists()
+    with pytest.raises(ConfigError, match="population"):
+        run_config(load_config({"name": "d", "output_dir": str(tmp_path), "eye": {"population_size": 3}}))

@@ -8,13 +8,26 @@ import numpy as np
 import pytest
 
 import vrr_jax as vrr
-from vrr_jax.inverse import ImageFitter, fit_image, fourier_shift, twin_coefficients
+from vrr_jax.inverse import ImageFitter, fit_image, fourier_shift, meridian_flip_coefficients, twin_coefficients
 from vrr_jax.psf import depth_psfs
 from vrr_jax.render import render
 from vrr_jax.scenes import room
 
 KEY = jax.random.key(0)
 FOCUS = 1.5
+
+
+def test_meridian_flip_has_the_same_geometric_psf():
+    c = np.zeros(6)
+    c[3:] = [0.16, 0.86, -0.46]
+    d = 1.0 / 1.5 - 1.25  # D at the layer (focus 1.5 m, plane at 0.8 m)
+    c20 = d * 9 / (4 * math.sqrt(3))
+    flip = meridian_flip_coefficients(c, c20)
+    assert np.abs(flip - c).max() > 0.2  # a genuinely different eye
+    kw = dict(pixel_arcmin=1.0, size=61, method="histogram", n_rays=1_000_000, key=KEY, on_clip="ignore")
+    a, b = depth_psfs(vrr.Eye(jnp.asarray(c, jnp.float32)), [d], **kw), depth_psfs(vrr.Eye(jnp.asarray(flip, jnp.float32)), [d], **kw)
+    assert 0.5 * np.abs(np.asarray(a) - np.asarray(b)).sum() < 0.02  # same ellipse, up to ray noise
+    np.testing.assert_allclose(meridian_flip_coefficients(flip, c20), c, atol=1e-9)  # an involution
 
 
 def test_twin_has_the_same_psf_and_fourier_shift_moves_images():
@@ -71,9 +84,9 @@ def test_single_depth_twin_is_reported(scene):
     with pytest.warns(UserWarning, match="single depth"):
         fit = fit_image(sharp, flat, obs, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=2, key=KEY,
                         psf_size=41)
-    assert fit.ambiguous and len(fit.alternatives) == 1
-    both = [fit.zernike_um, fit.alternatives[0].zernike_um]
-    assert min(np.abs(b - truth)[3:].max() for b in both) < 0.03  # one of the two is the truth
+    assert fit.ambiguous and 1 <= len(fit.alternatives) <= 3
+    solutions = [fit.zernike_um] + [a.zernike_um for a in fit.alternatives]
+    assert min(np.abs(b - truth)[3:].max() for b in solutions) < 0.03  # one of them is the truth
 
 
 def test_fisher_information_agrees_with_the_hessian_of_the_log_likelihood(scene):

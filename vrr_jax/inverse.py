@@ -30,6 +30,12 @@ minima whose negative log-likelihoods differ by less than ``twin_tolerance`` (de
 likelihood ratio of e) at clearly different coefficients, ``result.ambiguous`` is set and both
 solutions are returned — the data cannot tell them apart. Depth diversity (several depths, so
 defocus differs in sign across the scene) breaks the twin.
+
+Geometric optics adds a second single-depth degeneracy (found by the inverse study, where a fit
+landed on neither the truth nor its twin): the PSF of the second-order wavefront depends only on
+the *magnitudes* of its two principal powers, so flipping one meridian's sign
+(:func:`meridian_flip_coefficients`) is invisible too. Single-depth fits therefore also restart
+from the meridian flip and its twin — four starts, up to four equally good minima.
 """
 
 from __future__ import annotations
@@ -51,7 +57,7 @@ from .psf import ARCMIN_IN_MRAD
 from .render import plan_render, render_planned
 from .zernike import n_modes, nm_from_osa
 
-__all__ = ["ImageFit", "ImageFitter", "fit_image", "twin_coefficients", "fourier_shift"]
+__all__ = ["ImageFit", "ImageFitter", "fit_image", "twin_coefficients", "meridian_flip_coefficients", "fourier_shift"]
 
 
 class _LevenbergMarquardt(optx.LevenbergMarquardt):
@@ -81,6 +87,28 @@ def twin_coefficients(zernike_um, defocus_um: float = 0.0):
     c[..., 4] += defocus_um
     c = c * sign
     c[..., 4] -= defocus_um
+    return c
+
+
+def meridian_flip_coefficients(zernike_um, defocus_um: float = 0.0):
+    """The eye whose total second-order wavefront has one principal meridian's power sign-flipped.
+
+    With ``W₂ = a(x²+y²) + b(x²−y²) + 2c·xy`` (a = 2√3 c(2,0), b = √6 c(2,2), c = √6 c(2,−2), the
+    layer's defocus included in a) the principal powers are ``a ± s``, ``s = √(b²+c²)``. A geometric
+    PSF is the ray-angle histogram of the linear map ``u ↦ ∇W₂``: it depends on ``|a + s|`` and
+    ``|a − s|`` only, so ``(a, s) → (s, a)`` (same axes) gives the same PSF at one depth — a second
+    pair of single-depth solutions next to the W(x)/−W(−x) twin. Higher orders are kept.
+    """
+    c = np.array(zernike_um, dtype=np.float64)
+    if c.shape[-1] < 6:
+        return c
+    a = 2 * math.sqrt(3) * (c[4] + defocus_um)
+    b, cc = math.sqrt(6) * c[5], math.sqrt(6) * c[3]
+    s = math.hypot(b, cc)
+    if s < 1e-12:  # no astigmatism: the flip is a pure astigmat of power a along x
+        b, cc, s = 1e-12, 0.0, 1e-12
+    c[4] = s / (2 * math.sqrt(3)) - defocus_um
+    c[5], c[3] = c[5] * a / s, c[3] * a / s
     return c
 
 
@@ -246,7 +274,8 @@ class ImageFitter:
                         theta=np.asarray(theta, dtype=np.float64), neg_log_likelihood_fn=nll_fn)
 
     def fit(self, observed, *, start_um=None) -> ImageFit:
-        """Fit one observation (same size as the scene), from ``start_um`` and from the twin of that fit."""
+        """Fit one observation (same size as the scene), from ``start_um`` and from the twin of that fit
+        (single depth: also from its meridian flip and the flip's twin)."""
         observed = np.asarray(observed, dtype=np.float64)
         if observed.ndim == 2:
             observed = observed[..., None]
@@ -267,13 +296,23 @@ class ImageFitter:
         # The twin about the scene's median dioptric error (exact for a single depth).
         median_defocus_D = 1.0 / self.focus_m - float(np.median(self.vergence))
         c20 = median_defocus_D * (self.pupil_diameter_mm / 2) ** 2 / (4 * math.sqrt(3))
-        twin = twin_coefficients(first.zernike_um, c20)
-        twin_start = np.concatenate([twin[3:], first.shift_px, [first.gain, first.offset]])
-        second = self._finish(*self._solve(jnp.asarray(twin_start, self.dtype), obs, self._scene), obs)
-        best, other = (first, second) if first.neg_log_likelihood <= second.neg_log_likelihood else (second, first)
-        distinct = np.linalg.norm(best.zernike_um - other.zernike_um) > 0.25 * max(np.linalg.norm(best.zernike_um), 1e-3)
-        ambiguous = bool(distinct and other.neg_log_likelihood - best.neg_log_likelihood < self.twin_tolerance)
-        return dataclasses.replace(best, ambiguous=ambiguous, alternatives=(other,) if distinct else ())
+        starts = [twin_coefficients(first.zernike_um, c20)]
+        if self.single_depth and self.n_coef >= 6:  # the meridian-flip pair: degenerate at one depth only
+            flip = meridian_flip_coefficients(first.zernike_um, c20)
+            starts += [flip, twin_coefficients(flip, c20)]
+        fits = [first]
+        for start in starts:
+            theta = np.concatenate([start[3:], first.shift_px, [first.gain, first.offset]])
+            fits.append(self._finish(*self._solve(jnp.asarray(theta, self.dtype), obs, self._scene), obs))
+        fits.sort(key=lambda f: f.neg_log_likelihood)
+        best = fits[0]
+        scale = 0.25 * max(np.linalg.norm(best.zernike_um), 1e-3)
+        distinct: list[ImageFit] = []
+        for f in fits[1:]:  # one representative per distinct minimum
+            if all(np.linalg.norm(f.zernike_um - g.zernike_um) > scale for g in [best, *distinct]):
+                distinct.append(f)
+        ambiguous = any(f.neg_log_likelihood - best.neg_log_likelihood < self.twin_tolerance for f in distinct)
+        return dataclasses.replace(best, ambiguous=ambiguous, alternatives=tuple(distinct))
 
 
 def fit_image(sharp: ArrayLike, depth_m: ArrayLike, observed: ArrayLike, *, fov_deg: float, focus_m: float,

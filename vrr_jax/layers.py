@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import jax.numpy as jnp
 import numpy as np
@@ -68,7 +69,11 @@ def plan_layers(vergence: np.ndarray, *, spacing_D: float, max_layers: int = 24)
     n = int(math.ceil(span / spacing_D - 1e-9)) + 1
     if n > max_layers:
         n = max_layers
-        spacing_D = span / (n - 1)
+        wanted, spacing_D = spacing_D, span / (n - 1)
+        if spacing_D > 2.0 * wanted:
+            warnings.warn(f"max_layers={max_layers} widens the layer spacing from {wanted:.3f} D to {spacing_D:.3f} D "
+                          f"over this scene's {span:.2f} D: expect layering error between layer centres — raise "
+                          f"max_layers or pass layer_spacing_D='auto' with a tolerance", stacklevel=3)
     return LayerPlan(lo + spacing_D * np.arange(n), float(spacing_D))
 
 

@@ -71,6 +71,7 @@ class RenderInfo:
     defocus_D: np.ndarray
     pixel_arcmin: float
     psfs: PSFStack
+    auto: object | None = None  # what auto mode chose (a vrr_jax.auto.AutoSettings), if it was asked for
 
 
 def _layer_masks(vergence, v_k, spacing, soft: bool, first: float, n_layers: int):
@@ -266,16 +267,27 @@ def render_layers(
     max_layers: int = MAX_LAYERS,
     soft_layers: bool = True,
     pupil_diameter_mm: float | None = None,
+    n_rays: int | str | None = None,
+    tolerance: float = 0.005,
     **options,
 ) -> tuple[Float[Array, "H W C"], RenderInfo]:
     """:func:`render` that also returns the :class:`RenderInfo` it used."""
     img = _check_inputs(image, depth_m, fov_deg)
     pupil = eye.pupil_diameter_mm if pupil_diameter_mm is None else pupil_diameter_mm
+    auto = None
+    if "auto" in (psf_method, n_rays, layer_spacing_D):
+        from .auto import choose_settings
+
+        auto = choose_settings(eye if pupil == eye.pupil_diameter_mm else eye.with_pupil(pupil), depth_m,
+                               fov_deg=fov_deg, width_px=img.shape[1], focus_m=focus_m, tolerance=tolerance,
+                               image=img, psf_method=psf_method, n_rays=n_rays,
+                               layer_spacing_D=layer_spacing_D, max_layers=max_layers, key=options.get("key"))
+        psf_method, n_rays, layer_spacing_D = auto.psf_method, auto.n_rays, auto.layer_spacing_D
     setup = plan_render(depth_m, fov_deg=fov_deg, width_px=img.shape[1], pupil_diameter_mm=pupil, focus_m=focus_m,
                         layer_spacing_D=layer_spacing_D, max_layers=max_layers, soft_layers=soft_layers)
-    out, stack = render_planned(img, vergence_D(depth_m), eye, setup, psf_method=psf_method,
+    out, stack = render_planned(img, vergence_D(depth_m), eye, setup, psf_method=psf_method, n_rays=n_rays,
                                 pupil_diameter_mm=pupil_diameter_mm, **options)
-    return out, RenderInfo(setup.plan, setup.used_layers, setup.defocus_D, setup.pixel_arcmin, stack)
+    return out, RenderInfo(setup.plan, setup.used_layers, setup.defocus_D, setup.pixel_arcmin, stack, auto)
 
 
 def render(image: ArrayLike, depth_m: ArrayLike, eye: Eye, *, fov_deg: float, focus_m: float = math.inf,
@@ -284,7 +296,9 @@ def render(image: ArrayLike, depth_m: ArrayLike, eye: Eye, *, fov_deg: float, fo
 
     ``focus_m`` is where the eye is focused (accommodation 1/focus_m on top of its refraction);
     ``psf_method`` is ``"histogram"`` (fast), ``"splat"`` or ``"wave"`` (differentiable; wave adds
-    diffraction). Options: ``layer_spacing_D`` (default θ/p), ``max_layers``, ``soft_layers``,
+    diffraction) or ``"auto"``; ``psf_method``, ``n_rays`` and ``layer_spacing_D`` may each be
+    ``"auto"``: :mod:`vrr_jax.auto` then picks the cheapest value meeting ``tolerance`` (RMS error
+    relative to the image contrast, default 0.005) and ``render_layers`` reports it in ``info.auto``. Options: ``layer_spacing_D`` (default θ/p), ``max_layers``, ``soft_layers``,
     ``fill_hidden``, ``normalize`` (the occlusion switches), ``n_rays``, ``key`` (default
     ``jax.random.key(0)``), ``psf_size``, ``pupil_diameter_mm``, ``layer_chunk`` (layers per
     compiled call: bounds memory for 4K frames), ``progress`` and any :func:`vrr_jax.psf.psf_stack`

@@ -1,0 +1,166 @@
+r"""``auto`` mode: the cheapest render settings that meet an error tolerance for this scene and eye.
+
+The tolerance is an RMS error of the rendered linear image, relative to the image's contrast
+(``max − min``), against a converged render. Three knobs, three error models:
+
+* **PSF method.** Geometric PSFs ignore diffraction. A pilot computes, at the layer nearest focus
+  (where diffraction is least hidden by defocus), a geometric (histogram) and a wave-optics PSF
+  and convolves their difference with the scene's luminance: the RMS of ``(h_geo − h_wave) * I``
+  is the error rays would make there (without an image: the bound ``C t``, ``t = ½ Σ|h_geo −
+  h_wave|``, since both PSFs sum to one). Within the budget, rays (histogram, or splat when
+  ``differentiable``) are enough; otherwise wave optics, or — when the wavefront is too steep to
+  sample — rays, with the reason logged.
+* **Rays.** The RMS render error of stratified histogram PSFs falls as ``e = C k_rays / √n``;
+  ``n_rays = (C k_rays / tol)²`` clipped to [1e4, 4e6].
+* **Layers.** Soft layers interpolate the blur between layer centres; the error grows with the
+  step of the blur diameter between neighbouring layers measured in pixels,
+  ``s = ΔD · p / pixel`` (p the pupil diameter in m, pixel in rad), as ``e = C k_layers s²``;
+  ``ΔD = (pixel / p) √(tol / (C k_layers))``, and never more layers than the dioptric range of the
+  scene needs (one layer for a flat scene).
+
+``k_rays`` and ``k_layers`` were calibrated on the room scene by ``experiments/pareto.py``
+(render stage; the chart shows where the auto choices land against the Pareto front).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+
+import jax
+import numpy as np
+
+from .eye import Eye
+from .layers import vergence_D
+from .ospsf import ACUITY_20_20_RAD
+from .psf import ARCMIN_IN_MRAD, psf_stack
+
+__all__ = ["AutoSettings", "choose_settings", "K_RAYS", "K_LAYERS"]
+
+log = logging.getLogger(__name__)
+
+K_RAYS = 0.05  # RMS render error × √n_rays / contrast (stratified histogram PSFs), see experiments/pareto.py
+K_LAYERS = 0.002  # RMS render error / contrast per (blur-diameter step in pixels)², soft layers
+MIN_RAYS, MAX_RAYS = 10_000, 4_000_000
+
+
+@dataclasses.dataclass(frozen=True)
+class AutoSettings:
+    """What ``auto`` chose, why, and the error it predicts (relative to the image contrast)."""
+
+    psf_method: str
+    n_rays: int | None
+    layer_spacing_D: float
+    n_layers: int
+    tolerance: float
+    predicted_error: dict
+    reasons: tuple[str, ...]
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _diffraction_error(eye: Eye, defocus_D: float, pixel_arcmin: float, key, luminance) -> tuple[float, float] | None:
+    """(RMS error of (h_geo − h_wave) * luminance, TV distance) at one defocus; None if unsampleable."""
+    common = dict(pixel_arcmin=pixel_arcmin, frame="subject", on_clip="ignore")
+    try:
+        wave = psf_stack(eye, [defocus_D], method="wave", **common)
+    except ValueError:  # too steep for wave optics within MAX_PUPIL_SAMPLES
+        return None
+    size = int(wave.psfs.shape[-1])
+    geo = psf_stack(eye, [defocus_D], method="histogram", size=size, n_rays=250_000, key=key, noise_tolerance=1.0,
+                    **common)
+    diff = np.asarray(geo.psfs[0], np.float64) - np.asarray(wave.psfs[0], np.float64)
+    tv = float(0.5 * np.abs(diff).sum())
+    if luminance is None:
+        return float("nan"), tv
+    h, w = luminance.shape
+    fh, fw = h + size, w + size
+    blurred = np.fft.irfft2(np.fft.rfft2(luminance, (fh, fw)) * np.fft.rfft2(diff, (fh, fw)), (fh, fw))
+    pad = size // 2
+    inner = blurred[pad:pad + h, pad:pad + w]
+    if h > 4 * size and w > 4 * size:  # away from the frame's zero padding
+        inner = inner[size:-size, size:-size]
+    return float(np.sqrt(np.mean(inner**2))), tv
+
+
+def choose_settings(eye: Eye, depth_m, *, fov_deg: float, width_px: int, focus_m: float = math.inf,
+                    tolerance: float = 0.005, contrast: float = 1.0, psf_method: str = "auto",
+                    n_rays: int | str | None = "auto", layer_spacing_D: float | str | None = "auto",
+                    differentiable: bool = False, max_layers: int = 24, key=None, image=None) -> AutoSettings:
+    """Pick the ``"auto"`` knobs (others are kept as given) so the predicted error stays ≤ ``tolerance``.
+
+    ``tolerance`` is the RMS render error relative to ``contrast`` (the image's max − min; taken from
+    ``image`` [H, W, C] linear when given, which also makes the diffraction estimate a direct
+    convolution instead of a bound); the three error sources share the budget in quadrature. Returns :class:`AutoSettings` and
+    logs the choice (logger ``vrr_jax.auto``).
+    """
+    if not (tolerance > 0):
+        raise ValueError(f"tolerance must be positive, got {tolerance}")
+    key = jax.random.key(0) if key is None else key
+    budget = tolerance / math.sqrt(3.0)
+    luminance = None
+    if image is not None:
+        img = np.asarray(image, np.float64)
+        luminance = img.mean(axis=-1) if img.ndim == 3 else img
+        contrast = float(img.max() - img.min())
+    c = max(float(contrast), 1e-12)
+    vergence = vergence_D(depth_m)
+    v_min, v_max = float(vergence.min()), float(vergence.max())
+    pixel_arcmin = 60.0 * fov_deg / width_px
+    pixel_rad = pixel_arcmin * ARCMIN_IN_MRAD * 1e-3
+    pupil_m = eye.pupil_diameter_mm * 1e-3
+    reasons, predicted = [], {}
+
+    # Layers.
+    if layer_spacing_D == "auto":
+        spacing = pixel_rad / pupil_m * math.sqrt(budget / (c * K_LAYERS))
+        spacing = max(spacing, 0.25 * ACUITY_20_20_RAD / pupil_m)  # no finer than a quarter of the θ/p default
+        n_layers = 1 if v_max - v_min < 1e-12 else int(math.floor((v_max - v_min) / spacing)) + 2
+        if n_layers > max_layers:
+            spacing = (v_max - v_min) / (max_layers - 1)
+            n_layers = max_layers
+            reasons.append(f"layers: capped at max_layers={max_layers}")
+        reasons.append(f"layers: {n_layers} at {spacing:.3f} D (blur-diameter step "
+                       f"{spacing * pupil_m / pixel_rad:.2f} px)")
+    else:
+        spacing = float(layer_spacing_D) if layer_spacing_D is not None else ACUITY_20_20_RAD / pupil_m
+        n_layers = 1 if v_max - v_min < 1e-12 else int(math.floor((v_max - v_min) / spacing)) + 2
+    predicted["layers"] = 0.0 if n_layers == 1 else c * K_LAYERS * (spacing * pupil_m / pixel_rad) ** 2
+
+    # PSF method: diffraction at the layer nearest focus.
+    method = psf_method
+    if psf_method == "auto":
+        defocus = 1.0 / focus_m - np.clip(1.0 / focus_m, v_min, v_max)  # 0 if focus lies inside the scene
+        found = _diffraction_error(eye, float(defocus), pixel_arcmin, key, luminance)
+        rays = "splat" if differentiable else "histogram"
+        if found is None:
+            method = rays
+            reasons.append("psf: wavefront too steep for wave optics; rays (diffraction not modelled)")
+        else:
+            rms, tv = found
+            error = rms if np.isfinite(rms) else c * tv
+            method = rays if error <= budget else "wave"
+            predicted["diffraction"] = 0.0 if method == "wave" else error
+            reasons.append(f"psf: {method} (rays would miss diffraction by {error / c:.4f} of the contrast at "
+                           f"{defocus:+.2f} D, TV {tv:.4f}; budget {budget / c:.4f})")
+    predicted.setdefault("diffraction", 0.0 if method == "wave" else float("nan"))
+
+    # Rays.
+    chosen_rays = n_rays
+    if method == "wave":
+        chosen_rays = None
+        predicted["rays"] = 0.0
+    elif n_rays == "auto":
+        chosen_rays = int(min(MAX_RAYS, max(MIN_RAYS, math.ceil((c * K_RAYS / budget) ** 2))))
+        reasons.append(f"rays: {chosen_rays}")
+        predicted["rays"] = c * K_RAYS / math.sqrt(chosen_rays)
+    else:
+        predicted["rays"] = c * K_RAYS / math.sqrt(chosen_rays or 1_000_000)
+    known = [v for v in predicted.values() if np.isfinite(v)]
+    predicted["total"] = float(math.sqrt(sum(v * v for v in known)))
+    settings = AutoSettings(method, chosen_rays, float(spacing), int(n_layers), float(tolerance),
+                            {k: float(v) for k, v in predicted.items()}, tuple(reasons))
+    log.info("auto settings: %s; predicted error %.4g", "; ".join(reasons), predicted["total"])
+    return settings

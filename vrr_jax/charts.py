@@ -1,0 +1,72 @@
+"""Charts a run writes next to its images (matplotlib, Agg backend): contact sheets, PSF stacks, fits."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["contact_sheet", "psf_chart", "fit_chart"]
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def contact_sheet(path: str | Path, images, labels, *, title: str = "", ncols: int | None = None) -> Path:
+    """Linear images in a grid (sRGB-encoded for display), one label each."""
+    from .io import linear_to_srgb
+
+    plt = _plt()
+    n = len(images)
+    ncols = ncols or min(n, 5)
+    nrows = -(-n // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(2.8 * ncols, 2.5 * nrows), constrained_layout=True, squeeze=False)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, img, label in zip(axes.ravel(), images, labels):
+        ax.imshow(linear_to_srgb(np.clip(np.asarray(img), 0.0, 1.0)))
+        ax.set_title(label, fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
+def psf_chart(path: str | Path, psfs, defocus_D, pixel_arcmin: float, *, max_panels: int = 8) -> Path:
+    """The depth PSFs (square-root stretch), each titled with its defocus; at most ``max_panels``."""
+    plt = _plt()
+    psfs = np.asarray(psfs)
+    idx = np.unique(np.linspace(0, len(psfs) - 1, min(max_panels, len(psfs))).round().astype(int))
+    fig, axes = plt.subplots(1, len(idx), figsize=(2.2 * len(idx), 2.4), constrained_layout=True, squeeze=False)
+    half = psfs.shape[-1] * pixel_arcmin / 2
+    for ax, k in zip(axes[0], idx):
+        ax.imshow(np.sqrt(psfs[k]), cmap="magma", extent=(-half, half, half, -half))
+        ax.set_title(f"{float(np.asarray(defocus_D)[k]):+.2f} D", fontsize=8)
+        ax.set_xlabel("arcmin", fontsize=7)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
+def fit_chart(path: str | Path, names, fitted_um, standard_error_um, truth_um=None) -> Path:
+    """Fitted coefficients with 2σ error bars (and the truth when known)."""
+    plt = _plt()
+    x = np.arange(len(names))
+    fig, ax = plt.subplots(figsize=(1.0 + 0.6 * len(names), 3.2), constrained_layout=True)
+    ax.errorbar(x, fitted_um, yerr=2 * np.asarray(standard_error_um), fmt="o", capsize=3, label="fit ± 2σ")
+    if truth_um is not None:
+        ax.plot(x, truth_um, "kx", label="truth")
+    ax.axhline(0, color="gray", lw=0.5)
+    ax.set_xticks(x, names, fontsize=8)
+    ax.set_ylabel("µm")
+    ax.legend(fontsize=7)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
