@@ -1,12 +1,13 @@
 """Speed vs accuracy: one Pareto chart per stage (PSF, render, inverse fit), with the auto choices.
 
 * **PSF** — lasik-post eye, 6 mm pupil, 11 depths over ±1 D, 1-arcmin pixels. Error: mean total-
-  variation distance (fraction of PSF energy misplaced) against (a) converged wave optics (512²
-  pupil samples, 8× oversampling: the physics, diffraction included) and (b) converged rays
+  variation distance (fraction of PSF energy misplaced) against (a) converged wave optics (
+  768² pupil samples, 8× oversampling: the physics, diffraction included) and (b) converged rays
   (histogram, 16·10⁶ rays: the geometric limit). Knobs: method, n_rays, pupil samples /
   oversampling, float32 / float64.
-* **Render** — room scene 120×160 at 2 arcmin, lasik-post eye focused at 1.5 m. Error: RMS
-  difference / contrast against a converged render (4·10⁶ rays, layers 4× finer than θ/p, float64).
+* **Render** — the room's textures on a slanted depth ramp 0.4 → 6 m (every vergence present, so
+  the layer count matters), 240×320 at 2 arcmin, lasik-post eye focused at 1.5 m. Error: RMS
+  difference / contrast against a converged render (4·10⁶ rays, layers 2× finer than θ/p).
   Knobs: n_rays, layer spacing, float32 / float64; ``auto`` (rays and layers) at four tolerances
   — the points should sit on or near the front. The same data calibrate ``vrr_jax.auto``'s
   ``K_RAYS`` and ``K_LAYERS``.
@@ -19,9 +20,11 @@ Writes ``results/pareto_{psf,render,inverse}.csv``, ``results/pareto.png`` and
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import pathlib
+import sys
 import time
 import warnings
 
@@ -63,14 +66,14 @@ def psf_stage(x64: bool):
     eye = vrr.preset("lasik-post")
     defocus = np.linspace(-1.0, 1.0, 11)
     common = dict(pixel_arcmin=1.0, frame="subject", on_clip="ignore", noise_tolerance=1.0)
-    wave_ref = psf_stack(eye, defocus, method="wave", pupil_samples=512, oversample=8, **common)
+    wave_ref = psf_stack(eye, defocus, method="wave", pupil_samples=768, oversample=8, **common)
     size = int(wave_ref.psfs.shape[-1])
     ray_ref = psf_stack(eye, defocus, method="histogram", n_rays=16_000_000, size=size, key=KEY, **common)
     rows = []
     precision = "float64" if x64 else "float32"
     settings = [("histogram", dict(n_rays=n)) for n in (1_000, 10_000, 100_000, 1_000_000, 4_000_000)]
     settings += [("splat", dict(n_rays=n)) for n in (1_000, 10_000, 100_000)]
-    settings += [("wave", dict(pupil_samples=p, oversample=o)) for p in (256, 512) for o in (1, 2, 4)]
+    settings += [("wave", dict(pupil_samples=p, oversample=o)) for p in (352, 512) for o in (1, 2, 4)]
     for method, opts in settings:
         def run(method=method, opts=opts):
             return psf_stack(eye, defocus, method=method, size=size, key=KEY, **opts, **common).psfs
@@ -83,12 +86,13 @@ def psf_stage(x64: bool):
 
 
 def render_stage(x64: bool, reference=None):
-    s = room(shape=(120, 160), fov_deg=160 * 2.0 / 60)
-    image, depth = s.flatten()
+    s = room(shape=(240, 320), fov_deg=320 * 2.0 / 60)
+    image, _ = s.flatten()
+    depth = np.broadcast_to(1.0 / np.linspace(1 / 0.4, 1 / 6.0, 240)[:, None], (240, 320)).copy()  # a ramp
     eye = vrr.preset("lasik-post")
-    base = dict(fov_deg=s.fov_deg, focus_m=1.5, key=KEY, on_clip="ignore", noise_tolerance=1.0, max_layers=96)
+    base = dict(fov_deg=s.fov_deg, focus_m=1.5, key=KEY, on_clip="ignore", noise_tolerance=1.0, max_layers=100)
     if reference is None:
-        reference = np.asarray(render_layers(image, depth, eye, n_rays=4_000_000, layer_spacing_D=THETA_P / 4,
+        reference = np.asarray(render_layers(image, depth, eye, n_rays=4_000_000, layer_spacing_D=THETA_P / 2,
                                              **base)[0], np.float64)
     contrast = float(image.max() - image.min())
     precision = "float64" if x64 else "float32"
@@ -152,31 +156,49 @@ def inverse_stage():
 
 
 def calibrate(render_rows):
-    """K_RAYS from the finest-layer points, K_LAYERS from the most-ray points (vrr_jax.auto's models)."""
+    """K_RAYS (e·n^¾) from the finest-layer points, K_LAYERS (e/s^1.5) from the most-ray points."""
     grid = [r for r in render_rows if r["kind"] == "grid" and r["precision"] == "float32"]
     pixel_rad = 2.0 / 60 * math.pi / 180
     fine = min(r["layer_spacing_D"] for r in grid)
-    k_rays = [r["error"] * math.sqrt(r["n_rays"]) for r in grid if r["layer_spacing_D"] == fine]
+    k_rays = [r["error"] * r["n_rays"] ** 0.75 for r in grid if r["layer_spacing_D"] == fine]
     most = max(r["n_rays"] for r in grid)
-    k_layers = [r["error"] / (r["layer_spacing_D"] * 6e-3 / pixel_rad) ** 2 for r in grid
+    k_layers = [r["error"] / (r["layer_spacing_D"] * 6e-3 / pixel_rad) ** 1.5 for r in grid
                 if r["n_rays"] == most and r["layer_spacing_D"] > fine]
     return {"K_RAYS (max over n_rays)": max(k_rays), "K_LAYERS (max over spacings)": max(k_layers)}
 
 
+def read_csv(path):
+    def value(v):
+        try:
+            return float(v) if v not in ("",) else ""
+        except ValueError:
+            return v
+
+    with path.open() as fh:
+        return [{k: value(v) for k, v in r.items()} for r in csv.DictReader(fh)]
+
+
 def main():
     warnings.simplefilter("ignore", UserWarning)
-    psf_rows = psf_stage(False)
-    render_rows, reference = render_stage(False)
-    inverse_rows = inverse_stage()
-    jax.config.update("jax_enable_x64", True)
-    psf_rows += psf_stage(True)
-    render_rows += render_stage(True, reference)[0]
-    jax.config.update("jax_enable_x64", False)
-    write_csv(RESULTS / "pareto_psf.csv", psf_rows)
-    keys = list(dict.fromkeys(k for r in render_rows for k in r))
-    render_table = [{k: r.get(k, "") for k in keys} for r in render_rows]
-    write_csv(RESULTS / "pareto_render.csv", render_table)
-    write_csv(RESULTS / "pareto_inverse.csv", inverse_rows)
+    only = set(sys.argv[1:]) or {"psf", "render", "inverse"}  # stages to (re)run; the others are read back
+    if "psf" in only:
+        psf_rows = psf_stage(False)
+        jax.config.update("jax_enable_x64", True)
+        psf_rows += psf_stage(True)
+        jax.config.update("jax_enable_x64", False)
+        write_csv(RESULTS / "pareto_psf.csv", psf_rows)
+    if "render" in only:
+        render_rows, reference = render_stage(False)
+        jax.config.update("jax_enable_x64", True)
+        render_rows += render_stage(True, reference)[0]
+        jax.config.update("jax_enable_x64", False)
+        keys = list(dict.fromkeys(k for r in render_rows for k in r))
+        write_csv(RESULTS / "pareto_render.csv", [{k: r.get(k, "") for k in keys} for r in render_rows])
+    if "inverse" in only:
+        write_csv(RESULTS / "pareto_inverse.csv", inverse_stage())
+    psf_rows = read_csv(RESULTS / "pareto_psf.csv")
+    render_table = render_rows = read_csv(RESULTS / "pareto_render.csv")
+    inverse_rows = read_csv(RESULTS / "pareto_inverse.csv")
     cal = calibrate(render_rows)
     print(cal)
 
@@ -212,14 +234,14 @@ def main():
             ax.loglog(r["seconds"], r["error"], "*", ms=13, color="C3")
             ax.annotate(r["setting"].replace("auto ", ""), (r["seconds"], r["error"]), fontsize=7)
     ax.plot([], [], "*", color="C3", ms=10, label="auto (tolerance)")
-    ax.set(xlabel="wall time (s), 120x160 frame", ylabel="RMS error / contrast vs converged render", title="render")
+    ax.set(xlabel="wall time (s), 240x320 frame", ylabel="RMS error / contrast vs converged render", title="render")
     ax.legend(fontsize=7)
     ax = axes[2]
     for size, c in (("48x64", "C0"), ("96x128", "C2")):
         sel = [r for r in inverse_rows if r["size"] == size]
         ax.loglog([r["seconds"] for r in sel], [r["error_um"] for r in sel], "o-", color=c, label=size)
         for r in sel:
-            ax.annotate(f"{r['n_rays']}", (r["seconds"], r["error_um"]), fontsize=7)
+            ax.annotate(f"{int(r['n_rays'])}", (r["seconds"], r["error_um"]), fontsize=7)
     ax.set(xlabel="wall time per fit (s, after compilation)", ylabel="coefficient RMS error (µm)",
            title="inverse fit (labels: n_rays)")
     ax.legend(fontsize=7)

@@ -90,7 +90,7 @@ def main():
         res, msg = reported(lambda n=n: render_layers(image, slope, eye, max_layers=n, **kw))
         err = float(np.sqrt(np.mean((np.asarray(res[0]) - conv) ** 2)) / float(image.max() - image.min()))
         rows.append(dict(case="too few layers", setting=f"max_layers={n}, slanted 0.4-6 m", damage=f"RMS {err:.4f}",
-                         reported=msg, test="test_render::test_too_few_layers_warn"))
+                         reported=msg, test="test_auto::test_too_few_layers_warn"))
     # 5. ill-conditioned slope fits: a coarse 1.2 mm lattice (few lenslets) at rising n_max
     for pitch, n_max in ((1.2, 3), (1.2, 6), (0.4, 8)):
         arr = LensletArray(pitch_mm=pitch)

@@ -63,7 +63,7 @@ def test_unions_accept_auto_and_name_bad_values():
     cfg = load_config({"optics": {"psf_method": "auto", "n_rays": "auto"}, "rendering": {"layer_spacing_D": "auto"}})
     assert cfg.optics.n_rays == "auto" and cfg.rendering.layer_spacing_D == "auto"
     assert load_config({"optics": {"n_rays": 5000}}).optics.n_rays == 5000
-    with pytest.raises(ConfigError, match="optics.n_rays: expected an integer or expected 'auto'"):
+    with pytest.raises(ConfigError, match="optics.n_rays: expected an integer or 'auto', got 'lots'"):
         load_config({"optics": {"n_rays": "lots"}})
 
 

@@ -10,16 +10,18 @@ The tolerance is an RMS error of the rendered linear image, relative to the imag
   h_wave|``, since both PSFs sum to one). Within the budget, rays (histogram, or splat when
   ``differentiable``) are enough; otherwise wave optics, or — when the wavefront is too steep to
   sample — rays, with the reason logged.
-* **Rays.** The RMS render error of stratified histogram PSFs falls as ``e = C k_rays / √n``;
-  ``n_rays = (C k_rays / tol)²`` clipped to [1e4, 4e6].
+* **Rays.** The RMS render error of stratified (jittered) histogram PSFs falls as
+  ``e = C k_rays n^(−3/4)`` — faster than the i.i.d. ``n^(−1/2)``, measured over 10⁴–10⁶ rays;
+  ``n_rays = (C k_rays / tol)^(4/3)`` clipped to [1e4, 4e6].
 * **Layers.** Soft layers interpolate the blur between layer centres; the error grows with the
   step of the blur diameter between neighbouring layers measured in pixels,
-  ``s = ΔD · p / pixel`` (p the pupil diameter in m, pixel in rad), as ``e = C k_layers s²``;
-  ``ΔD = (pixel / p) √(tol / (C k_layers))``, and never more layers than the dioptric range of the
-  scene needs (one layer for a flat scene).
+  ``s = ΔD · p / pixel`` (p the pupil diameter in m, pixel in rad), as ``e = C k_layers s^(3/2)``
+  (measured over s = 0.5–4); ``ΔD = (pixel / p) (tol / (C k_layers))^(2/3)``, and never more layers
+  than the dioptric range of the scene needs (one layer for a flat scene).
 
-``k_rays`` and ``k_layers`` were calibrated on the room scene by ``experiments/pareto.py``
-(render stage; the chart shows where the auto choices land against the Pareto front).
+``k_rays`` and ``k_layers`` are the largest ratios measured by ``experiments/pareto.py`` (render
+stage: the room's textures on a 0.4–6 m depth ramp, 2′ pixels, lasik-post eye); the chart shows
+where the auto choices land against that stage's Pareto front.
 """
 
 from __future__ import annotations
@@ -40,8 +42,8 @@ __all__ = ["AutoSettings", "choose_settings", "K_RAYS", "K_LAYERS"]
 
 log = logging.getLogger(__name__)
 
-K_RAYS = 0.05  # RMS render error × √n_rays / contrast (stratified histogram PSFs), see experiments/pareto.py
-K_LAYERS = 0.002  # RMS render error / contrast per (blur-diameter step in pixels)², soft layers
+K_RAYS = 0.16  # RMS render error × n_rays^(3/4) / contrast (stratified histogram PSFs), experiments/pareto.py
+K_LAYERS = 3.0e-4  # RMS render error / contrast per (blur-diameter step in pixels)^(3/2), soft layers
 MIN_RAYS, MAX_RAYS = 10_000, 4_000_000
 
 
@@ -115,7 +117,7 @@ def choose_settings(eye: Eye, depth_m, *, fov_deg: float, width_px: int, focus_m
 
     # Layers.
     if layer_spacing_D == "auto":
-        spacing = pixel_rad / pupil_m * math.sqrt(budget / (c * K_LAYERS))
+        spacing = pixel_rad / pupil_m * (budget / (c * K_LAYERS)) ** (2 / 3)
         spacing = max(spacing, 0.25 * ACUITY_20_20_RAD / pupil_m)  # no finer than a quarter of the θ/p default
         n_layers = 1 if v_max - v_min < 1e-12 else int(math.floor((v_max - v_min) / spacing)) + 2
         if n_layers > max_layers:
@@ -127,7 +129,7 @@ def choose_settings(eye: Eye, depth_m, *, fov_deg: float, width_px: int, focus_m
     else:
         spacing = float(layer_spacing_D) if layer_spacing_D is not None else ACUITY_20_20_RAD / pupil_m
         n_layers = 1 if v_max - v_min < 1e-12 else int(math.floor((v_max - v_min) / spacing)) + 2
-    predicted["layers"] = 0.0 if n_layers == 1 else c * K_LAYERS * (spacing * pupil_m / pixel_rad) ** 2
+    predicted["layers"] = 0.0 if n_layers == 1 else c * K_LAYERS * (spacing * pupil_m / pixel_rad) ** 1.5
 
     # PSF method: diffraction at the layer nearest focus.
     method = psf_method
@@ -153,11 +155,11 @@ def choose_settings(eye: Eye, depth_m, *, fov_deg: float, width_px: int, focus_m
         chosen_rays = None
         predicted["rays"] = 0.0
     elif n_rays == "auto":
-        chosen_rays = int(min(MAX_RAYS, max(MIN_RAYS, math.ceil((c * K_RAYS / budget) ** 2))))
+        chosen_rays = int(min(MAX_RAYS, max(MIN_RAYS, math.ceil((c * K_RAYS / budget) ** (4 / 3)))))
         reasons.append(f"rays: {chosen_rays}")
-        predicted["rays"] = c * K_RAYS / math.sqrt(chosen_rays)
+        predicted["rays"] = c * K_RAYS * chosen_rays ** -0.75
     else:
-        predicted["rays"] = c * K_RAYS / math.sqrt(chosen_rays or 1_000_000)
+        predicted["rays"] = c * K_RAYS * (chosen_rays or 1_000_000) ** -0.75
     known = [v for v in predicted.values() if np.isfinite(v)]
     predicted["total"] = float(math.sqrt(sum(v * v for v in known)))
     settings = AutoSettings(method, chosen_rays, float(spacing), int(n_layers), float(tolerance),

@@ -130,8 +130,8 @@ def _coerce(value: Any, kind: Any, path: str) -> Any:
             try:
                 return _coerce(value, option, path)
             except ConfigError as err:
-                errors.append(str(err).split(": ", 1)[-1])
-        raise ConfigError(f"{path}: " + " or ".join(errors))
+                errors.append(str(err).split(": ", 1)[-1].split(", got ")[0].removeprefix("expected "))
+        raise ConfigError(f"{path}: expected " + " or ".join(errors) + f", got {value!r}")
     if kind is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{path}: expected true/false, got {value!r}")
