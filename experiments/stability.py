@@ -92,7 +92,7 @@ def main():
         rows.append(dict(case="too few layers", setting=f"max_layers={n}, slanted 0.4-6 m", damage=f"RMS {err:.4f}",
                          reported=msg, test="test_auto::test_too_few_layers_warn"))
     # 5. ill-conditioned slope fits: a coarse 1.2 mm lattice (few lenslets) at rising n_max
-    for pitch, n_max in ((1.2, 3), (1.2, 6), (0.4, 8)):
+    for pitch, n_max in ((1.2, 3), (0.6, 4), (0.6, 10), (0.4, 8)):
         arr = LensletArray(pitch_mm=pitch)
         geometry = dict(pixel_size_um=10.0, lenslet_pitch_mm=pitch, focal_length_mm=24.0, pupil_diameter_mm=6.0)
         ref_img = simulate_spots(vrr.preset("aberration-free"), arr, illuminated_diameter_mm=arr.sensor_size_mm)
@@ -115,8 +115,9 @@ def main():
     fit, msg = reported(lambda: fit_image(sharp, flat, obs, fov_deg=small.fov_deg, focus_m=1.5, pupil_diameter_mm=6.0,
                                           n_max=2, key=KEY, psf_size=41))
     rows.append(dict(case="single-depth inverse fit", setting="one plane at 0.8 m",
-                     damage=f"ambiguous={fit.ambiguous}; solutions c4 = {fit.zernike_um[4]:+.3f} / "
-                            f"{fit.alternatives[0].zernike_um[4]:+.3f} µm (truth +0.25)",
+                     damage=f"ambiguous={fit.ambiguous}; {1 + len(fit.alternatives)} minima, (c3, c4, c5) = " + "; ".join(
+                         "(" + ", ".join(f"{v:+.2f}" for v in f.zernike_um[3:6]) + ")" for f in (fit, *fit.alternatives))
+                     + " (truth (+0.15, +0.25, -0.20))",
                      reported=msg, test="test_inverse::test_single_depth_twin_is_reported"))
     # 7. extreme aberrations: keratoconus
     kc = vrr.preset("keratoconus")
@@ -129,8 +130,8 @@ def main():
                      damage=f"{meas_kc.n_lenslets} lenslets kept, {len(meas_kc.excluded)} excluded",
                      reported=(msg + " | " + msg_fit).replace("(nothing) | ", ""),
                      test="test_shack_hartmann::test_spots_beyond_dynamic_range_are_excluded_and_the_fit_warns"))
-    _, msg = reported(lambda: psf_stack(kc, [3.0], pixel_arcmin=0.2, method="wave", size=801))
-    rows.append(dict(case="keratoconus: wave optics", setting="3 D defocus, 0.2' px", damage="-", reported=msg,
+    _, msg = reported(lambda: psf_stack(kc, [12.0], pixel_arcmin=2.0, size=45, method="wave", on_clip="ignore"))
+    rows.append(dict(case="keratoconus: wave optics", setting="+12 D layer, 2' px", damage="-", reported=msg,
                      test="test_psf_failures::test_wavefront_too_steep_for_the_wave_sampling_raises"))
     st, msg = reported(lambda: psf_stack(kc, [0.0], pixel_arcmin=1.0, method="histogram", n_rays=1_000_000, key=KEY))
     rows.append(dict(case="keratoconus: rays", setting="auto grid", damage=f"grid {st.psfs.shape[-1]} px, "
