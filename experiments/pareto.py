@@ -180,7 +180,7 @@ def read_csv(path):
 
 def main():
     warnings.simplefilter("ignore", UserWarning)
-    only = set(sys.argv[1:]) or {"psf", "render", "inverse"}  # stages to (re)run; the others are read back
+    only = set(sys.argv[1:]) or {"psf", "render", "inverse"}  # stages to (re)run ("charts": none); others read back
     if "psf" in only:
         psf_rows = psf_stage(False)
         jax.config.update("jax_enable_x64", True)
@@ -248,7 +248,8 @@ def main():
     fig.suptitle(f"speed vs accuracy — {machine()}", fontsize=8)
     fig.savefig(RESULTS / "pareto.png", dpi=110)
 
-    fmt = {"seconds": ".4f", "error_vs_wave": ".4f", "error_vs_rays": ".4f", "error": ".4f", "error_um": ".4f",
+    fmt = {"seconds": ".4f", "error_vs_wave": ".4f", "error_vs_rays": ".4f", "error": ".2e", "error_um": ".4f",
+           "n_rays": ".0f", "layers": ".0f",
            "layer_spacing_D": ".3f", "first_fit_with_compile_s": ".1f", "predicted_error": ".4f"}
     md = [f"Machine: {machine()}", "", "### PSF", markdown_table(psf_rows, fmt), "", "### Render",
           markdown_table(render_table, fmt), "",
