@@ -58,6 +58,10 @@ def test_render_command_reads_exr_and_writes_png(tmp_path, capsys):
     seen = io.read_image(out)
     assert seen.shape == (48, 64, 3) and 0 < seen.mean() < 1
     assert "layers" in capsys.readouterr().out
+    assert main(["render", "--image", str(exr), "--eye", "lasik-post", "--fov-deg", str(scene.fov_deg),
+                 "--focus-m", "1.5", "--psf-method", "auto", "--n-rays", "auto", "--layer-spacing-d", "auto",
+                 "-o", str(out)]) == 0
+    assert "auto: layers" in capsys.readouterr().out
     io.write_exr(tmp_path / "flat.exr", image)
     assert main(["render", "--image", str(tmp_path / "flat.exr"), "--eye", "keratoconus", "--fov-deg", "3",
                  "-o", str(out)]) == 2

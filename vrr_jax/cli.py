@@ -77,6 +77,24 @@ def _cmd_simulate_spots(args) -> int:
     return 0
 
 
+def _int_or_auto(value, flag):
+    if value is None or value == "auto":
+        return value
+    try:
+        return int(value)
+    except ValueError:
+        raise SystemExit(f"{flag}: expected an integer or 'auto', got {value!r}") from None
+
+
+def _float_or_auto(value, flag):
+    if value is None or value == "auto":
+        return value
+    try:
+        return float(value)
+    except ValueError:
+        raise SystemExit(f"{flag}: expected a number or 'auto', got {value!r}") from None
+
+
 def _cmd_render(args) -> int:
     from . import io
     from .render import render_layers
@@ -85,7 +103,10 @@ def _cmd_render(args) -> int:
     image, depth = io.read_rgbd(args.image, args.depth, depth_scale_m=args.depth_scale_m)
     out, info = render_layers(image, depth, eye, fov_deg=args.fov_deg, focus_m=args.focus_m, psf_method=args.psf_method,
                               pupil_diameter_mm=args.pupil_diameter_mm, max_layers=args.max_layers,
-                              n_rays=args.n_rays, progress=True)
+                              n_rays=_int_or_auto(args.n_rays, "--n-rays"), tolerance=args.tolerance,
+                              layer_spacing_D=_float_or_auto(args.layer_spacing_d, "--layer-spacing-d"), progress=True)
+    if info.auto is not None:
+        print("auto: " + "; ".join(info.auto.reasons) + f"; predicted error {info.auto.predicted_error['total']:.4f}")
     out = np.asarray(out)
     if args.output.lower().endswith(".exr"):
         io.write_exr(args.output, out, depth)
@@ -214,10 +235,12 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--eye", required=True, help="eye JSON file or preset name")
     r.add_argument("--fov-deg", type=float, required=True, help="horizontal field of view of the image")
     r.add_argument("--focus-m", type=float, default=float("inf"), help="where the eye is focused (default: infinity)")
-    r.add_argument("--psf-method", default="histogram", choices=["histogram", "splat", "wave"])
+    r.add_argument("--psf-method", default="histogram", choices=["histogram", "splat", "wave", "auto"])
     r.add_argument("--pupil-diameter-mm", type=float, help="smaller than measured is fine; larger is refused")
     r.add_argument("--max-layers", type=int, default=24)
-    r.add_argument("--n-rays", type=int)
+    r.add_argument("--layer-spacing-d", help="layer spacing in diopters, or 'auto' (default θ/p)")
+    r.add_argument("--n-rays", help="rays per PSF, or 'auto'")
+    r.add_argument("--tolerance", type=float, default=0.005, help="auto: RMS error relative to the contrast")
     r.add_argument("-o", "--output", required=True, help=".png (sRGB) or .exr (linear, with Z)")
     r.set_defaults(func=_cmd_render)
 
