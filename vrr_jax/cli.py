@@ -77,22 +77,15 @@ def _cmd_simulate_spots(args) -> int:
     return 0
 
 
-def _int_or_auto(value, flag):
+def _number_or_auto(value, kind, flag):
+    """``"auto"``, None, or ``kind(value)`` — with an error that names the flag."""
     if value is None or value == "auto":
         return value
     try:
-        return int(value)
+        return kind(value)
     except ValueError:
-        raise SystemExit(f"{flag}: expected an integer or 'auto', got {value!r}") from None
-
-
-def _float_or_auto(value, flag):
-    if value is None or value == "auto":
-        return value
-    try:
-        return float(value)
-    except ValueError:
-        raise SystemExit(f"{flag}: expected a number or 'auto', got {value!r}") from None
+        raise SystemExit(f"{flag}: expected {'an integer' if kind is int else 'a number'} or 'auto', "
+                         f"got {value!r}") from None
 
 
 def _cmd_render(args) -> int:
@@ -103,8 +96,8 @@ def _cmd_render(args) -> int:
     image, depth = io.read_rgbd(args.image, args.depth, depth_scale_m=args.depth_scale_m)
     out, info = render_layers(image, depth, eye, fov_deg=args.fov_deg, focus_m=args.focus_m, psf_method=args.psf_method,
                               pupil_diameter_mm=args.pupil_diameter_mm, max_layers=args.max_layers,
-                              n_rays=_int_or_auto(args.n_rays, "--n-rays"), tolerance=args.tolerance,
-                              layer_spacing_D=_float_or_auto(args.layer_spacing_d, "--layer-spacing-d"), progress=True)
+                              n_rays=_number_or_auto(args.n_rays, int, "--n-rays"), tolerance=args.tolerance,
+                              layer_spacing_D=_number_or_auto(args.layer_spacing_d, float, "--layer-spacing-d"), progress=True)
     if info.auto is not None:
         print("auto: " + "; ".join(info.auto.reasons) + f"; predicted error {info.auto.predicted_error['total']:.4f}")
     out = np.asarray(out)
