@@ -4,7 +4,8 @@
   variation distance (fraction of PSF energy misplaced) against (a) converged wave optics (
   768² pupil samples, 8× oversampling: the physics, diffraction included) and (b) converged rays
   (histogram, 16·10⁶ rays: the geometric limit). Knobs: method, n_rays, pupil samples /
-  oversampling, float32 / float64.
+  oversampling, PSF grid size (energy beyond a small grid is lost and renormalized), float32 /
+  float64.
 * **Render** — the room's textures on a slanted depth ramp 0.4 → 6 m (every vergence present, so
   the layer count matters), 240×320 at 2 arcmin, lasik-post eye focused at 1.5 m. Error: RMS
   difference / contrast against a converged render (4·10⁶ rays, layers 2× finer than θ/p).
@@ -74,9 +75,13 @@ def psf_stage(x64: bool):
     settings = [("histogram", dict(n_rays=n)) for n in (1_000, 10_000, 100_000, 1_000_000, 4_000_000)]
     settings += [("splat", dict(n_rays=n)) for n in (1_000, 10_000, 100_000)]
     settings += [("wave", dict(pupil_samples=p, oversample=o)) for p in (352, 512) for o in (1, 2, 4)]
+    settings += [("histogram", dict(n_rays=1_000_000, size=g)) for g in (25, 41, 61)]  # grid size (reference: 97)
     for method, opts in settings:
         def run(method=method, opts=opts):
-            return psf_stack(eye, defocus, method=method, size=size, key=KEY, **opts, **common).psfs
+            grid = opts.get("size", size)
+            out = psf_stack(eye, defocus, method=method, key=KEY, **{"size": size, **opts}, **common).psfs
+            pad = (size - grid) // 2  # a smaller grid, centred in the reference's for comparison
+            return jnp.pad(out, ((0, 0), (pad, pad), (pad, pad)))
         seconds = best_time(run, repeats=3)
         psfs = run()
         rows.append(dict(stage="psf", method=method, precision=precision, setting=json.dumps(opts), seconds=seconds,
