@@ -103,3 +103,18 @@ def test_population_cohort_run(tmp_path):
     assert (root / "eye_002.png").exists() and (root / "contact_sheet.png").exists()
     with pytest.raises(ConfigError, match="population"):
         run_config(load_config({"name": "d", "output_dir": str(tmp_path), "eye": {"population_size": 3}}))
+
+
+def test_optics_pupil_and_wavelengths(tmp_path):
+    cfg = load_config({"name": "w", "output_dir": str(tmp_path), "eye": {"preset": "astigmatism"},
+                       "scene": {"name": "room", "downsample": 8},
+                       "optics": {"psf_method": "wave", "pupil_diameter_mm": 4.0, "wavelengths_nm": [480, 550, 630],
+                                  "spectral_weights": [0.3, 1.0, 0.6]}, "rendering": {"focus_m": 1.5}})
+    assert cfg.optics.wavelengths_nm == [480.0, 550.0, 630.0]
+    metrics = json.loads((run_config(cfg) / "metrics.json").read_text())
+    assert metrics["psf_method"] == "wave" and metrics["layer_spacing_D"] == pytest.approx(2.91e-4 / 4e-3, rel=0.3)
+    with pytest.raises(ConfigError, match=r"optics.wavelengths_nm\[1\]: expected a number"):
+        load_config({"optics": {"wavelengths_nm": [480, "green"]}})
+    with pytest.raises(ValueError, match="wavelengths_nm"):  # polychromatic needs wave optics: a clear error
+        run_config(load_config({"name": "h", "output_dir": str(tmp_path), "scene": {"name": "room", "downsample": 8},
+                                "optics": {"wavelengths_nm": [480, 630]}}))

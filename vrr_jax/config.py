@@ -12,7 +12,8 @@ sub-folder and collects one ``sweep.csv`` table.
     output_dir: runs
     eye: {preset: lasik-post}          # or {file: eye.json}, or {population: stats.json, population_size: 8}
     scene: {name: room, downsample: 1} # room | eye-chart | motorcycle | {file: in.exr} (+ depth, fov_deg)
-    optics: {psf_method: histogram, n_rays: 1000000, tolerance: 0.005}   # "auto" for psf_method / n_rays
+    optics: {psf_method: histogram, n_rays: 1000000, tolerance: 0.005}   # "auto" for psf_method / n_rays;
+                                       # pupil_diameter_mm, wavelengths_nm + spectral_weights (wave)
     rendering: {focus_m: 1.5, max_layers: 24, layer_spacing_D: null, soft_layers: true}  # spacing "auto"
     fitting: {enabled: false, n_max: 2, noise_level: 0.01}   # fit the eye back from the (noisy) render
     sampling: {n_steps: 0, n_walkers: 32, prior: null}       # emcee posterior of that fit
@@ -74,6 +75,9 @@ class OpticsConfig:
     n_rays: int | str | None = None  # or "auto"
     psf_size: int | None = None
     tolerance: float = 0.005  # for auto: RMS render error relative to the image contrast
+    pupil_diameter_mm: float | None = None  # render at a smaller pupil than the eye was measured over
+    wavelengths_nm: list[float] | None = None  # polychromatic (wave optics), relative to the eye's wavelength
+    spectral_weights: list[float] | None = None
 
 
 @dataclasses.dataclass
@@ -125,6 +129,8 @@ def _coerce(value: Any, kind: Any, path: str) -> Any:
         if value is None and type(None) in args:
             return None
         inner = [a for a in args if a is not type(None)]
+        if len(inner) == 1:  # Optional[X]: X's own message
+            return _coerce(value, inner[0], path)
         errors = []
         for option in inner:  # the first type that accepts the value
             try:
@@ -152,6 +158,10 @@ def _coerce(value: Any, kind: Any, path: str) -> Any:
         if not isinstance(value, str):
             raise ConfigError(f"{path}: expected a string, got {value!r}")
         return value
+    if origin is list:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{path}: expected a list, got {value!r}")
+        return [_coerce(v, args[0], f"{path}[{i}]") for i, v in enumerate(value)] if args else list(value)
     if origin is dict:
         if not isinstance(value, dict):
             raise ConfigError(f"{path}: expected a mapping, got {value!r}")
@@ -300,9 +310,13 @@ def _versions() -> dict:
 
 def _render_options(config: RunConfig) -> dict:
     r, o = config.rendering, config.optics
-    return dict(focus_m=r.focus_m, psf_method=o.psf_method, n_rays=o.n_rays, max_layers=r.max_layers,
-                layer_spacing_D=r.layer_spacing_D, soft_layers=r.soft_layers, normalize=r.normalize,
-                fill_hidden=r.fill_hidden, tolerance=o.tolerance, psf_size=o.psf_size)
+    out = dict(focus_m=r.focus_m, psf_method=o.psf_method, n_rays=o.n_rays, max_layers=r.max_layers,
+               layer_spacing_D=r.layer_spacing_D, soft_layers=r.soft_layers, normalize=r.normalize,
+               fill_hidden=r.fill_hidden, tolerance=o.tolerance, psf_size=o.psf_size,
+               pupil_diameter_mm=o.pupil_diameter_mm)
+    if o.wavelengths_nm is not None:
+        out.update(wavelengths_nm=o.wavelengths_nm, spectral_weights=o.spectral_weights)
+    return out
 
 
 def _run_cohort(config: RunConfig, folder: Path, image, depth, fov, eyes) -> tuple[dict, list]:
@@ -311,19 +325,22 @@ def _run_cohort(config: RunConfig, folder: Path, image, depth, fov, eyes) -> tup
 
     from . import charts, io
     from .cohort import render_cohort
-    from .psf import _max_ray_angle_mrad, _odd_size
+    from .psf import ARCMIN_IN_MRAD, _max_ray_angle_mrad, _odd_size
     from .render import plan_render
 
     opts = _render_options(config)
     if "auto" in (opts["psf_method"], opts["n_rays"], opts["layer_spacing_D"]):
         raise ConfigError("auto settings are chosen per eye; a population run needs explicit optics/rendering")
+    if opts.pop("pupil_diameter_mm") is not None:
+        raise ConfigError("optics.pupil_diameter_mm: population statistics hold for their own pupil; use the file "
+                          "for the pupil you want")
     size = opts.pop("psf_size")
     if size is None:  # one grid for all: the largest blur among the eyes
         setup = plan_render(depth, fov_deg=fov, width_px=image.shape[1], pupil_diameter_mm=eyes.pupil_diameter_mm,
                             focus_m=opts["focus_m"], layer_spacing_D=opts["layer_spacing_D"],
                             max_layers=opts["max_layers"])
         g = max(_max_ray_angle_mrad(eyes.with_zernike(z), setup.defocus_D) for z in eyes.zernike_um)
-        size = _odd_size(1.03 * g / (setup.pixel_arcmin * 0.290888) + 1.5)
+        size = _odd_size(1.03 * g / (setup.pixel_arcmin * ARCMIN_IN_MRAD) + 1.5)  # as psf_stack's size=None
     opts.pop("tolerance")
     t0 = time.perf_counter()
     outs = np.asarray(render_cohort(image, depth, eyes, fov_deg=fov, psf_size=size, key=jax.random.key(config.seed),
