@@ -143,7 +143,7 @@ class ImageFit:
 
     @property
     def standard_error_um(self) -> np.ndarray:
-        """1-σ Laplace errors of c_3 … c_{J-1} (µm)."""
+        """1-σ errors of c_3 … c_{J-1} (µm) from ``covariance`` (Fisher, or Laplace with covariance="hessian")."""
         n = len(self.zernike_um) - 3
         return np.sqrt(np.clip(np.diag(self.covariance)[:n], 0.0, None))
 

@@ -12,7 +12,7 @@ offset). The log-probability is jitted and vectorized over walkers (``jax.vmap``
 * ``None`` — flat.
 
 Shift, gain and offset always get flat priors. Walkers start in a small ball around the fit,
-scaled by its Laplace standard errors. Burn-in is 2 τ_max and thinning τ_max/2, with τ the
+scaled by its (Fisher) standard errors. Burn-in is 2 τ_max and thinning τ_max/2, with τ the
 integrated autocorrelation time per parameter; a chain shorter than 50 τ_max gets a warning.
 
 Moves: ``moves="de"`` (default) mixes emcee's differential-evolution move (80%, Ter Braak 2006)
