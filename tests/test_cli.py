@@ -94,10 +94,14 @@ def test_fit_image_then_sample(tmp_path):
     io.write_exr(tmp_path / "sharp.exr", sharp, depth)
     io.write_exr(tmp_path / "seen.exr", np.asarray(seen))
     fit_json = tmp_path / "fit.json"
+    population = tmp_path / "pop.json"
+    population.write_text(json.dumps({"pupil_diameter_mm": 6.0, "mean": [0, 0, 0, 0, 0.2, 0],
+                                      "cov": (0.01 * np.eye(6)).tolist()}))
     assert main(["fit-image", "--sharp", str(tmp_path / "sharp.exr"), "--observed", str(tmp_path / "seen.exr"),
                  "--fov-deg", str(scene.fov_deg), "--focus-m", "1.5", "--eye-pupil-mm", "6", "--n-max", "2",
-                 "-o", str(fit_json)]) == 0
+                 "--start-population", str(population), "-o", str(fit_json)]) == 0
     saved = json.loads(fit_json.read_text())
+    assert saved["settings"]["start_um"][4] == 0.2  # started from the population mean
     np.testing.assert_allclose(saved["zernike_um"][3:6], [0.1, 0.3, -0.15], atol=0.02)
     assert main(["sample", str(fit_json), "--walkers", "14", "--steps", "60", "-o", str(tmp_path / "post.h5")]) == 0
     summary = json.loads((tmp_path / "post_summary.json").read_text())

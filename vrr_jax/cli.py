@@ -131,7 +131,14 @@ def _cmd_fit_image(args) -> int:
                 "focus_m": args.focus_m, "pupil_diameter_mm": args.eye_pupil_mm, "n_max": args.n_max,
                 "psf_method": args.psf_method, "n_rays": args.n_rays, "noise_sigma": args.noise_sigma,
                 "seed": args.seed}
-    fit = _fit_from_settings(settings)
+    start = None
+    if args.start_population:
+        from .posterior import population_prior
+
+        start = np.concatenate([np.zeros(3), population_prior(args.start_population,
+                                                              pupil_diameter_mm=args.eye_pupil_mm).mean_um])
+        settings["start_um"] = start.tolist()
+    fit = _fit_from_settings(settings, start_um=start)
     out = {"format": "vrr_jax.image_fit/1", "settings": settings, "eye": fit.eye.to_dict(),
            "zernike_um": fit.zernike_um.tolist(), "standard_error_um": fit.standard_error_um.tolist(),
            "parameter_names": list(fit.parameter_names), "covariance": fit.covariance.tolist(),
@@ -140,7 +147,7 @@ def _cmd_fit_image(args) -> int:
            "alternatives": [{"zernike_um": a.zernike_um.tolist(), "neg_log_likelihood": a.neg_log_likelihood}
                             for a in fit.alternatives]}
     Path(args.output).write_text(json.dumps(out, indent=2))
-    print(f"wrote {args.output}: {fit.eye.refraction()}" + ("  (AMBIGUOUS: twin fits equally well)" if fit.ambiguous else ""))
+    print(f"wrote {args.output}: {fit.eye.refraction()}" + ("  (AMBIGUOUS: another solution fits equally well, see alternatives)" if fit.ambiguous else ""))
     return 0
 
 
@@ -248,6 +255,8 @@ def _parser() -> argparse.ArgumentParser:
     fi.add_argument("--psf-method", default="splat", choices=["splat", "wave"])
     fi.add_argument("--n-rays", type=int, default=20_000)
     fi.add_argument("--noise-sigma", type=float, help="known Gaussian noise (linear units); default: fitted")
+    fi.add_argument("--start-population", help="population statistics file (README format): start from its mean "
+                    "eye (a population-typical start) instead of zero; the twin restarts follow either way")
     fi.add_argument("--seed", type=int, default=0)
     fi.add_argument("-o", "--output", required=True, help="fit.json")
     fi.set_defaults(func=_cmd_fit_image)
