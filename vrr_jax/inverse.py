@@ -285,7 +285,8 @@ class ImageFitter:
             raise ValueError("observed image has NaN/inf pixels")
         if self.single_depth:
             warnings.warn("the scene has a single depth: even-order terms (defocus, astigmatism, spherical) can "
-                          "flip sign undetectably (the W(x) / -W(-x) twin); expect result.ambiguous", stacklevel=2)
+                          "flip sign undetectably (the W(x) / -W(-x) twin), and so can one principal meridian of "
+                          "the second-order terms; expect result.ambiguous with up to four solutions", stacklevel=2)
         obs = jnp.asarray(observed, self.dtype)
         start = np.zeros(self.n_coef) if start_um is None else np.asarray(start_um, dtype=np.float64)
         start = np.pad(start, (0, max(0, self.n_coef - start.size)))[: self.n_coef]
