@@ -11,7 +11,8 @@ import pathlib
 import shutil
 import time
 
-from vrr_jax.config import load_config, run_config
+from vrr_jax.config import load_config
+from vrr_jax.runner import run_config
 
 from common import RESULTS
 

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from vrr_jax.cli import main
-from vrr_jax.config import ConfigError, load_config, run_config
+from vrr_jax.config import ConfigError, load_config
+from vrr_jax.runner import run_config
 
 
 def test_configs_in_the_repo_validate():

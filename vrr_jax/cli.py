@@ -179,7 +179,8 @@ def _cmd_sample(args) -> int:
 
 
 def _cmd_run(args) -> int:
-    from .config import load_config, run_config
+    from .config import load_config
+    from .runner import run_config
 
     folder = run_config(load_config(args.config, args.overrides), overwrite=args.overwrite)
     print(f"wrote {folder}")
