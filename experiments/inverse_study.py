@@ -68,7 +68,7 @@ def rms_error(fit, truth):
 def main():
     warnings.simplefilter("ignore", UserWarning)
     only = set(sys.argv[1:])  # sections to (re)run, merged into the saved results; default all
-    unknown = only - {"recovery", "calibration", "mcmc", "twin", "big"}
+    unknown = only - {"recovery", "calibration", "mcmc", "twin", "big", "charts"}  # charts: redraw only
     if unknown:
         raise SystemExit(f"unknown sections {sorted(unknown)}")
     want = lambda name: not only or name in only  # noqa: E731
@@ -192,7 +192,7 @@ def main():
         sel = [r for r in rows if r["study"].startswith(study)]
         ax.bar([str(r["value"]) for r in sel], [r["rms_error_um"] for r in sel])
         ax.axhline(0.02, color="k", ls=":", lw=1)
-        ax.set_title(study)
+        ax.set_title((sel[0]["study"] if sel else study).replace(" (", "\n("), fontsize=9)
         ax.set_ylabel("coefficient RMS error (µm)")
     fig.suptitle(f"recovery from blurred photos (64x80, Thibos-population eyes) — {machine()}", fontsize=8)
     fig.savefig(RESULTS / "inverse_study.png", dpi=110)
