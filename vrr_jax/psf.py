@@ -63,6 +63,7 @@ __all__ = [
     "ARCMIN_IN_MRAD",
     "PSFStack",
     "psf_stack",
+    "psf_grid_size",
     "depth_psfs",
     "airy_radius_arcmin",
     "defocus_for_depth",
@@ -250,6 +251,14 @@ def _odd_size(radius_px: float, cap: int = 2049) -> int:
     return int(min(2 * math.ceil(radius_px) + 1, cap))
 
 
+def psf_grid_size(eye: Eye, defocus_D: ArrayLike, *, pixel_arcmin: float, method: str = "histogram") -> int:
+    """The odd grid (pixels) that ``size=None`` gives: the largest ray angle over the pupil and the
+    depths plus 3% (wave optics: plus a diffraction margin of ``WAVE_ENERGY_MARGIN_AIRY`` λ/p)."""
+    g_max = _max_ray_angle_mrad(eye, np.atleast_1d(np.asarray(defocus_D, dtype=np.float64)))
+    margin = WAVE_ENERGY_MARGIN_AIRY * eye.wavelength_nm * 1e-6 / eye.pupil_diameter_mm * 1e3 if method == "wave" else 0.0
+    return _odd_size((1.03 * g_max + margin) / (pixel_arcmin * ARCMIN_IN_MRAD) + 1.5)
+
+
 def psf_stack(
     eye: Eye,
     defocus_D: ArrayLike,
@@ -305,9 +314,7 @@ def psf_stack(
     if size is None:
         if traced:
             raise ValueError("size=None needs concrete inputs; pass size= when calling under jit/grad")
-        g_max = _max_ray_angle_mrad(eye, d_np)
-        margin = WAVE_ENERGY_MARGIN_AIRY * lam_nm * 1e-6 / eye.pupil_diameter_mm * 1e3 if method == "wave" else 0.0
-        size = _odd_size((1.03 * g_max + margin) / pixel_mrad + 1.5)
+        size = psf_grid_size(eye, d_np, pixel_arcmin=pixel_arcmin, method=method)
     if size < 3:
         raise ValueError(f"size must be at least 3 pixels, got {size}")
 

@@ -99,7 +99,7 @@ def _run_cohort(config: RunConfig, folder: Path, image, depth, fov, eyes) -> tup
 
     from . import charts, io
     from .cohort import render_cohort
-    from .psf import ARCMIN_IN_MRAD, _max_ray_angle_mrad, _odd_size
+    from .psf import psf_grid_size
     from .render import plan_render
 
     opts = _render_options(config)
@@ -113,8 +113,8 @@ def _run_cohort(config: RunConfig, folder: Path, image, depth, fov, eyes) -> tup
         setup = plan_render(depth, fov_deg=fov, width_px=image.shape[1], pupil_diameter_mm=eyes.pupil_diameter_mm,
                             focus_m=opts["focus_m"], layer_spacing_D=opts["layer_spacing_D"],
                             max_layers=opts["max_layers"])
-        g = max(_max_ray_angle_mrad(eyes.with_zernike(z), setup.defocus_D) for z in eyes.zernike_um)
-        size = _odd_size(1.03 * g / (setup.pixel_arcmin * ARCMIN_IN_MRAD) + 1.5)  # as psf_stack's size=None
+        size = max(psf_grid_size(eyes.with_zernike(z), setup.defocus_D, pixel_arcmin=setup.pixel_arcmin,
+                                 method=opts["psf_method"]) for z in eyes.zernike_um)
     opts.pop("tolerance")
     t0 = time.perf_counter()
     outs = np.asarray(render_cohort(image, depth, eyes, fov_deg=fov, psf_size=size, key=jax.random.key(config.seed),
