@@ -14,7 +14,6 @@ spans the hosts). Every eye uses the same ray key, so a sharded run reproduces t
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -25,6 +24,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from .eye import Eye
+from .io import read_population_statistics
 from .layers import vergence_D
 from .render import _check_inputs, plan_render, render_planned
 
@@ -39,27 +39,18 @@ def draw_population(path: str | Path, n: int, *, key: PRNGKeyArray, pupil_diamet
     file's pupil when the file names one (statistics do not rescale linearly); ``n_modes``
     truncates (e.g. ``n_modes(4)`` = 15). Returns one batched :class:`Eye` (``zernike_um`` [n, J]).
     """
-    path = Path(path)
-    data = json.loads(path.read_text())
-    for name in ("mean", "cov"):
-        if name not in data:
-            raise ValueError(f"{path}: missing {name!r} (expected the Thibos-2002 JSON format, see README)")
-    file_pupil = data.get("pupil_diameter_mm")
+    mean, cov, file_pupil = read_population_statistics(path, pupil_diameter_mm=pupil_diameter_mm)
     if pupil_diameter_mm is None:
         if file_pupil is None:
             raise ValueError(f"{path} names no pupil_diameter_mm; pass pupil_diameter_mm=")
-        pupil_diameter_mm = float(file_pupil)
-    elif file_pupil is not None and abs(float(file_pupil) - pupil_diameter_mm) > 1e-6:
-        raise ValueError(f"{path}: statistics are for a {file_pupil} mm pupil, not {pupil_diameter_mm} mm")
+        pupil_diameter_mm = file_pupil
     if n < 1:
         raise ValueError(f"n must be at least 1, got {n}")
-    mean = np.asarray(data["mean"], dtype=np.float64)
-    cov = np.asarray(data["cov"], dtype=np.float64)
     j = mean.size if n_modes is None else int(n_modes)
     mean, cov = mean[:j], cov[:j, :j]
     # Cholesky of the (possibly semi-definite) covariance, jittered at the µm² level of rounding.
     chol = np.linalg.cholesky(cov + 1e-12 * np.eye(j) * max(np.trace(cov) / j, 1e-12))
-    z = np.asarray(jax.random.normal(key, (n, j), jnp.float64 if jax.config.jax_enable_x64 else jnp.float32))
+    z = np.asarray(jax.random.normal(key, (n, j), jnp.result_type(float)))
     draws = mean + z @ chol.T
     draws[:, :3] = 0.0
     return Eye(jnp.asarray(draws, jnp.result_type(float)), float(pupil_diameter_mm), float(wavelength_nm))

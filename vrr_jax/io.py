@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["read_slopes_csv", "write_slopes_csv", "read_sensor_image", "write_sensor_image", "srgb_to_linear",
-           "linear_to_srgb", "read_image", "read_depth", "read_rgbd", "check_depth", "write_png", "write_exr"]
+           "linear_to_srgb", "read_image", "read_depth", "read_rgbd", "check_depth", "write_png", "write_exr",
+           "read_population_statistics"]
 
 SLOPE_COLUMNS = ("x_mm", "y_mm", "slope_x_mrad", "slope_y_mrad")
 
@@ -45,6 +46,29 @@ def write_slopes_csv(path: str | Path, x_mm, y_mm, slope_x_mrad, slope_y_mrad) -
     data = np.column_stack([np.asarray(a, dtype=np.float64) for a in (x_mm, y_mm, slope_x_mrad, slope_y_mrad)])
     np.savetxt(path, data, delimiter=",", header=",".join(SLOPE_COLUMNS), comments="", fmt="%.9g")
     return path
+
+
+def read_population_statistics(path: str | Path, *, pupil_diameter_mm: float | None = None):
+    """``(mean [J], cov [J, J], pupil_diameter_mm or None)`` from a population statistics JSON file.
+
+    The format of README ("Population statistics files"): OSA j from 0, µm over the file's pupil.
+    Given ``pupil_diameter_mm``, a file for another pupil is refused (statistics do not rescale
+    linearly: use the file for that pupil).
+    """
+    import json
+
+    path = Path(path)
+    data = json.loads(path.read_text())
+    for key in ("mean", "cov"):
+        if key not in data:
+            raise ValueError(f"{path}: missing {key!r} (expected the Thibos-2002 JSON format, see README)")
+    file_pupil = data.get("pupil_diameter_mm")
+    if pupil_diameter_mm is not None and file_pupil is not None and abs(float(file_pupil) - pupil_diameter_mm) > 1e-6:
+        raise ValueError(f"{path}: statistics are for a {file_pupil} mm pupil, not {pupil_diameter_mm} mm; "
+                         f"use the file for that pupil")
+    mean = np.asarray(data["mean"], dtype=np.float64)
+    cov = np.asarray(data["cov"], dtype=np.float64)
+    return mean, cov, None if file_pupil is None else float(file_pupil)
 
 
 def read_sensor_image(path: str | Path) -> np.ndarray:

@@ -26,7 +26,6 @@ against the affine-invariant stretch move (τ ≈ 24 vs 50–58 steps), so 50 τ
 from __future__ import annotations
 
 import dataclasses
-import json
 import warnings
 from pathlib import Path
 
@@ -35,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .inverse import ImageFit
+from .io import read_population_statistics
 
 __all__ = ["GaussianPrior", "population_prior", "PosteriorResult", "sample_posterior", "corner_plot"]
 
@@ -56,18 +56,8 @@ class GaussianPrior:
 
 def population_prior(path: str | Path, *, pupil_diameter_mm: float | None = None) -> GaussianPrior:
     """Population mean and covariance of c_3 … (OSA j from 0 in the file; piston and tilt dropped)."""
-    path = Path(path)
-    data = json.loads(path.read_text())
-    for key in ("mean", "cov"):
-        if key not in data:
-            raise ValueError(f"{path}: missing {key!r} (expected the Thibos-2002 JSON format, see README)")
-    if pupil_diameter_mm is not None and "pupil_diameter_mm" in data and \
-            abs(float(data["pupil_diameter_mm"]) - pupil_diameter_mm) > 1e-6:
-        raise ValueError(f"{path}: statistics are for a {data['pupil_diameter_mm']} mm pupil, the fit uses "
-                         f"{pupil_diameter_mm} mm; use the file for that pupil")
-    mean = np.asarray(data["mean"], dtype=np.float64)[3:]
-    cov = np.asarray(data["cov"], dtype=np.float64)[3:, 3:]
-    return GaussianPrior(mean, cov)
+    mean, cov, _ = read_population_statistics(path, pupil_diameter_mm=pupil_diameter_mm)
+    return GaussianPrior(mean[3:], cov[3:, 3:])
 
 
 @dataclasses.dataclass(frozen=True)
