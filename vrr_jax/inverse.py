@@ -207,12 +207,14 @@ class ImageFitter:
             img = fourier_shift(img, theta[n_fit:n_fit + 2])
             return theta[n_fit + 2] * img + theta[n_fit + 3]
 
-        def neg_log_likelihood(theta, obs, sigma_value, scene):
-            pred = predict(theta, scene)
+        def nll_of_prediction(pred, obs, sigma_value):
             if noise_model == "poisson":
                 pred = jnp.maximum(pred, 1e-9)
                 return jnp.sum(pred - obs * jnp.log(pred))
             return 0.5 * jnp.sum((pred - obs) ** 2) / sigma_value**2
+
+        def neg_log_likelihood(theta, obs, sigma_value, scene):
+            return nll_of_prediction(predict(theta, scene), obs, sigma_value)
 
         @jax.jit
         def solve(theta0, obs, scene):
@@ -229,19 +231,19 @@ class ImageFitter:
         self._solve = solve
         self._predict = jax.jit(predict)
         self._nll = jax.jit(neg_log_likelihood)
-        self.covariance_method = covariance
 
         @jax.jit
         def summary(theta, obs, sigma_value, scene):
             """RSS, NLL and the information matrix (Fisher or Hessian) at ``theta``, in one program."""
             pred = predict(theta, scene)
             rss = jnp.sum((pred - obs) ** 2)
-            nll = neg_log_likelihood(theta, obs, sigma_value, scene)
+            nll = nll_of_prediction(pred, obs, sigma_value)
             if covariance == "hessian":
                 return rss, nll, jax.hessian(neg_log_likelihood)(theta, obs, sigma_value, scene)
             jac = jax.jacfwd(lambda t: predict(t, scene).ravel())(theta)  # [N, P]
-            weight = 1.0 / jnp.maximum(pred.ravel(), 1e-9) if noise_model == "poisson" else 1.0 / sigma_value**2
-            return rss, nll, jac.T @ (jac * (weight[:, None] if noise_model == "poisson" else weight))
+            # Fisher weight per datum: 1/σ² (Gaussian) or 1/μ (Poisson).
+            weight = 1.0 / jnp.maximum(pred.ravel(), 1e-9)[:, None] if noise_model == "poisson" else 1.0 / sigma_value**2
+            return rss, nll, jac.T @ (jac * weight)
 
         self._summary = summary
 
