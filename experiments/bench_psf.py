@@ -24,7 +24,7 @@ from vrr_jax import zernike as zk
 from vrr_jax.psf import ARCMIN_IN_MRAD, psf_stack
 from vrr_jax.pupil import stratified_disc
 
-from common import RESULTS, best_time, machine, markdown_table, write_csv
+from common import RESULTS, best_time, machine, save_chart_and_table, write_csv
 
 EYE = vrr.preset("lasik-post")
 DEFOCUS = np.linspace(-1.0, 1.0, 11)
@@ -158,11 +158,7 @@ def main():
     c.set_xlabel("rays per depth (11 depths)")
     c.set_ylabel("peak RSS of the process (MB)")
     c.set_title("chunked: memory does not grow with n_rays")
-    fig.suptitle(machine(), fontsize=8)
-    fig.savefig(RESULTS / "psf_speed_accuracy.png", dpi=110)
-    table = markdown_table(rows, {"time_s": ".4f", "l1_error": ".4f", "rays_per_s": ".3g"})
-    (RESULTS / "psf_speed_accuracy.md").write_text(f"Machine: {machine()}\n\n{table}\n")
-    print(table)
+    save_chart_and_table(fig, rows, "psf_speed_accuracy", {"time_s": ".4f", "l1_error": ".4f", "rays_per_s": ".3g"})
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ import numpy as np
 import vrr_jax as vrr
 from vrr_jax import zernike as zk
 
-from common import RESULTS, best_time, machine, markdown_table, write_csv
+from common import RESULTS, best_time, save_chart_and_table, write_csv
 
 N_MAX = 6
 TRUTH = vrr.preset("lasik-post")
@@ -91,11 +91,7 @@ def main():
     b.set_ylabel("coefficient error (µm RMS)")
     b.set_title("lenslet count, 2000 photons/spot")
     b.legend()
-    fig.suptitle(machine(), fontsize=8)
-    fig.savefig(RESULTS / "shack_hartmann.png", dpi=110)
-    table = markdown_table(rows, {"coef_rms_error_um": ".4f", "slopes_s": ".3f", "fit_s": ".4f"})
-    (RESULTS / "shack_hartmann.md").write_text(f"Machine: {machine()}\n\n{table}\n")
-    print(table)
+    save_chart_and_table(fig, rows, "shack_hartmann", {"coef_rms_error_um": ".4f", "slopes_s": ".3f", "fit_s": ".4f"})
 
 
 if __name__ == "__main__":

@@ -53,3 +53,14 @@ def markdown_table(rows: list[dict], fmt: dict[str, str] | None = None) -> str:
         out.append("| " + " | ".join(format(r[k], fmt.get(k, "")) if not isinstance(r[k], str) else r[k]
                                      for k in keys) + " |")
     return "\n".join(out)
+
+
+def save_chart_and_table(fig, rows: list[dict], name: str, fmt: dict[str, str] | None = None, *,
+                         title: str | None = None) -> str:
+    """``results/<name>.png`` (titled with the machine) and ``results/<name>.md``; prints and returns the table."""
+    fig.suptitle(title or machine(), fontsize=8)
+    fig.savefig(RESULTS / f"{name}.png", dpi=110)
+    table = markdown_table(rows, fmt)
+    (RESULTS / f"{name}.md").write_text(f"Machine: {machine()}\n\n{table}\n")
+    print(table)
+    return table

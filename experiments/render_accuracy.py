@@ -21,7 +21,7 @@ from vrr_jax.reference import render_reference
 from vrr_jax.render import render_layers
 from vrr_jax.scenes import room
 
-from common import RESULTS, machine, markdown_table, write_csv
+from common import RESULTS, machine, save_chart_and_table, write_csv
 
 KEY = jax.random.key(0)
 N_RAYS = 96 * 96
@@ -92,11 +92,8 @@ def main():
     b.set_ylabel("PSNR overall (dB)")
     b.set_title("layer count (target ≥ 40 dB)")
     b.legend(fontsize=7)
-    fig.suptitle(f"render vs exact reference, room scene, lasik-post — {machine()}", fontsize=8)
-    fig.savefig(RESULTS / "render_accuracy.png", dpi=110)
-    table = markdown_table(rows, {"psnr_db": ".1f", "edge_psnr_db": ".1f"})
-    (RESULTS / "render_accuracy.md").write_text(table + "\n")
-    print(table)
+    save_chart_and_table(fig, rows, "render_accuracy", {"psnr_db": ".1f", "edge_psnr_db": ".1f"},
+                         title=f"render vs exact reference, room scene, lasik-post — {machine()}")
 
 
 if __name__ == "__main__":
