@@ -18,23 +18,30 @@ def _plt():
     return plt
 
 
-def contact_sheet(path: str | Path, images, labels, *, title: str = "", ncols: int | None = None) -> Path:
-    """Linear images in a grid (sRGB-encoded for display), one label each."""
+def contact_sheet(path: str | Path, images, labels, *, title: str = "", ncols: int | None = None,
+                  row_labels=None, dpi: int = 110) -> Path:
+    """Linear images in a grid (sRGB-encoded for display), row-major, one title each; ``row_labels``
+    name the rows (left margin)."""
     from .io import linear_to_srgb
 
     plt = _plt()
     n = len(images)
     ncols = ncols or min(n, 5)
     nrows = -(-n // ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(2.8 * ncols, 2.5 * nrows), constrained_layout=True, squeeze=False)
-    for ax in axes.ravel():
+    fig, axes = plt.subplots(nrows, ncols, figsize=(2.7 * ncols, 2.4 * nrows), constrained_layout=True, squeeze=False)
+    for ax in axes.ravel()[n:]:
         ax.axis("off")
     for ax, img, label in zip(axes.ravel(), images, labels):
         ax.imshow(linear_to_srgb(np.clip(np.asarray(img), 0.0, 1.0)))
-        ax.set_title(label, fontsize=7)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        if label:
+            ax.set_title(label, fontsize=7)
+    for ax, label in zip(axes[:, 0], row_labels or ()):
+        ax.set_ylabel(label, fontsize=9)
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return Path(path)
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from .charts import contact_sheet
 from .eye import preset
 from .io import write_png, write_sensor_image
 from .render import render
@@ -30,31 +31,15 @@ DEMO_EYES = ("aberration-free", "astigmatism", "lasik-pre", "lasik-post", "kerat
 
 
 def _contact_sheet(path: Path, images: dict[tuple[str, str], np.ndarray], eyes, scenes) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .io import linear_to_srgb
-
-    fig, axes = plt.subplots(len(scenes), len(eyes), figsize=(2.6 * len(eyes), 2.3 * len(scenes)),
-                             constrained_layout=True, squeeze=False)
-    for i, scene in enumerate(scenes):
-        for j, name in enumerate(eyes):
-            ax = axes[i, j]
-            ax.imshow(linear_to_srgb(np.asarray(images[(scene, name)])))
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if i == 0:
-                r = preset(name).refraction()
-                ax.set_title(f"{name}\n{r.sphere:+.2f}/{r.cylinder:+.2f}x{r.axis_deg:.0f}, "
-                             f"HOA {preset(name).rms().higher_order_um:.2f} µm", fontsize=8)
-            if j == 0:
-                ax.set_ylabel(scene, fontsize=9)
-    fig.suptitle("vrr_jax demo: what each eye sees (6 mm pupil)", fontsize=10)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    """Scenes as rows, eyes as columns, each column titled with the eye's refraction and HOA RMS."""
+    titles = []
+    for name in eyes:
+        r = preset(name).refraction()
+        titles.append(f"{name}\n{r.sphere:+.2f}/{r.cylinder:+.2f}x{r.axis_deg:.0f}, "
+                      f"HOA {preset(name).rms().higher_order_um:.2f} µm")
+    return contact_sheet(path, [images[(s, e)] for s in scenes for e in eyes],
+                         titles + [""] * (len(eyes) * (len(scenes) - 1)), ncols=len(eyes), row_labels=list(scenes),
+                         title="vrr_jax demo: what each eye sees (6 mm pupil)", dpi=120)
 
 
 def run_demo(out: Path, *, seed: int = 0, progress: bool = True) -> list[Path]:
