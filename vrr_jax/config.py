@@ -15,7 +15,7 @@ sub-folder and collects one ``sweep.csv`` table.
     optics: {psf_method: histogram, n_rays: 1000000, tolerance: 0.005}   # "auto" for psf_method / n_rays;
                                        # pupil_diameter_mm, wavelengths_nm + spectral_weights (wave)
     rendering: {focus_m: 1.5, max_layers: 24, layer_spacing_D: null, soft_layers: true}  # spacing "auto"
-    fitting: {enabled: false, n_max: 2, noise_level: 0.01}   # fit the eye back from the (noisy) render
+    fitting: {enabled: false, n_max: 2, noise_level: 0.01}   # fit the eye back from a simulated photo
     sampling: {n_steps: 0, n_walkers: 32, prior: null}       # emcee posterior of that fit
     sweep: {rendering.focus_m: [0.5, 1.5, 4.0]}
 
@@ -83,7 +83,7 @@ class RenderingConfig:
 @dataclasses.dataclass
 class FittingConfig:
     enabled: bool = False
-    observed: str | None = None  # a photo to fit; default: the render itself plus noise_level noise
+    observed: str | None = None  # a photo to fit; default: the scene rendered by the fitting model + noise_level
     noise_level: float = 0.01
     n_max: int = 2
     psf_method: str = "splat"

@@ -131,7 +131,7 @@ def _run_cohort(config: RunConfig, folder: Path, image, depth, fov, eyes) -> tup
             "devices": len(jax.devices()), "mean_linear_intensity": float(outs.mean())}, list(outs)
 
 
-def _fit(config: RunConfig, folder: Path, image, depth, fov, eye, rendered) -> dict:
+def _fit(config: RunConfig, folder: Path, image, depth, fov, eye) -> dict:
     import jax
     import numpy as np
 
@@ -220,7 +220,7 @@ def _run_one(config: RunConfig, folder: Path) -> tuple[dict, list]:
     if info.auto is not None:
         metrics["auto"] = info.auto.as_dict()
     if config.fitting.enabled:
-        metrics.update(_fit(config, folder, image, depth, fov, eye, out))
+        metrics.update(_fit(config, folder, image, depth, fov, eye))
     elif config.sampling.n_steps > 0:
         raise ConfigError("sampling.n_steps > 0 needs fitting.enabled: true (the posterior is around a fit)")
     (folder / "metrics.json").write_text(json.dumps(metrics, indent=2))
