@@ -29,12 +29,13 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import warnings
 
 import jax
 import numpy as np
 
 from .eye import Eye
-from .layers import vergence_D
+from .layers import plan_layers, vergence_D
 from .ospsf import ACUITY_20_20_RAD
 from .psf import ARCMIN_IN_MRAD, psf_stack
 
@@ -115,20 +116,21 @@ def choose_settings(eye: Eye, depth_m, *, fov_deg: float, width_px: int, focus_m
     pupil_m = eye.pupil_diameter_mm * 1e-3
     reasons, predicted = [], {}
 
-    # Layers.
+    # Layers: the render's own plan (plan_layers) at the chosen spacing.
     if layer_spacing_D == "auto":
-        spacing = pixel_rad / pupil_m * (budget / (c * K_LAYERS)) ** (2 / 3)
-        spacing = max(spacing, 0.25 * ACUITY_20_20_RAD / pupil_m)  # no finer than a quarter of the θ/p default
-        n_layers = 1 if v_max - v_min < 1e-12 else int(math.floor((v_max - v_min) / spacing)) + 2
-        if n_layers > max_layers:
-            spacing = (v_max - v_min) / (max_layers - 1)
-            n_layers = max_layers
+        wanted = pixel_rad / pupil_m * (budget / (c * K_LAYERS)) ** (2 / 3)
+        wanted = max(wanted, 0.25 * ACUITY_20_20_RAD / pupil_m)  # no finer than a quarter of the θ/p default
+    else:
+        wanted = float(layer_spacing_D) if layer_spacing_D is not None else ACUITY_20_20_RAD / pupil_m
+    with warnings.catch_warnings():  # the render itself warns about a widened spacing it is given
+        warnings.simplefilter("ignore")
+        plan = plan_layers(vergence, spacing_D=wanted, max_layers=max_layers)
+    spacing, n_layers = plan.spacing_D, plan.n_layers
+    if layer_spacing_D == "auto":
+        if spacing > wanted * (1 + 1e-9) and n_layers > 1:
             reasons.append(f"layers: capped at max_layers={max_layers}")
         reasons.append(f"layers: {n_layers} at {spacing:.3f} D (blur-diameter step "
                        f"{spacing * pupil_m / pixel_rad:.2f} px)")
-    else:
-        spacing = float(layer_spacing_D) if layer_spacing_D is not None else ACUITY_20_20_RAD / pupil_m
-        n_layers = 1 if v_max - v_min < 1e-12 else int(math.floor((v_max - v_min) / spacing)) + 2
     predicted["layers"] = 0.0 if n_layers == 1 else c * K_LAYERS * (spacing * pupil_m / pixel_rad) ** 1.5
 
     # PSF method: diffraction at the layer nearest focus.
