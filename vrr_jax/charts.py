@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["contact_sheet", "psf_chart", "fit_chart"]
+__all__ = ["contact_sheet", "psf_chart", "fit_chart", "save_figure"]
 
 
 def _plt():
@@ -16,6 +16,20 @@ def _plt():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def save_figure(fig, path: str | Path, *, dpi: int = 110) -> Path:
+    """Save a matplotlib figure atomically (temporary sibling + rename) and close it."""
+    import matplotlib.pyplot as plt
+
+    from .io import atomic_output
+
+    try:
+        with atomic_output(path) as tmp:
+            fig.savefig(tmp, dpi=dpi)
+    finally:
+        plt.close(fig)
+    return Path(path)
 
 
 def contact_sheet(path: str | Path, images, labels, *, title: str = "", ncols: int | None = None,
@@ -41,9 +55,7 @@ def contact_sheet(path: str | Path, images, labels, *, title: str = "", ncols: i
         ax.set_ylabel(label, fontsize=9)
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path, dpi=dpi)
 
 
 def psf_chart(path: str | Path, psfs, defocus_D, pixel_arcmin: float, *, max_panels: int = 8) -> Path:
@@ -57,9 +69,7 @@ def psf_chart(path: str | Path, psfs, defocus_D, pixel_arcmin: float, *, max_pan
         ax.imshow(np.sqrt(psfs[k]), cmap="magma", extent=(-half, half, half, -half))
         ax.set_title(f"{float(np.asarray(defocus_D)[k]):+.2f} D", fontsize=8)
         ax.set_xlabel("arcmin", fontsize=7)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)
 
 
 def fit_chart(path: str | Path, names, fitted_um, standard_error_um, truth_um=None) -> Path:
@@ -74,6 +84,4 @@ def fit_chart(path: str | Path, names, fitted_um, standard_error_um, truth_um=No
     ax.set_xticks(x, names, fontsize=8)
     ax.set_ylabel("µm")
     ax.legend(fontsize=7)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)

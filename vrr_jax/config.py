@@ -32,7 +32,8 @@ import typing
 from pathlib import Path
 from typing import Any
 
-__all__ = ["RunConfig", "load_config", "apply_overrides", "config_from_dict", "config_to_dict", "ConfigError"]
+__all__ = ["RunConfig", "load_config", "apply_overrides", "config_from_dict", "config_to_dict", "validate_config",
+           "check_run_name", "ConfigError"]
 
 
 class ConfigError(ValueError):
@@ -185,9 +186,14 @@ def load_config(source: str | Path | dict, overrides: list[str] | tuple[str, ...
         data = source
     else:
         path = Path(source)
-        if not path.exists():
+        if not path.is_file():
             raise FileNotFoundError(f"{path}: no such config file")
-        data = yaml.safe_load(path.read_text()) or {}
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except (yaml.YAMLError, UnicodeDecodeError) as err:
+            raise ConfigError(f"{path}: not a YAML config ({str(err).splitlines()[0]})") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: a config is a YAML mapping of sections, got {type(data).__name__}")
     data = apply_overrides(data, overrides)
     config = config_from_dict(data)
     for key in config.sweep:
@@ -227,7 +233,103 @@ def _lookup(config: RunConfig, dotted: str):
 
 def config_from_dict(data: dict) -> RunConfig:
     """Validate a nested dict (no overrides, no sweep-key check) into a :class:`RunConfig`."""
-    return _build(RunConfig, data)
+    config = _build(RunConfig, data)
+    validate_config(config)
+    return config
+
+
+_NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-+=,")
+
+
+def check_run_name(name: str) -> str:
+    """A run name is one safe path component: letters, digits and ``. _ - + = ,``, not starting
+    with a dot (so never ``.``/``..``, a hidden folder or a path), at most 128 characters."""
+    if not name or len(name) > 128 or name.startswith(".") or not set(name) <= _NAME_CHARS:
+        raise ConfigError(f"name: {name!r} is not a safe run-folder name (letters, digits and . _ - + = , only, "
+                          f"not starting with '.', at most 128 characters)")
+    return name
+
+
+def _require(ok: bool, key: str, what: str, value) -> None:
+    if not ok:
+        raise ConfigError(f"{key}: expected {what}, got {value!r}")
+
+
+def _positive(key: str, value, *, allow_inf: bool = False, allow_zero: bool = False) -> None:
+    if value is None:
+        return
+    ok = (value >= 0 if allow_zero else value > 0) and (math.isfinite(value) or (allow_inf and value == math.inf))
+    _require(ok, key, ("a non-negative" if allow_zero else "a positive") + (" number (inf allowed)" if allow_inf
+                                                                             else " finite number"), value)
+
+
+def _existing_file(key: str, value) -> None:
+    if value is not None and not Path(value).is_file():
+        raise ConfigError(f"{key}: no such file {value!r}")
+
+
+def validate_config(config: RunConfig) -> RunConfig:
+    """Check every value of ``config`` (names, choices, ranges, input files) — before a run writes
+    anything. Raises :class:`ConfigError` naming the key."""
+    from .eye import PRESETS
+    from .psf import METHODS
+    from .scenes import SCENES
+
+    check_run_name(config.name)
+    _require(config.seed >= 0, "seed", "a non-negative integer", config.seed)
+    _require(bool(config.output_dir), "output_dir", "a folder", config.output_dir)
+    e, sc, o, r, f, sa = (config.eye, config.scene, config.optics, config.rendering, config.fitting,
+                          config.sampling)
+    if e.file is None and e.population is None and e.preset is not None:
+        _require(e.preset in PRESETS, "eye.preset", f"one of {sorted(PRESETS)}", e.preset)
+    _existing_file("eye.file", e.file)
+    _existing_file("eye.population", e.population)
+    _require(e.population_size >= 1, "eye.population_size", "an integer >= 1", e.population_size)
+    _require(e.n_max is None or e.n_max >= 1, "eye.n_max", "an integer >= 1", e.n_max)
+    _positive("eye.pupil_diameter_mm", e.pupil_diameter_mm)
+    if sc.file is None:
+        _require(sc.name in SCENES, "scene.name", f"one of {list(SCENES)} (or scene.file)", sc.name)
+    else:
+        _existing_file("scene.file", sc.file)
+        _require(sc.fov_deg is not None, "scene.fov_deg", "the field of view of scene.file (degrees)", sc.fov_deg)
+    _existing_file("scene.depth", sc.depth)
+    _positive("scene.depth_scale_m", sc.depth_scale_m)
+    _require(sc.fov_deg is None or 0 < sc.fov_deg < 180, "scene.fov_deg", "degrees in (0, 180)", sc.fov_deg)
+    _require(sc.downsample >= 1, "scene.downsample", "an integer >= 1", sc.downsample)
+    _require(o.psf_method in METHODS + ("auto",), "optics.psf_method", f"one of {list(METHODS) + ['auto']}",
+             o.psf_method)
+    _require(o.n_rays is None or o.n_rays == "auto" or o.n_rays >= 16, "optics.n_rays", "an integer >= 16 or 'auto'",
+             o.n_rays)
+    _require(o.psf_size is None or o.psf_size >= 3, "optics.psf_size", "an integer >= 3", o.psf_size)
+    _positive("optics.tolerance", o.tolerance)
+    _positive("optics.pupil_diameter_mm", o.pupil_diameter_mm)
+    for i, v in enumerate(o.wavelengths_nm or ()):
+        _require(math.isfinite(v) and 300 <= v <= 1100, f"optics.wavelengths_nm[{i}]", "nanometres in [300, 1100]", v)
+    if o.spectral_weights is not None:
+        _require(o.wavelengths_nm is not None and len(o.spectral_weights) == len(o.wavelengths_nm),
+                 "optics.spectral_weights", "one weight per optics.wavelengths_nm entry", o.spectral_weights)
+        _require(all(math.isfinite(w) and w >= 0 for w in o.spectral_weights) and sum(o.spectral_weights) > 0,
+                 "optics.spectral_weights", "finite non-negative weights, not all zero", o.spectral_weights)
+    if o.wavelengths_nm is not None:
+        _require(o.psf_method == "wave", "optics.wavelengths_nm", "optics.psf_method: wave (polychromatic PSFs)",
+                 o.psf_method)
+    _positive("rendering.focus_m", r.focus_m, allow_inf=True)
+    _require(r.max_layers >= 1, "rendering.max_layers", "an integer >= 1", r.max_layers)
+    if r.layer_spacing_D != "auto":
+        _positive("rendering.layer_spacing_D", r.layer_spacing_D)
+    _existing_file("fitting.observed", f.observed)
+    _positive("fitting.noise_level", f.noise_level, allow_zero=True)
+    _require(2 <= f.n_max <= 10, "fitting.n_max", "an integer in [2, 10] (piston and tilt are not fitted)", f.n_max)
+    _require(f.psf_method in ("splat", "wave"), "fitting.psf_method", "'splat' or 'wave' (differentiable)",
+             f.psf_method)
+    _require(f.n_rays >= 16, "fitting.n_rays", "an integer >= 16", f.n_rays)
+    _positive("fitting.noise_sigma", f.noise_sigma)
+    _require(sa.n_steps >= 0, "sampling.n_steps", "an integer >= 0", sa.n_steps)
+    _require(sa.n_walkers >= 2, "sampling.n_walkers", "an integer >= 2", sa.n_walkers)
+    _existing_file("sampling.prior", sa.prior)
+    _require(sa.n_steps == 0 or f.enabled, "sampling.n_steps", "0 unless fitting.enabled: true (the posterior is "
+             "around a fit)", sa.n_steps)
+    return config
 
 
 def config_to_dict(config: RunConfig) -> dict:

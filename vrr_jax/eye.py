@@ -161,9 +161,9 @@ class Eye(eqx.Module):
         return cls.from_dict(data, source=str(path))
 
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
-        return path
+        from .io import write_json
+
+        return write_json(path, self.to_dict())
 
     def coefficient_table(self) -> str:
         """A plain-text table of the non-zero coefficients with (n, m) and names."""

@@ -7,28 +7,84 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import json
+import os
+import tempfile
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
 __all__ = ["read_slopes_csv", "write_slopes_csv", "read_sensor_image", "write_sensor_image", "srgb_to_linear",
            "linear_to_srgb", "read_image", "read_depth", "read_rgbd", "check_depth", "write_png", "write_exr",
-           "read_population_statistics"]
+           "read_population_statistics", "check_covariance", "atomic_output", "write_text", "write_json"]
 
 SLOPE_COLUMNS = ("x_mm", "y_mm", "slope_x_mrad", "slope_y_mrad")
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing safely: every writer goes through a temporary sibling and os.replace
+# ---------------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def atomic_output(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` (same suffix, so writers that dispatch on it work);
+    on success it is ``os.replace``d onto ``path``, on any failure removed.
+
+    A reader never sees a half-written file, and an existing ``path`` is only replaced by a
+    complete one. The folder must exist (checked here, with a message naming it).
+    """
+    path = Path(path)
+    folder = path.parent
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{path}: folder {str(folder) or '.'!r} does not exist")
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=f".partial{path.suffix}")
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp_path, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
+        os.replace(tmp_path, path)
+    except BaseException:
+        tmp_path.unlink(missing_ok=True)
+        raise
+
+
+def write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` atomically (see :func:`atomic_output`)."""
+    with atomic_output(path) as tmp:
+        tmp.write_text(text)
+    return Path(path)
+
+
+def write_json(path: str | Path, data) -> Path:
+    """Write ``data`` as indented JSON atomically (Python's ``Infinity`` / ``NaN`` for non-finite floats)."""
+    return write_text(path, json.dumps(data, indent=2) + "\n")
 
 
 def read_slopes_csv(path: str | Path) -> dict[str, np.ndarray]:
     """Columns of a slope CSV as float arrays; ``weight`` included when present."""
     path = Path(path)
-    with path.open(newline="") as fh:
-        reader = csv.DictReader(fh)
-        header = [h.strip() for h in (reader.fieldnames or [])]
-        missing = [c for c in SLOPE_COLUMNS if c not in header]
-        if missing:
-            raise ValueError(f"{path}: missing columns {missing}; expected header {','.join(SLOPE_COLUMNS)}[,weight]")
-        rows = [{k.strip(): v for k, v in row.items()} for row in reader]
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    text = path.read_text()
+    if text and not text.endswith(("\n", "\r")):
+        raise ValueError(f"{path}: the last line has no line end — the file looks truncated (an interrupted "
+                         f"write?); if it is complete, end it with a newline")
+    reader = csv.DictReader(text.splitlines())
+    header = [h.strip() for h in (reader.fieldnames or [])]
+    missing = [c for c in SLOPE_COLUMNS if c not in header]
+    if missing:
+        raise ValueError(f"{path}: missing columns {missing}; expected header {','.join(SLOPE_COLUMNS)}[,weight]")
+    rows = []
+    for line, row in enumerate(reader, start=2):
+        if None in row or any(v is None for v in row.values()):
+            raise ValueError(f"{path}: line {line} does not have the header's {len(header)} fields "
+                             f"(a torn or hand-edited row?)")
+        rows.append({k.strip(): v for k, v in row.items()})
     if not rows:
         raise ValueError(f"{path}: no lenslet rows")
     cols = SLOPE_COLUMNS + (("weight",) if "weight" in header else ())
@@ -44,7 +100,8 @@ def read_slopes_csv(path: str | Path) -> dict[str, np.ndarray]:
 def write_slopes_csv(path: str | Path, x_mm, y_mm, slope_x_mrad, slope_y_mrad) -> Path:
     path = Path(path)
     data = np.column_stack([np.asarray(a, dtype=np.float64) for a in (x_mm, y_mm, slope_x_mrad, slope_y_mrad)])
-    np.savetxt(path, data, delimiter=",", header=",".join(SLOPE_COLUMNS), comments="", fmt="%.9g")
+    with atomic_output(path) as tmp:
+        np.savetxt(tmp, data, delimiter=",", header=",".join(SLOPE_COLUMNS), comments="", fmt="%.9g")
     return path
 
 
@@ -58,7 +115,14 @@ def read_population_statistics(path: str | Path, *, pupil_diameter_mm: float | N
     import json
 
     path = Path(path)
-    data = json.loads(path.read_text())
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such population statistics file")
+    try:
+        data = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: not a JSON file ({err})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object with 'mean' and 'cov'")
     for key in ("mean", "cov"):
         if key not in data:
             raise ValueError(f"{path}: missing {key!r} (expected the Thibos-2002 JSON format, see README)")
@@ -66,22 +130,45 @@ def read_population_statistics(path: str | Path, *, pupil_diameter_mm: float | N
     if pupil_diameter_mm is not None and file_pupil is not None and abs(float(file_pupil) - pupil_diameter_mm) > 1e-6:
         raise ValueError(f"{path}: statistics are for a {file_pupil} mm pupil, not {pupil_diameter_mm} mm; "
                          f"use the file for that pupil")
-    mean = np.asarray(data["mean"], dtype=np.float64)
-    cov = np.asarray(data["cov"], dtype=np.float64)
+    try:
+        mean = np.asarray(data["mean"], dtype=np.float64)
+        cov = np.asarray(data["cov"], dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{path}: 'mean' and 'cov' must be numbers ({err})") from None
+    try:
+        check_covariance(mean, cov, positive_from=3)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
     return mean, cov, None if file_pupil is None else float(file_pupil)
+
+
+def check_covariance(mean, cov, *, positive_from: int = 0) -> None:
+    """A mean ``[J]`` and covariance ``[J, J]``: finite, matching sizes, symmetric, and positive
+    definite over modes ``positive_from…`` (piston and tilt may be zero in population files)."""
+    mean, cov = np.asarray(mean), np.asarray(cov)
+    if mean.ndim != 1 or mean.size == 0:
+        raise ValueError(f"'mean' must be a non-empty list, got shape {mean.shape}")
+    if cov.shape != (mean.size, mean.size):
+        raise ValueError(f"'cov' must be {mean.size} x {mean.size} (one row per mean entry), got shape {cov.shape}")
+    if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
+        raise ValueError("'mean' and 'cov' must be finite")
+    scale = max(float(np.max(np.abs(cov))), 1e-300)
+    if np.max(np.abs(cov - cov.T)) > 1e-8 * scale:
+        raise ValueError("'cov' is not symmetric")
+    block = cov[positive_from:, positive_from:]
+    if block.size:
+        try:
+            np.linalg.cholesky(block)
+        except np.linalg.LinAlgError:
+            low = float(np.linalg.eigvalsh(block)[0])
+            raise ValueError(f"'cov' is not positive definite (smallest eigenvalue {low:.3g} over modes j >= "
+                             f"{positive_from})") from None
 
 
 def read_sensor_image(path: str | Path) -> np.ndarray:
     """A grey sensor image as float64 counts (RGB files are refused: a sensor is monochrome)."""
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such file")
-    if path.suffix.lower() == ".npy":
-        img = np.load(path)
-    else:
-        import skimage.io
-
-        img = skimage.io.imread(path)
+    img = _npload(path) if path.suffix.lower() == ".npy" else _imread(path)
     img = np.asarray(img, dtype=np.float64)
     if img.ndim != 2:
         raise ValueError(f"{path}: expected a single-channel sensor image, got shape {img.shape}")
@@ -92,13 +179,18 @@ def write_sensor_image(path: str | Path, image) -> Path:
     """``.npy`` keeps floats; ``.png``/``.tif`` are scaled to the full 16-bit range."""
     path = Path(path)
     img = np.asarray(image, dtype=np.float64)
-    if path.suffix.lower() == ".npy":
-        np.save(path, img)
-        return path
-    import skimage.io
+    suffix = path.suffix.lower()
+    if suffix not in (".npy", ".png", ".tif", ".tiff"):
+        raise ValueError(f"{path}: sensor images are written as .npy, .png or .tif")
+    with atomic_output(path) as tmp:
+        if suffix == ".npy":
+            np.save(tmp, img)
+        else:
+            import skimage.io
 
-    peak = img.max() if img.max() > 0 else 1.0
-    skimage.io.imsave(path, np.clip(np.round(img / peak * 65535), 0, 65535).astype(np.uint16), check_contrast=False)
+            peak = img.max() if img.max() > 0 else 1.0
+            skimage.io.imsave(tmp, np.clip(np.round(img / peak * 65535), 0, 65535).astype(np.uint16),
+                              check_contrast=False)
     return path
 
 
@@ -134,8 +226,43 @@ DEPTH_CHANNELS = ("Z", "ViewLayer.Depth.Z", "depth.Z", "Depth.Z", "depth", "Dept
 def _read_exr(path: Path) -> dict[str, np.ndarray]:
     import OpenEXR
 
-    with OpenEXR.File(str(path), separate_channels=True) as f:
-        return {name: np.asarray(ch.pixels, dtype=np.float64) for name, ch in f.channels().items()}
+    _check_readable(path)
+    try:
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            return {name: np.asarray(ch.pixels, dtype=np.float64) for name, ch in f.channels().items()}
+    except Exception as err:  # OpenEXR raises RuntimeError/OSError/TypeError on damaged files
+        raise ValueError(f"{path}: not a readable OpenEXR file ({' '.join(str(err).split()) or type(err).__name__})"
+                         ) from None
+
+
+def _check_readable(path: Path) -> None:
+    """An existing, non-empty regular file (else a clear error naming it)."""
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file")
+    if not path.is_file():
+        raise ValueError(f"{path}: not a file")
+    if path.stat().st_size == 0:
+        raise ValueError(f"{path}: the file is empty")
+
+
+def _imread(path: Path) -> np.ndarray:
+    """skimage.io.imread with a clear error for damaged or unsupported files."""
+    import skimage.io
+
+    _check_readable(path)
+    try:
+        return np.asarray(skimage.io.imread(path))
+    except Exception as err:  # Pillow / imageio / tifffile each raise their own types
+        raise ValueError(f"{path}: not a readable image ({' '.join(str(err).split()) or type(err).__name__})"
+                         ) from None
+
+
+def _npload(path: Path) -> np.ndarray:
+    _check_readable(path)
+    try:
+        return np.load(path, allow_pickle=False)
+    except Exception as err:
+        raise ValueError(f"{path}: not a readable .npy array ({' '.join(str(err).split())})") from None
 
 
 def _exr_rgb(channels: dict, path: Path) -> np.ndarray:
@@ -173,41 +300,56 @@ def check_depth(depth_m: np.ndarray, source: str = "depth") -> np.ndarray:
 def read_image(path: str | Path) -> np.ndarray:
     """Linear-light RGB ``[H, W, 3]`` float64. PNG/TIFF/JPEG (8 or 16 bit) are sRGB-decoded; EXR is linear."""
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such file")
     if path.suffix.lower() == ".exr":
-        return _exr_rgb(_read_exr(path), path)
+        return _check_linear(_exr_rgb(_read_exr(path), path), path)
     if path.suffix.lower() == ".npy":
-        img = np.load(path).astype(np.float64)
-        return img if img.ndim == 3 else np.repeat(img[..., None], 3, axis=-1)
-    import skimage.io
-
-    raw = skimage.io.imread(path)
+        raw = _npload(path)
+        if not np.issubdtype(raw.dtype, np.floating):
+            raise ValueError(f"{path}: a .npy image must hold linear float values, got {raw.dtype} (encoded "
+                             f"integers belong in PNG/TIFF, which are sRGB-decoded)")
+        img = raw.astype(np.float64)
+        if img.ndim == 2:
+            img = np.repeat(img[..., None], 3, axis=-1)
+        if img.ndim != 3:
+            raise ValueError(f"{path}: expected an H x W or H x W x C image, got shape {img.shape}")
+        return _check_linear(img, path)
+    raw = _imread(path)
     scale = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(raw.dtype)
     if scale is None:
         raise ValueError(f"{path}: unsupported pixel type {raw.dtype} (use 8/16-bit PNG/TIFF or EXR)")
     img = raw.astype(np.float64) / scale
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=-1)
+    if img.ndim != 3:
+        raise ValueError(f"{path}: expected a grey or RGB image, got shape {raw.shape}")
     return srgb_to_linear(img[..., :3])
+
+
+def _check_linear(img: np.ndarray, path: Path) -> np.ndarray:
+    if not np.all(np.isfinite(img)):
+        raise ValueError(f"{path}: {int(np.sum(~np.isfinite(img)))} NaN/inf colour values")
+    if np.any(img < 0):
+        raise ValueError(f"{path}: negative colour values (min {img.min():g}); linear light is >= 0")
+    return img
 
 
 def read_depth(path: str | Path, *, scale_m: float | None = None) -> np.ndarray:
     """Depth in metres from EXR (Z, Blender's ``ViewLayer.Depth.Z``, ...), ``.npy``, or 16-bit PNG × ``scale_m``."""
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such file")
     suffix = path.suffix.lower()
     if suffix == ".exr":
         d = _exr_depth(_read_exr(path), path)
     elif suffix == ".npy":
-        d = np.load(path).astype(np.float64)
+        raw = _npload(path)
+        if not np.issubdtype(raw.dtype, np.number):
+            raise ValueError(f"{path}: depth must be numbers (metres), got {raw.dtype}")
+        d = raw.astype(np.float64)
     else:
         if scale_m is None:
-            raise ValueError(f"{path}: an integer depth image needs scale_m (metres per count)")
-        import skimage.io
-
-        d = skimage.io.imread(path).astype(np.float64) * scale_m
+            raise ValueError(f"{path}: an integer depth image needs scale_m (metres per count, --depth-scale-m)")
+        if not (scale_m > 0 and np.isfinite(scale_m)):
+            raise ValueError(f"depth scale must be a positive number of metres per count, got {scale_m}")
+        d = _imread(path).astype(np.float64) * scale_m
     return check_depth(d, str(path))
 
 
@@ -215,10 +357,12 @@ def read_rgbd(image_path: str | Path, depth_path: str | Path | None = None, *, d
     """Image and depth: from one EXR with R, G, B + Z, or an image plus a separate depth file."""
     image_path = Path(image_path)
     if depth_path is None:
+        _check_readable(image_path)
         if image_path.suffix.lower() != ".exr":
             raise ValueError(f"{image_path}: only EXR files carry depth; give the depth separately (--depth)")
         channels = _read_exr(image_path)
-        image, depth = _exr_rgb(channels, image_path), check_depth(_exr_depth(channels, image_path), str(image_path))
+        image = _check_linear(_exr_rgb(channels, image_path), image_path)
+        depth = check_depth(_exr_depth(channels, image_path), str(image_path))
     else:
         image, depth = read_image(image_path), read_depth(depth_path, scale_m=depth_scale_m)
     if image.shape[:2] != depth.shape:
@@ -234,17 +378,23 @@ def write_png(path: str | Path, linear_image, *, bits: int = 8) -> Path:
     tiff = path.suffix.lower() in (".tif", ".tiff")
     if bits == 16 and not tiff:
         raise ValueError("16-bit output needs a .tif/.tiff path (Pillow writes only 8-bit RGB PNG)")
-    img = linear_to_srgb(np.asarray(linear_image, dtype=np.float64))
+    if path.suffix.lower() not in (".png", ".tif", ".tiff"):
+        raise ValueError(f"{path}: images are written as .png or .tif/.tiff (sRGB), or .exr (linear)")
+    img = np.asarray(linear_image, dtype=np.float64)
+    if not np.all(np.isfinite(img)):
+        raise ValueError(f"{path}: the image has {int(np.sum(~np.isfinite(img)))} NaN/inf values; nothing written")
+    img = linear_to_srgb(img)
     top = 255 if bits == 8 else 65535
     out = np.round(img * top).astype(np.uint8 if bits == 8 else np.uint16)
-    if tiff:
-        import tifffile
+    with atomic_output(path) as tmp:
+        if tiff:
+            import tifffile
 
-        tifffile.imwrite(path, out)
-    else:
-        import skimage.io
+            tifffile.imwrite(tmp, out)
+        else:
+            import skimage.io
 
-        skimage.io.imsave(path, out, check_contrast=False)
+            skimage.io.imsave(tmp, out, check_contrast=False)
     return path
 
 
@@ -261,6 +411,6 @@ def write_exr(path: str | Path, linear_image, depth_m=None) -> Path:
             raise ValueError(f"depth {d.shape} and image {img.shape[:2]} differ in size")
         channels["Z"] = d.copy()
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    with OpenEXR.File(header, channels) as f:
-        f.write(str(path))
+    with atomic_output(path) as tmp, OpenEXR.File(header, channels) as f:
+        f.write(str(tmp))
     return path

@@ -26,6 +26,7 @@ against the affine-invariant stretch move (τ ≈ 24 vs 50–58 steps), so 50 τ
 from __future__ import annotations
 
 import dataclasses
+import os
 import warnings
 from pathlib import Path
 
@@ -45,6 +46,11 @@ class GaussianPrior:
 
     mean_um: np.ndarray
     cov_um2: np.ndarray
+
+    def __post_init__(self):
+        from .io import check_covariance
+
+        check_covariance(np.asarray(self.mean_um, np.float64), np.asarray(self.cov_um2, np.float64))
 
     def for_modes(self, n_fit: int) -> "GaussianPrior":
         m = np.asarray(self.mean_um, dtype=np.float64)
@@ -110,11 +116,18 @@ def sample_posterior(
     key: jax.Array,
     backend_path: str | Path | None = None,
     resume: bool = False,
+    overwrite: bool = False,
     progress: bool = True,
     init_scale: float = 0.5,
     moves="de",
 ) -> PosteriorResult:
-    """Sample ``p(θ | data)`` around ``fit`` with emcee (see the module docstring)."""
+    """Sample ``p(θ | data)`` around ``fit`` with emcee (see the module docstring).
+
+    Reproducible from ``key``: the walkers' start and emcee's own generator are both seeded from
+    it. ``backend_path`` (HDF5) keeps the chain: an existing file is continued with
+    ``resume=True``, replaced with ``overwrite=True`` (the old chain stays until the new one is
+    complete), and otherwise refused — a chain is never silently reset.
+    """
     import emcee
 
     if fit.neg_log_likelihood_fn is None:
@@ -122,6 +135,10 @@ def sample_posterior(
     n_par = fit.theta.size
     if n_walkers < 2 * n_par:
         raise ValueError(f"emcee needs at least 2 x {n_par} walkers for {n_par} parameters, got {n_walkers}")
+    if int(n_steps) != n_steps or n_steps < 1:
+        raise ValueError(f"n_steps must be a positive integer, got {n_steps}")
+    if resume and overwrite:
+        raise ValueError("resume and overwrite exclude each other")
     log_prob = _log_prob_fn(fit, prior)
     dtype = jnp.result_type(float)
 
@@ -129,23 +146,31 @@ def sample_posterior(
         return np.asarray(log_prob(jnp.asarray(thetas, dtype)), dtype=np.float64)
 
     scale = np.sqrt(np.clip(np.diag(fit.covariance), 1e-12, None))
-    rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel()[-1])
+    seed = np.asarray(jax.random.key_data(key), dtype=np.uint32).ravel()
+    rng = np.random.default_rng(seed)
     backend = None
     start = fit.theta + init_scale * scale * rng.normal(size=(n_walkers, n_par))
+    final_path = tmp_path = None
     if backend_path is not None:
-        backend = emcee.backends.HDFBackend(str(backend_path))
-        if resume and Path(backend_path).exists() and backend.iteration > 0:
-            start = None  # continue from the saved state
-        else:
-            backend.reset(n_walkers, n_par)
+        backend, start, final_path, tmp_path = _open_backend(Path(backend_path), start, n_walkers, n_par,
+                                                             resume=resume, overwrite=overwrite)
     if isinstance(moves, str):
         if moves not in ("de", "stretch"):
             raise ValueError(f"moves must be 'de', 'stretch' or a list of emcee moves, got {moves!r}")
         moves = ([(emcee.moves.DEMove(), 0.8), (emcee.moves.DESnookerMove(), 0.2)] if moves == "de"
                  else emcee.moves.StretchMove())
     sampler = emcee.EnsembleSampler(n_walkers, n_par, lp, vectorize=True, backend=backend, moves=moves)
-    sampler.random_state = rng.bit_generator.state  # reproducible from the key
-    sampler.run_mcmc(start, n_steps, progress=progress)
+    if start is not None:  # a fresh chain: emcee's moves draw from a RandomState seeded by the key (emcee
+        sampler.random_state = np.random.RandomState(seed).get_state()  # silently ignores other states)
+    try:
+        sampler.run_mcmc(start, n_steps, progress=progress)
+    except BaseException:
+        if tmp_path is not None:
+            tmp_path.unlink(missing_ok=True)
+        raise
+    if tmp_path is not None:
+        os.replace(tmp_path, final_path)  # the new chain replaces the old one only when complete
+        backend.filename = str(final_path)
     chain_len = sampler.iteration
     tau = np.asarray(sampler.get_autocorr_time(tol=0), dtype=np.float64)
     tau_max = float(np.nanmax(tau))
@@ -160,6 +185,39 @@ def sample_posterior(
                            int(chain_len), burn, thin, bool(converged))
 
 
+def _open_backend(path: Path, start, n_walkers: int, n_par: int, *, resume: bool, overwrite: bool):
+    """``(backend, start or None, final path, temporary path or None)`` for an HDF5 chain file."""
+    import emcee
+    import h5py
+
+    if not path.parent.is_dir():
+        raise FileNotFoundError(f"{path}: folder {str(path.parent)!r} does not exist")
+    exists = path.exists()
+    if exists and not (resume or overwrite):
+        raise FileExistsError(f"{path} exists (a saved chain?): pass resume=True (--resume) to continue it or "
+                              f"overwrite=True (--overwrite) to replace it")
+    if exists and resume:
+        if not h5py.is_hdf5(path):
+            raise ValueError(f"{path}: not an HDF5 chain file; cannot resume from it")
+        backend = emcee.backends.HDFBackend(str(path))
+        try:
+            shape = backend.shape
+            iteration = backend.iteration
+        except (KeyError, OSError, AttributeError) as err:
+            raise ValueError(f"{path}: not an emcee chain ({err}); cannot resume from it") from None
+        if tuple(shape) != (n_walkers, n_par):
+            raise ValueError(f"{path}: the saved chain has {shape[0]} walkers x {shape[1]} parameters, this fit "
+                             f"needs {n_walkers} x {n_par}")
+        if iteration > 0:
+            return backend, None, path, None
+        backend.reset(n_walkers, n_par)
+        return backend, start, path, None
+    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}{path.suffix}") if exists else None
+    backend = emcee.backends.HDFBackend(str(tmp or path))
+    backend.reset(n_walkers, n_par)
+    return backend, start, path, tmp
+
+
 def corner_plot(result: PosteriorResult, path: str | Path, *, truths=None, n_modes: int | None = None) -> Path:
     """Corner plot (the ``corner`` package) of the coefficients (first ``n_modes`` parameters)."""
     import corner
@@ -170,5 +228,6 @@ def corner_plot(result: PosteriorResult, path: str | Path, *, truths=None, n_mod
     fig = corner.corner(result.samples[:, :n], labels=list(result.parameter_names[:n]),
                         truths=None if truths is None else list(truths)[:n], quantiles=[0.16, 0.5, 0.84],
                         show_titles=True, title_fmt=".3f")
-    fig.savefig(path, dpi=90)
-    return Path(path)
+    from .charts import save_figure
+
+    return save_figure(fig, path, dpi=90)

@@ -5,21 +5,43 @@ Each run folder holds ``config.yaml`` (resolved), ``versions.json``, ``image.png
 what ``auto`` chose and its predicted error); a fit adds ``fit.json`` and ``fit.png``, sampling
 ``posterior.npz`` and ``corner.png``; a population of several eyes renders them batched
 (:func:`vrr_jax.cohort.render_cohort`, sharded over the available devices) into ``eye_NNN.png``
-and a ``contact_sheet.png``; a sweep adds ``sweep.csv`` and a contact sheet of its images. An
-existing folder is never overwritten unless ``overwrite=True`` (``--overwrite``).
+and a ``contact_sheet.png``; a sweep adds ``sweep.csv`` and a contact sheet of its images.
+
+Data safety (what a run may touch):
+
+* The whole config — every sweep combination — is validated and its input files read *before*
+  anything is written; a config error leaves no folder behind.
+* The run name is one safe path component (:func:`vrr_jax.config.check_run_name`); the folder is
+  ``output_dir/name`` and nothing outside it is ever written or removed.
+* A run is written into a hidden partial folder ``output_dir/.name.partial-PID-XXXX`` and renamed
+  into place when complete (a sweep's ``sweep.csv`` is its last file), so a folder named after the
+  run is always a finished run. A killed run leaves only its partial folder, which the next run
+  of that name removes (when its process is gone).
+* Every run folder carries a marker file ``.vrr_run``. ``overwrite=True`` (``--overwrite``)
+  replaces an existing folder only if it has that marker — a folder the runner made itself —
+  and only after the new run is complete; anything else is refused.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
+import datetime
+import io as _stdio
 import itertools
 import json
+import os
+import shutil
 import time
+import uuid
 from pathlib import Path
 
-from .config import ConfigError, EyeConfig, RunConfig, SceneConfig, apply_overrides, config_from_dict, config_to_dict
+from .config import (ConfigError, EyeConfig, RunConfig, SceneConfig, apply_overrides, check_run_name,
+                     config_from_dict, config_to_dict, validate_config)
 
-__all__ = ["run_config"]
+__all__ = ["run_config", "RUN_MARKER"]
+
+RUN_MARKER = ".vrr_run"  # every folder the runner made holds this file; --overwrite replaces nothing else
 
 
 def _resolve_scene(cfg: SceneConfig):
@@ -102,12 +124,8 @@ def _run_cohort(config: RunConfig, folder: Path, image, depth, fov, eyes) -> tup
     from .psf import psf_grid_size
     from .render import plan_render
 
-    opts = _render_options(config)
-    if "auto" in (opts["psf_method"], opts["n_rays"], opts["layer_spacing_D"]):
-        raise ConfigError("auto settings are chosen per eye; a population run needs explicit optics/rendering")
-    if opts.pop("pupil_diameter_mm") is not None:
-        raise ConfigError("optics.pupil_diameter_mm: population statistics hold for their own pupil; use the file "
-                          "for the pupil you want")
+    opts = _render_options(config)  # auto and pupil overrides were refused by _prepare
+    opts.pop("pupil_diameter_mm")
     size = opts.pop("psf_size")
     if size is None:  # one grid for all: the largest blur among the eyes
         setup = plan_render(depth, fov_deg=fov, width_px=image.shape[1], pupil_diameter_mm=eyes.pupil_diameter_mm,
@@ -126,23 +144,76 @@ def _run_cohort(config: RunConfig, folder: Path, image, depth, fov, eyes) -> tup
         r = eyes.with_zernike(eyes.zernike_um[i]).refraction()
         labels.append(f"eye {i}: {r.sphere:+.2f}/{r.cylinder:+.2f}x{r.axis_deg:.0f}")
     charts.contact_sheet(folder / "contact_sheet.png", list(outs), labels, title=f"{config.name}: population draws")
-    np.save(folder / "zernike_um.npy", np.asarray(eyes.zernike_um))
+    with io.atomic_output(folder / "zernike_um.npy") as tmp:
+        np.save(tmp, np.asarray(eyes.zernike_um))
     return {"seconds_with_compilation": seconds, "eyes": int(len(outs)), "psf_size": int(size),
             "devices": len(jax.devices()), "mean_linear_intensity": float(outs.mean())}, list(outs)
 
 
-def _fit(config: RunConfig, folder: Path, image, depth, fov, eye) -> dict:
+@dataclasses.dataclass(frozen=True)
+class _Inputs:
+    """Everything a run reads, loaded (and so checked) before anything is written."""
+
+    image: object
+    depth: object
+    fov_deg: float
+    eye: object
+    observed: object = None
+    prior: object = None
+
+
+def _prepare(config: RunConfig, cache: dict) -> _Inputs:
+    """Read the scene, the eye(s), the photo to fit and the prior of one (sweep-expanded) config."""
+    import numpy as np
+
+    from . import io
+
+    scene_key = json.dumps(dataclasses.asdict(config.scene), sort_keys=True)
+    if scene_key not in cache:
+        cache[scene_key] = _resolve_scene(config.scene)
+    image, depth, fov = cache[scene_key]
+    eye_key = json.dumps([dataclasses.asdict(config.eye), config.seed], sort_keys=True)
+    if eye_key not in cache:
+        cache[eye_key] = _resolve_eyes(config.eye, config.seed)
+    eye = cache[eye_key]
+    if eye.zernike_um.ndim == 2:
+        if "auto" in (config.optics.psf_method, config.optics.n_rays, config.rendering.layer_spacing_D):
+            raise ConfigError("auto settings are chosen per eye; a population run needs explicit optics/rendering")
+        if config.optics.pupil_diameter_mm is not None:
+            raise ConfigError("optics.pupil_diameter_mm: population statistics hold for their own pupil; use the "
+                              "file for the pupil you want")
+        if config.fitting.enabled:
+            raise ConfigError("fitting.enabled: a population run renders a cohort; fit one eye at a time")
+    elif config.optics.pupil_diameter_mm is not None and config.optics.pupil_diameter_mm > eye.pupil_diameter_mm:
+        raise ConfigError(f"optics.pupil_diameter_mm: {config.optics.pupil_diameter_mm} mm is larger than the "
+                          f"eye's measured {eye.pupil_diameter_mm} mm pupil")
+    observed = prior = None
+    f = config.fitting
+    if f.enabled and f.observed:
+        observed = io.read_image(f.observed)
+        if observed.shape[:2] != np.shape(image)[:2]:
+            raise ConfigError(f"fitting.observed: {f.observed} is {observed.shape[1]}x{observed.shape[0]} px, the "
+                              f"scene {np.shape(image)[1]}x{np.shape(image)[0]}")
+    if config.sampling.n_steps > 0 and config.sampling.prior:
+        from .posterior import population_prior
+
+        prior = population_prior(config.sampling.prior, pupil_diameter_mm=eye.pupil_diameter_mm)
+    return _Inputs(image, depth, fov, eye, observed, prior)
+
+
+def _fit(config: RunConfig, folder: Path, inputs: _Inputs) -> dict:
     import jax
     import numpy as np
 
     from . import charts, io
     from .inverse import fit_image
 
+    image, depth, fov, eye = inputs.image, inputs.depth, inputs.fov_deg, inputs.eye
     f = config.fitting
     key = jax.random.key(config.seed)
     truth = None
-    if f.observed:
-        observed = io.read_image(f.observed)
+    if inputs.observed is not None:
+        observed = inputs.observed
     else:  # simulate the photo: render with the fitting model, add noise
         from .render import render
 
@@ -164,24 +235,25 @@ def _fit(config: RunConfig, folder: Path, image, depth, fov, eye) -> dict:
         t[: min(n, truth.size)] = truth[:n]
         out["truth_um"] = t.tolist()
         out["rms_error_um"] = float(np.sqrt(np.mean((fit.zernike_um - t)[3:] ** 2)))
-    (folder / "fit.json").write_text(json.dumps(out, indent=2))
+    io.write_json(folder / "fit.json", out)
     charts.fit_chart(folder / "fit.png", fit.parameter_names[: n - 3], fit.zernike_um[3:], fit.standard_error_um,
                      None if truth is None else out["truth_um"][3:])
     metrics = {"fit_" + k: v for k, v in out.items() if not isinstance(v, list)}
     s = config.sampling
     if s.n_steps > 0:
-        from .posterior import corner_plot, population_prior, sample_posterior
+        from .posterior import corner_plot, sample_posterior
 
-        prior = population_prior(s.prior, pupil_diameter_mm=eye.pupil_diameter_mm) if s.prior else None
-        post = sample_posterior(fit, n_walkers=s.n_walkers, n_steps=s.n_steps, prior=prior, key=key, progress=False)
-        np.savez(folder / "posterior.npz", samples=post.samples, tau=post.tau, names=np.asarray(post.parameter_names))
+        post = sample_posterior(fit, n_walkers=s.n_walkers, n_steps=s.n_steps, prior=inputs.prior, key=key,
+                                progress=False)
+        with io.atomic_output(folder / "posterior.npz") as tmp:
+            np.savez(tmp, samples=post.samples, tau=post.tau, names=np.asarray(post.parameter_names))
         corner_plot(post, folder / "corner.png", truths=None if truth is None else out["truth_um"][3:])
         metrics.update(posterior_tau_max=float(post.tau.max()), posterior_acceptance=post.acceptance_fraction,
                        posterior_converged=post.converged)
     return metrics
 
 
-def _run_one(config: RunConfig, folder: Path) -> tuple[dict, list]:
+def _run_one(config: RunConfig, folder: Path, inputs: _Inputs) -> tuple[dict, list]:
     import jax
     import numpy as np
     import yaml
@@ -189,14 +261,13 @@ def _run_one(config: RunConfig, folder: Path) -> tuple[dict, list]:
     from . import charts, io
     from .render import render_layers
 
-    folder.mkdir(parents=True)
-    (folder / "config.yaml").write_text(yaml.safe_dump(config_to_dict(config), sort_keys=False))
-    (folder / "versions.json").write_text(json.dumps(_versions(), indent=2))
-    image, depth, fov = _resolve_scene(config.scene)
-    eye = _resolve_eyes(config.eye, config.seed)
+    folder.mkdir(exist_ok=True)
+    io.write_text(folder / "config.yaml", yaml.safe_dump(config_to_dict(config), sort_keys=False))
+    io.write_json(folder / "versions.json", _versions())
+    image, depth, fov, eye = inputs.image, inputs.depth, inputs.fov_deg, inputs.eye
     if eye.zernike_um.ndim == 2:
         metrics, images = _run_cohort(config, folder, image, depth, fov, eye)
-        (folder / "metrics.json").write_text(json.dumps(metrics, indent=2))
+        io.write_json(folder / "metrics.json", metrics)
         return metrics, images
     t0 = time.perf_counter()
     out, info = render_layers(image, depth, eye, fov_deg=fov, key=jax.random.key(config.seed), on_clip="warn",
@@ -220,34 +291,95 @@ def _run_one(config: RunConfig, folder: Path) -> tuple[dict, list]:
     if info.auto is not None:
         metrics["auto"] = info.auto.as_dict()
     if config.fitting.enabled:
-        metrics.update(_fit(config, folder, image, depth, fov, eye))
-    elif config.sampling.n_steps > 0:
-        raise ConfigError("sampling.n_steps > 0 needs fitting.enabled: true (the posterior is around a fit)")
-    (folder / "metrics.json").write_text(json.dumps(metrics, indent=2))
+        metrics.update(_fit(config, folder, inputs))
+    io.write_json(folder / "metrics.json", metrics)
     return metrics, [out]
 
 
-def run_config(config: RunConfig, *, overwrite: bool = False) -> Path:
-    """Run ``config`` (and its sweep) into ``output_dir/name``; return that folder."""
-    import shutil
-
-    import numpy as np
-
-    root = Path(config.output_dir) / config.name
-    if root.exists():
-        if not overwrite:
-            raise FileExistsError(f"{root} exists; pass overwrite=True (--overwrite) or choose another name")
-        shutil.rmtree(root)
+def _expand_sweep(config: RunConfig) -> list[RunConfig]:
+    """The single-run configs of a sweep (each validated), or ``[config]``."""
     if not config.sweep:
-        _run_one(config, root)
-        return root
+        return [config]
     keys = list(config.sweep)
-    rows, sheet, labels = [], [], []
-    for i, values in enumerate(itertools.product(*(config.sweep[k] for k in keys))):
+    singles = []
+    for values in itertools.product(*(config.sweep[k] for k in keys)):
         data = apply_overrides(config_to_dict(config), [f"{k}={json.dumps(v)}" for k, v in zip(keys, values)])
         data["sweep"] = {}
-        single = config_from_dict(data)
-        metrics, images = _run_one(single, root / f"{i:03d}")
+        try:
+            singles.append(config_from_dict(data))
+        except ConfigError as err:
+            raise ConfigError(f"sweep point {dict(zip(keys, values))}: {err}") from None
+    return singles
+
+
+def _destination(output_dir: Path, name: str, overwrite: bool) -> Path:
+    """``output_dir/name``, checked: inside ``output_dir``, and replaceable only if the runner made it."""
+    if output_dir.exists() and not output_dir.is_dir():
+        raise ConfigError(f"output_dir: {output_dir} exists and is not a folder")
+    root = output_dir / check_run_name(name)
+    if root.resolve().parent != output_dir.resolve():  # a symlinked run folder pointing elsewhere
+        raise FileExistsError(f"{root} resolves outside {output_dir}; refusing to write there")
+    if root.exists() or root.is_symlink():
+        if not overwrite:
+            raise FileExistsError(f"{root} exists; pass overwrite=True (--overwrite) or choose another name")
+        if root.is_symlink() or not root.is_dir() or not (root / RUN_MARKER).is_file():
+            raise FileExistsError(f"{root} was not made by vrr run (no {RUN_MARKER} marker); refusing to replace it "
+                                  f"— move it away or choose another name")
+    return root
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _remove_stale_partials(output_dir: Path, name: str) -> None:
+    """Remove partial folders of ``name`` left by killed runs (marker present, process gone)."""
+    for folder in output_dir.glob(f".{name}.partial-*"):
+        try:
+            marker = json.loads((folder / RUN_MARKER).read_text())
+        except (OSError, ValueError):
+            continue  # not ours, or unreadable: leave it
+        if marker.get("name") == name and not _pid_alive(int(marker.get("pid", -1))):
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+def _new_partial(output_dir: Path, name: str) -> Path:
+    from . import io
+
+    folder = output_dir / f".{name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    folder.mkdir()
+    io.write_json(folder / RUN_MARKER, {"format": "vrr_jax.run/1", "name": name, "pid": os.getpid(),
+                                        "started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat()})
+    return folder
+
+
+def _commit(partial: Path, root: Path) -> None:
+    """Rename the finished ``partial`` folder to ``root`` (replacing a previous run only now)."""
+    if root.exists():
+        old = root.with_name(f".{root.name}.replaced-{uuid.uuid4().hex[:8]}")
+        os.rename(root, old)
+        os.rename(partial, root)
+        shutil.rmtree(old)
+    else:
+        os.rename(partial, root)
+
+
+def _run_sweep(config: RunConfig, singles: list[RunConfig], inputs: list[_Inputs], root: Path) -> None:
+    import numpy as np
+
+    from . import io
+
+    keys = list(config.sweep)
+    rows, sheet, labels = [], [], []
+    for i, (single, inp) in enumerate(zip(singles, inputs)):
+        values = [_lookup_value(single, k) for k in keys]
+        metrics, images = _run_one(single, root / f"{i:03d}", inp)
         flat = {k: v for k, v in metrics.items() if not isinstance(v, (dict, list))}
         rows.append({**dict(zip(keys, values)), **flat, "folder": f"{i:03d}"})
         sheet.append(images[0])
@@ -256,8 +388,41 @@ def run_config(config: RunConfig, *, overwrite: bool = False) -> Path:
         from .charts import contact_sheet
 
         contact_sheet(root / "contact_sheet.png", sheet, labels, title=config.name)
-    with (root / "sweep.csv").open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
-        writer.writeheader()
-        writer.writerows(rows)
+    text = _stdio.StringIO()
+    writer = csv.DictWriter(text, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
+    writer.writeheader()
+    writer.writerows(rows)
+    io.write_text(root / "sweep.csv", text.getvalue())  # last: a sweep with its table is complete
+
+
+def _lookup_value(config: RunConfig, dotted: str):
+    node = config
+    for part in dotted.split("."):
+        node = getattr(node, part)
+    return node
+
+
+def run_config(config: RunConfig, *, overwrite: bool = False) -> Path:
+    """Run ``config`` (and its sweep) into ``output_dir/name``; return that folder.
+
+    See the module docstring for what is validated first and how the folder is written.
+    """
+    validate_config(config)
+    singles = _expand_sweep(config)
+    cache: dict = {}
+    inputs = [_prepare(single, cache) for single in singles]
+    output_dir = Path(config.output_dir)
+    root = _destination(output_dir, config.name, overwrite)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    _remove_stale_partials(output_dir, config.name)
+    partial = _new_partial(output_dir, config.name)
+    try:
+        if config.sweep:
+            _run_sweep(config, singles, inputs, partial)
+        else:
+            _run_one(config, partial, inputs[0])
+        _commit(partial, root)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
     return root
