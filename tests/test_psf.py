@@ -223,7 +223,7 @@ def test_polychromatic_psf_is_the_weighted_sum_of_shifted_monochromatic_psfs():
     eye = vrr.preset("lasik-post")
     kw = dict(pixel_arcmin=1.0, size=41, method="wave", pupil_samples=256, oversample=3, on_clip="ignore")
     def energy(stack):  # undo the renormalization: energy per pixel as a fraction of the total
-        return np.asarray(stack.psfs[0]) * (1 - float(stack.lost_fraction[0]))
+        return np.asarray(stack.psfs[0]) * float(stack.grid_energy[0])
 
     poly = energy(psf_stack(eye, [0.2], wavelengths_nm=[450.0, 650.0], spectral_weights=[1.0, 3.0], **kw))
     parts = []

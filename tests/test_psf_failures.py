@@ -49,7 +49,7 @@ def test_wavefront_too_steep_for_the_wave_sampling_raises():
     with pytest.raises(ValueError, match="too steep for pupil_samples=64"):
         psf_stack(FREE, [3.0], pixel_arcmin=2.0, size=45, method="wave", pupil_samples=64)
     with pytest.raises(ValueError, match="too steep for wave optics"):
-        psf_stack(FREE, [25.0], pixel_arcmin=2.0, size=45, method="wave", on_clip="ignore")
+        psf_stack(FREE, [40.0], pixel_arcmin=2.0, size=45, method="wave", on_clip="ignore")
 
 
 def test_bad_arguments_raise_clear_errors():

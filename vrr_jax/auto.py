@@ -102,13 +102,13 @@ def choose_settings(eye: Eye, depth_m, *, fov_deg: float, width_px: int, focus_m
     if not (tolerance > 0):
         raise ValueError(f"tolerance must be positive, got {tolerance}")
     key = jax.random.key(0) if key is None else key
-    budget = tolerance / math.sqrt(3.0)
     luminance = None
     if image is not None:
         img = np.asarray(image, np.float64)
         luminance = img.mean(axis=-1) if img.ndim == 3 else img
         contrast = float(img.max() - img.min())
     c = max(float(contrast), 1e-12)
+    budget = c * tolerance / math.sqrt(3.0)  # absolute RMS error allowed to each of the three sources
     vergence = vergence_D(depth_m)
     v_min, v_max = float(vergence.min()), float(vergence.max())
     pixel_arcmin = 60.0 * fov_deg / width_px
@@ -165,6 +165,6 @@ def choose_settings(eye: Eye, depth_m, *, fov_deg: float, width_px: int, focus_m
     known = [v for v in predicted.values() if np.isfinite(v)]
     predicted["total"] = float(math.sqrt(sum(v * v for v in known)))
     settings = AutoSettings(method, chosen_rays, float(spacing), int(n_layers), float(tolerance),
-                            {k: float(v) for k, v in predicted.items()}, tuple(reasons))
+                            {k: float(v) / c for k, v in predicted.items()}, tuple(reasons))  # relative, as tolerance
     log.info("auto settings: %s; predicted error %.4g", "; ".join(reasons), predicted["total"])
     return settings

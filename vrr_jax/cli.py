@@ -67,6 +67,8 @@ def _load_eye(spec: str):
 
     if spec in PRESETS:
         return preset(spec)
+    if not Path(spec).is_file():
+        raise UsageError(f"{spec}: neither a preset ({', '.join(PRESETS)}) nor an eye file")
     return Eye.load(spec)
 
 
@@ -302,12 +304,19 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (``vrr render: error: argument --focus-m: …``), exit code 2."""
+
+    def error(self, message):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="vrr", description="vision-realistic rendering from measured eye optics",
+    p = _Parser(prog="vrr", description="vision-realistic rendering from measured eye optics",
                                 epilog="exit codes: 0 ok, 2 usage or input error (nothing written), 1 internal "
                                        "failure, 3 result flagged untrustworthy")
     p.add_argument("--debug", action="store_true", help="show the traceback of an error")
-    sub = p.add_subparsers(dest="command", required=True)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     e = sub.add_parser("eye", help="print an eye's refraction, RMS and coefficients")
     e.add_argument("eye", help="eye JSON file or preset name")

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 from typing import Callable
 
@@ -47,10 +48,11 @@ class Eye(eqx.Module):
     notes: str = eqx.field(static=True, default="")
 
     def __check_init__(self):
-        if not (isinstance(self.pupil_diameter_mm, (int, float)) and self.pupil_diameter_mm > 0):
-            raise ValueError(f"pupil_diameter_mm must be a positive number, got {self.pupil_diameter_mm!r}")
-        if not (isinstance(self.wavelength_nm, (int, float)) and self.wavelength_nm > 0):
-            raise ValueError(f"wavelength_nm must be a positive number, got {self.wavelength_nm!r}")
+        if not (isinstance(self.pupil_diameter_mm, (int, float)) and 0 < self.pupil_diameter_mm < 20):
+            raise ValueError(f"pupil_diameter_mm must be a positive number of millimetres below 20, got "
+                             f"{self.pupil_diameter_mm!r}")
+        if not (isinstance(self.wavelength_nm, (int, float)) and 300 <= self.wavelength_nm <= 1100):
+            raise ValueError(f"wavelength_nm must be between 300 and 1100 nm, got {self.wavelength_nm!r}")
         if self.eye not in ("", "OD", "OS"):
             raise ValueError(f"eye must be 'OD', 'OS' or '', got {self.eye!r}")
         shape = jnp.shape(self.zernike_um)
@@ -98,8 +100,8 @@ class Eye(eqx.Module):
         A pupil larger than measured would extrapolate the wavefront beyond the data and is refused
         unless ``allow_extrapolation=True``.
         """
-        if pupil_diameter_mm <= 0:
-            raise ValueError(f"pupil_diameter_mm must be positive, got {pupil_diameter_mm}")
+        if not (pupil_diameter_mm > 0 and math.isfinite(pupil_diameter_mm)):
+            raise ValueError(f"pupil_diameter_mm must be a positive number, got {pupil_diameter_mm}")
         if pupil_diameter_mm > self.pupil_diameter_mm * (1 + 1e-9) and not allow_extrapolation:
             raise ValueError(
                 f"pupil {pupil_diameter_mm} mm is larger than the measured pupil "
@@ -133,6 +135,9 @@ class Eye(eqx.Module):
 
     @classmethod
     def from_dict(cls, data: dict, *, source: str = "eye data") -> "Eye":
+        if not isinstance(data, dict):
+            raise ValueError(f"{source}: an eye file is a JSON object with 'zernike_um' and 'pupil_diameter_mm', "
+                             f"got a JSON {type(data).__name__}")
         if data.get("format", FORMAT) != FORMAT:
             raise ValueError(f"{source}: unknown format {data.get('format')!r}, expected {FORMAT!r}")
         for key in ("zernike_um", "pupil_diameter_mm"):
@@ -141,10 +146,18 @@ class Eye(eqx.Module):
         unknown = set(data) - {"format", "zernike_um", "pupil_diameter_mm", "wavelength_nm", "id", "eye", "notes"}
         if unknown:
             raise ValueError(f"{source}: unknown keys {sorted(unknown)}")
+        try:
+            zernike = np.asarray(data["zernike_um"], dtype=np.float64)
+            pupil, wavelength = float(data["pupil_diameter_mm"]), float(data.get("wavelength_nm", 550.0))
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{source}: zernike_um, pupil_diameter_mm and wavelength_nm must be numbers ({err})"
+                             ) from None
+        if zernike.ndim != 1:
+            raise ValueError(f"{source}: zernike_um must be a flat list (OSA j from 0), got shape {zernike.shape}")
         return cls(
-            jnp.asarray(np.asarray(data["zernike_um"], dtype=np.float64), dtype=jnp.result_type(float)),
-            float(data["pupil_diameter_mm"]),
-            float(data.get("wavelength_nm", 550.0)),
+            jnp.asarray(zernike, dtype=jnp.result_type(float)),
+            pupil,
+            wavelength,
             str(data.get("id", "")),
             str(data.get("eye", "")),
             str(data.get("notes", "")),
@@ -154,10 +167,12 @@ class Eye(eqx.Module):
     def load(cls, path: str | Path) -> "Eye":
         """Read an eye JSON file (format in README.md)."""
         path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such eye file")
         try:
             data = json.loads(path.read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{path}: not valid JSON ({err})") from err
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise ValueError(f"{path}: not valid JSON ({err})") from None
         return cls.from_dict(data, source=str(path))
 
     def save(self, path: str | Path) -> Path:

@@ -59,21 +59,31 @@ class LayerPlan:
 
 
 def plan_layers(vergence: np.ndarray, *, spacing_D: float, max_layers: int = 24) -> LayerPlan:
-    """Layers at constant ``spacing_D`` over ``[min, max]`` of ``vergence`` (widened past ``max_layers``)."""
-    if not spacing_D > 0:
-        raise ValueError(f"layer spacing must be positive, got {spacing_D}")
+    """Layers at constant spacing exactly spanning ``[min, max]`` of ``vergence``: the fewest layers
+    whose spacing is at most ``spacing_D`` (so the first and last layer sit on the scene's farthest
+    and nearest vergence, never beyond them), widened past ``max_layers``."""
+    if not (spacing_D > 0 and math.isfinite(spacing_D)):
+        raise ValueError(f"layer spacing must be a positive number of diopters, got {spacing_D}")
+    if int(max_layers) != max_layers or max_layers < 1:
+        raise ValueError(f"max_layers must be a positive integer, got {max_layers}")
     lo, hi = float(np.min(vergence)), float(np.max(vergence))
     span = hi - lo
     if span <= 1e-12:
         return LayerPlan(np.array([lo]), float(spacing_D))
+    if max_layers == 1:
+        raise ValueError(f"max_layers=1 cannot hold this scene's {span:.3f} D of depth (one layer is one plane); "
+                         f"use max_layers >= 2")
+    wanted = spacing_D
     n = int(math.ceil(span / spacing_D - 1e-9)) + 1
     if n > max_layers:
         n = max_layers
-        wanted, spacing_D = spacing_D, span / (n - 1)
+        spacing_D = span / (n - 1)
         if spacing_D > 2.0 * wanted:
             warnings.warn(f"max_layers={max_layers} widens the layer spacing from {wanted:.3f} D to {spacing_D:.3f} D "
                           f"over this scene's {span:.2f} D: expect layering error between layer centres — raise "
                           f"max_layers or pass layer_spacing_D='auto' with a tolerance", stacklevel=3)
+    else:
+        spacing_D = span / (n - 1)  # ≤ the requested spacing; the grid ends on the nearest vergence
     return LayerPlan(lo + spacing_D * np.arange(n), float(spacing_D))
 
 

@@ -31,15 +31,24 @@ Methods (``method=``)
   changes), so the eye's gradient is evaluated once per ray. Fast, not differentiable. Knob: ``n_rays``.
 * ``"splat"`` — each ray spreads over its 4 nearest pixels with bilinear weights: a continuous
   function of the ray angles, so the PSF is differentiable in ``eye.zernike_um``. Knob: ``n_rays``.
-* ``"wave"`` — the pupil function ``A exp(2πi W_total/λ)`` sampled on ``pupil_samples²`` points,
-  taken to the PSF plane by a matrix Fourier transform (Soummer et al. 2007) evaluated exactly
-  on this grid's angles, oversampled ``oversample×`` per pixel and integrated into pixels. Includes
-  diffraction; optional polychromatic sum with the eye's chromatic defocus. Knobs:
-  ``pupil_samples``, ``oversample``.
+* ``"wave"`` — the pupil function ``P = A exp(2πi W_total/λ)`` sampled on ``pupil_samples²``
+  points. Its intensity PSF is the trigonometric polynomial ``I(θ) = Σ_d R[d] e^{−2πi θ·d du/λ}``
+  over the pupil's autocorrelation ``R`` (the OTF, by FFT), so the *pixel integral* is exact:
+  each lag is multiplied by the pixel's sinc, ``sinc(d_x du p/λ) sinc(d_y du p/λ)``, and a matrix
+  Fourier transform (Soummer et al. 2007) evaluates the result at the pixel centres. Includes
+  diffraction; optional polychromatic sum with the eye's chromatic defocus. Knob:
+  ``pupil_samples``. (``oversample=k`` instead point-samples ``k×k`` amplitudes per pixel and
+  averages them — the midpoint rule, kept for the speed/accuracy study.)
 
 Every slice sums to 1 over the grid. The fraction of energy that fell outside the grid is
 measured (``PSFStack.lost_fraction``) and, above ``clip_tolerance``, warned about or raised
-(``on_clip``) — never dropped silently. ``size=None`` picks a grid that holds ≥ 99.9% of the energy.
+(``on_clip``) — never dropped silently. ``size=None`` picks a grid that holds ≥ 99.9% of the energy:
+all rays for the ray methods; for wave optics the geometric extent plus ``WAVE_ENERGY_MARGIN_AIRY``
+λ/D, so the diffraction tail outside stays below 0.09%. A sampled pupil's PSF is periodic (period
+λ/du), so the tail beyond one period folds back onto the grid instead of being counted as lost;
+the wave ``lost_fraction`` is therefore the larger of the measured loss and the analytic tail
+outside the grid, ``0.1824 λ / (D (a − r_geo))`` (a the grid's half-width, r_geo the geometric
+radius).
 """
 
 from __future__ import annotations
@@ -74,8 +83,13 @@ ARCMIN_IN_MRAD = math.pi / (180.0 * 60.0) * 1000.0  # 0.290888 mrad
 METHODS = ("histogram", "splat", "wave")
 DEFAULT_RAYS = {"histogram": 1_000_000, "splat": 100_000}
 CHUNK_RAYS = 1 << 18
-WAVE_ENERGY_MARGIN_AIRY = 65.0  # Airy tails: 1 − EE(θ) ≈ 2λ/(π³ D θ) < 1e-3 beyond ~65 λ/D
-MAX_PUPIL_SAMPLES = 1024
+# Diffraction tails. Far from the core a pupil's PSF falls as I(θ) ≈ λ/(π³ D θ³) per steradian
+# (the Airy asymptote, 1 − EE(θ) ≈ 2λ/(π² D θ) outside a circle of radius θ), so the energy
+# outside a square of half-width a is ∫dφ λ/(π³ D r(φ)) = 4√2 λ / (π³ D a) = WAVE_TAIL_COEFFICIENT λ/(D a).
+WAVE_TAIL_COEFFICIENT = 4.0 * math.sqrt(2.0) / math.pi**3  # 0.1824
+WAVE_GRID_LOST_FRACTION = 9e-4  # size=None's wave grid leaves at most this outside (≤ 0.1% as promised)
+WAVE_ENERGY_MARGIN_AIRY = WAVE_TAIL_COEFFICIENT / WAVE_GRID_LOST_FRACTION  # ≈ 203 λ/D beyond the geometric edge
+MAX_PUPIL_SAMPLES = 2048
 
 
 def defocus_for_depth(depth_m, focus_m=math.inf):
@@ -92,7 +106,9 @@ def airy_radius_arcmin(pupil_diameter_mm: float, wavelength_nm: float) -> float:
 class PSFStack:
     """PSFs ``[L, size, size]`` (each summing to 1) and what is known about their accuracy.
 
-    ``lost_fraction[l]``: energy that fell outside the grid (before renormalization).
+    ``lost_fraction[l]``: energy that fell outside the grid (before renormalization); for wave
+    optics the larger of what the sampled pupil lost (plus its folded periodic tails) and the
+    continuous pupil's analytic diffraction tail outside the grid.
     ``relative_noise[l]``: ray methods — i.i.d. estimate of the RMS histogram noise relative to the
     PSF's RMS (an upper bound for stratified rays); 0 for wave optics.
     ``rms_radius_arcmin[l]``: geometric RMS spot radius (ray methods) or NaN (wave).
@@ -108,12 +124,27 @@ class PSFStack:
     rms_radius_arcmin: Array
     n_rays: int = 0
     pupil_samples: int = 0
-    oversample: int = 0
+    oversample: int = 0  # wave: 0 = exact pixel integration (sinc on the OTF), k = k×k midpoint samples
+    grid_energy: Array | None = None  # wave: energy of the sampled pupil's PSF on the grid, before renormalization
 
 
 # ---------------------------------------------------------------------------------------------
 # Ray methods
 # ---------------------------------------------------------------------------------------------
+@jax.custom_jvp
+def _not_differentiable(zernike_um):
+    """Identity whose derivative is an error: nearest-pixel binning has zero gradient almost
+    everywhere, so ``jax.grad`` through a histogram PSF would return exact zeros, silently."""
+    return zernike_um
+
+
+@_not_differentiable.defjvp
+def _not_differentiable_jvp(primals, tangents):
+    raise ValueError("method='histogram' PSFs are not differentiable (nearest-pixel binning has zero gradient "
+                     "almost everywhere, so jax.grad would return zeros): use psf_method='splat' or 'wave' to "
+                     "differentiate in the Zernike coefficients")
+
+
 @partial(jax.jit, static_argnames=("pupil_radius_mm", "pixel_mrad", "size", "n_side", "rows_per_chunk", "splat",
                                    "sc_rho", "x_sign", "sampling"))
 def _ray_psfs(zernike_um, defocus_D, key, *, pupil_radius_mm, pixel_mrad, size, n_side, rows_per_chunk, splat,
@@ -225,6 +256,78 @@ def _wave_psfs(zernike_um, defocus_D, amplitude, *, pupil_radius_mm, pixel_rad, 
     return psf, 1.0 - captured
 
 
+@partial(jax.jit, static_argnames=("pupil_radius_mm", "pixel_rad", "size", "n_pupil", "wavelengths_mm",
+                                   "spectral_weights", "lca_D", "x_sign"))
+def _wave_psfs_exact(zernike_um, defocus_D, amplitude, *, pupil_radius_mm, pixel_rad, size, n_pupil, wavelengths_mm,
+                     spectral_weights, lca_D, x_sign):
+    """Pixel-integrated wave PSFs: the OTF (pupil autocorrelation) times the pixel sinc, evaluated
+    at the pixel centres by a matrix Fourier transform (see the module docstring)."""
+    dtype = zernike_um.dtype
+    r = pupil_radius_mm
+    du = 2.0 * r / n_pupil
+    u = (jnp.arange(n_pupil, dtype=dtype) + 0.5) * du - r  # x of columns; y of row a is -u[a]
+    xx, yy = jnp.meshgrid(u, -u, indexing="xy")
+    w_eye = zk.wavefront_um(zernike_um, xx, yy, r)
+    r2 = (xx * xx + yy * yy) * 0.5
+    n_fft = 2 * n_pupil  # ≥ 2n − 1: the autocorrelation's lags −(n−1)…n−1 do not wrap
+    lag = jnp.asarray(np.fft.fftfreq(n_fft) * n_fft, dtype) * du  # mm, in FFT order
+    t = (jnp.arange(size, dtype=dtype) - size // 2) * pixel_rad
+    theta_x, theta_y = x_sign * t, -t  # columns → ±x, rows → −y
+
+    def mono(defocus, lam_mm):
+        field = amplitude * jnp.exp(2j * jnp.pi * ((w_eye + defocus * r2) * 1e-3) / lam_mm)
+        spectrum = jnp.fft.fft2(field, s=(n_fft, n_fft))
+        autocorrelation = jnp.fft.ifft2(spectrum.real**2 + spectrum.imag**2)  # R[da, db] = Σ P[a+da, b+db] P*[a, b]
+        box = jnp.sinc(lag * pixel_rad / lam_mm)  # the pixel's average of each lag's fringe
+        weighted = autocorrelation * (box[:, None] * box[None, :]) * du**4
+        # I(θ) = Σ R[da, db] exp(2πi (θ_y da − θ_x db) du / λ): rows of the pupil run along −y.
+        ey = jnp.exp(2j * jnp.pi * theta_y[:, None] * lag[None, :] / lam_mm)
+        ex = jnp.exp(-2j * jnp.pi * theta_x[:, None] * lag[None, :] / lam_mm)
+        inten = jnp.real(ey @ weighted @ ex.T)
+        total = lam_mm**2 * jnp.sum(jnp.abs(field) ** 2) * du * du  # Parseval: energy in the whole plane
+        return inten * pixel_rad**2 / total
+
+    psf = 0.0
+    for lam, weight, lca in zip(wavelengths_mm, spectral_weights, lca_D):
+        psf = psf + weight * jax.lax.map(lambda d: mono(d + lca, lam), defocus_D)
+    captured = psf.sum(axis=(1, 2))
+    psf = psf / captured[:, None, None]
+    return psf, 1.0 - captured
+
+
+def _folded_tail(half_width_rad: float, period_rad: float, geometric_radius_rad: float, wavelength_nm: float,
+                 pupil_diameter_mm: float) -> float:
+    """Energy of the sampled pupil's periodic PSF copies (period ``P = λ/du``) that lands on a grid of
+    half-width ``a``: ``∫_grid Σ_{k≠0} I(θ + kP)`` with the tail asymptote ``I = λ/(π³ D r³)``, r
+    counted from the geometric edge ``r_geo`` (a lattice sum over |k| ≤ 12 on 24² quadrature points)."""
+    a, period = half_width_rad, period_rad
+    if period - a - geometric_radius_rad <= 0:
+        return 1.0
+    lam_over_d = wavelength_nm * 1e-9 / (pupil_diameter_mm * 1e-3)
+    t = (np.arange(24) + 0.5) / 24 * 2 * a - a
+    k = np.arange(-12, 13) * period
+    x = (t[:, None] + k[None, :]).ravel()
+    r = np.hypot(x[:, None], x[None, :]) - geometric_radius_rad
+    main = np.hypot(t[:, None], t[None, :])  # the k = 0 terms: remove them
+    r = r.reshape(24, 25, 24, 25)
+    r[:, 12, :, 12] = np.inf
+    del main
+    density = lam_over_d / math.pi**3 / np.maximum(r, 1e-12) ** 3
+    return float(min(1.0, density.sum() * (2 * a / 24) ** 2))
+
+
+def wave_tail_lost_fraction(size: int, pixel_arcmin: float, pupil_diameter_mm: float, wavelength_nm: float,
+                            geometric_radius_mrad: float = 0.0) -> float:
+    """Analytic diffraction tail outside a ``size``-pixel square grid: ``0.1824 λ / (D (a − r_geo))``
+    with ``a`` the grid's half-width (the Airy asymptote; exact for large a, conservative for
+    aberrated PSFs whose core reaches ``r_geo``)."""
+    half_rad = 0.5 * size * pixel_arcmin * ARCMIN_IN_MRAD * 1e-3 - geometric_radius_mrad * 1e-3
+    lam_over_d = wavelength_nm * 1e-9 / (pupil_diameter_mm * 1e-3)
+    if half_rad <= 0:
+        return 1.0
+    return float(min(1.0, WAVE_TAIL_COEFFICIENT * lam_over_d / half_rad))
+
+
 # ---------------------------------------------------------------------------------------------
 # The interface
 # ---------------------------------------------------------------------------------------------
@@ -234,28 +337,39 @@ def _is_traced(*xs) -> bool:
 
 def _max_ray_angle_mrad(eye: Eye, defocus_D: np.ndarray, n: int = 96) -> float:
     """max |∇W_total| over the pupil and the depths (a dense grid including the rim)."""
+    return float(np.max(_ray_angles_mrad(eye, defocus_D, n), initial=0.0))
+
+
+def _ray_angles_mrad(eye: Eye, defocus_D: np.ndarray, n: int = 96) -> np.ndarray:
+    """Per depth: max |∇W_total| over the pupil (mrad)."""
     r = eye.pupil_radius_mm
     rad = np.sqrt((np.arange(n) + 0.5) / n) * r
     rad = np.concatenate([rad, [r]])
     th = np.linspace(0, 2 * np.pi, 4 * n, endpoint=False)
     x = (rad[:, None] * np.cos(th)).ravel()
     y = (rad[:, None] * np.sin(th)).ravel()
-    gx, gy = (np.asarray(g, dtype=np.float64) for g in zk.wavefront_gradient_fn(eye.zernike_um, r)(jnp.asarray(x), jnp.asarray(y)))
-    best = 0.0
-    for d in np.atleast_1d(defocus_D):
-        best = max(best, float(np.max(np.hypot(gx + d * x, gy + d * y))))
-    return best
+    c = np.asarray(eye.zernike_um, dtype=np.float64)  # float64 NumPy recurrences: stable at any order
+    n_max = zk.n_max_for(c.size)
+    c = np.pad(c, (0, zk.n_modes(n_max) - c.size))
+    bx, by = zk._evaluate(x / r, y / r, n_max, with_grad=True, xp=np)
+    gx, gy = bx @ c / r, by @ c / r
+    return np.array([float(np.max(np.hypot(gx + d * x, gy + d * y))) for d in np.atleast_1d(defocus_D)])
 
 
 def _odd_size(radius_px: float, cap: int = 2049) -> int:
     return int(min(2 * math.ceil(radius_px) + 1, cap))
 
 
-def psf_grid_size(eye: Eye, defocus_D: ArrayLike, *, pixel_arcmin: float, method: str = "histogram") -> int:
+def psf_grid_size(eye: Eye, defocus_D: ArrayLike, *, pixel_arcmin: float, method: str = "histogram",
+                  lost_fraction: float = WAVE_GRID_LOST_FRACTION, wavelength_nm: float | None = None) -> int:
     """The odd grid (pixels) that ``size=None`` gives: the largest ray angle over the pupil and the
-    depths plus 3% (wave optics: plus a diffraction margin of ``WAVE_ENERGY_MARGIN_AIRY`` λ/p)."""
+    depths plus 3% (wave optics: plus the diffraction margin that leaves at most ``lost_fraction``
+    of the energy outside, ``0.1824 λ/(D lost_fraction)``; λ the longest wavelength)."""
     g_max = _max_ray_angle_mrad(eye, np.atleast_1d(np.asarray(defocus_D, dtype=np.float64)))
-    margin = WAVE_ENERGY_MARGIN_AIRY * eye.wavelength_nm * 1e-6 / eye.pupil_diameter_mm * 1e3 if method == "wave" else 0.0
+    margin = 0.0
+    if method == "wave":
+        lam_nm = eye.wavelength_nm if wavelength_nm is None else wavelength_nm
+        margin = WAVE_TAIL_COEFFICIENT / lost_fraction * lam_nm * 1e-6 / eye.pupil_diameter_mm * 1e3  # mrad
     return _odd_size((1.03 * g_max + margin) / (pixel_arcmin * ARCMIN_IN_MRAD) + 1.5)
 
 
@@ -311,10 +425,19 @@ def psf_stack(
     x_sign = -1.0 if frame == "subject" else 1.0
     lam_nm = float(eye.wavelength_nm)
 
+    size_chosen = size is None
     if size is None:
         if traced:
             raise ValueError("size=None needs concrete inputs; pass size= when calling under jit/grad")
-        size = psf_grid_size(eye, d_np, pixel_arcmin=pixel_arcmin, method=method)
+        sizing_defocus, sizing_lam = d_np, None
+        if method == "wave" and wavelengths_nm is not None:  # each wavelength's chromatic defocus widens the PSF
+            lams_nm = np.asarray(wavelengths_nm, dtype=np.float64)
+            if lams_nm.ndim != 1 or not np.all(np.isfinite(lams_nm) & (lams_nm >= 300) & (lams_nm <= 1100)):
+                raise ValueError(f"wavelengths_nm must be finite wavelengths in [300, 1100] nm, got {lams_nm}")
+            lca_all = np.atleast_1d(chromatic_defocus_D(lams_nm, lam_nm))
+            sizing_defocus = np.concatenate([d_np + v for v in lca_all])
+            sizing_lam = float(lams_nm.max())
+        size = psf_grid_size(eye, sizing_defocus, pixel_arcmin=pixel_arcmin, method=method, wavelength_nm=sizing_lam)
     if size < 3:
         raise ValueError(f"size must be at least 3 pixels, got {size}")
 
@@ -330,22 +453,31 @@ def psf_stack(
         rows_per_chunk = max(1, min(n_side, CHUNK_RAYS // n_side))
         n_side = int(math.ceil(n_side / rows_per_chunk) * rows_per_chunk)
         psf, lost, noise, rms = _ray_psfs(
-            zern, defocus, key, pupil_radius_mm=float(eye.pupil_radius_mm), pixel_mrad=float(pixel_mrad), size=int(size),
+            zern if method == "splat" else _not_differentiable(zern), defocus, key, pupil_radius_mm=float(eye.pupil_radius_mm), pixel_mrad=float(pixel_mrad), size=int(size),
             n_side=n_side, rows_per_chunk=rows_per_chunk, splat=(method == "splat"),
             sc_rho=STILES_CRAWFORD_RHO_PER_MM2 if stiles_crawford else 0.0, x_sign=x_sign, sampling=sampling)
         result = PSFStack(psf, d_np, pixel_arcmin, method, frame, lost, noise, rms, n_rays=n_side * n_side)
     else:
         lams = (lam_nm,) if wavelengths_nm is None else tuple(float(v) for v in wavelengths_nm)
+        if not lams or not all(math.isfinite(v) and 300 <= v <= 1100 for v in lams):
+            raise ValueError(f"wavelengths_nm must be finite wavelengths in [300, 1100] nm, got {list(lams)}")
         weights = np.ones(len(lams)) if spectral_weights is None else np.asarray(spectral_weights, dtype=np.float64)
-        if weights.shape != (len(lams),) or np.any(weights < 0) or weights.sum() <= 0:
-            raise ValueError("spectral_weights must be non-negative, one per wavelength, not all zero")
+        if (weights.shape != (len(lams),) or not np.all(np.isfinite(weights)) or np.any(weights < 0)
+                or weights.sum() <= 0):
+            raise ValueError(f"spectral_weights must be finite, non-negative, one per wavelength and not all zero, "
+                             f"got {weights.tolist()}")
+        if oversample is not None and (int(oversample) != oversample or oversample < 1):
+            raise ValueError(f"oversample must be a positive integer (sub-samples per pixel side), got {oversample}")
+        if pupil_samples is not None and (int(pupil_samples) != pupil_samples or pupil_samples < 16):
+            raise ValueError(f"pupil_samples must be an integer >= 16, got {pupil_samples}")
         weights = weights / weights.sum()
         lca = tuple(float(v) for v in np.atleast_1d(chromatic_defocus_D(np.asarray(lams), lam_nm)))
         pixel_rad = pixel_mrad * 1e-3
         lam_min_mm = min(lams) * 1e-6
         diameter = eye.pupil_diameter_mm
         # Sampling: the phase may step < π between pupil samples (|∇W| du < λ/2), and the PSF grid
-        # must fit inside the MFT's alias-free angular period λ/du.
+        # must fit inside the alias-free angular period λ/du of the sampled pupil (only the far
+        # diffraction tails of the periodic copies then reach the grid; counted in lost_fraction).
         if not traced:
             g_max = _max_ray_angle_mrad(eye, np.concatenate([d_np + v for v in lca]))
             needed = int(math.ceil(1.1 * diameter * max(2.0 * g_max * 1e-3, size * pixel_rad) / lam_min_mm))
@@ -362,34 +494,51 @@ def psf_stack(
                     f"{size}-pixel grid need at least {needed} samples across the {diameter} mm pupil")
         elif pupil_samples is None:
             raise ValueError("method='wave' under jit/grad needs pupil_samples= (it cannot be chosen from traced values)")
-        if oversample is None:
-            lam_over_d = lam_min_mm / diameter
-            oversample = int(min(8, max(1, math.ceil(pixel_rad / (0.5 * lam_over_d)))))
         amplitude = _pupil_amplitude(pupil_samples)
         if stiles_crawford:
             s = ((np.arange(pupil_samples) + 0.5) / pupil_samples * 2 - 1) * eye.pupil_radius_mm
             amplitude = amplitude * np.sqrt(stiles_crawford_intensity(np.hypot(s[None, :], s[:, None])))
-        psf, lost = _wave_psfs(
-            zern, defocus, jnp.asarray(amplitude, dtype), pupil_radius_mm=float(eye.pupil_radius_mm),
-            pixel_rad=float(pixel_rad), size=int(size), oversample=int(oversample), n_pupil=int(pupil_samples),
-            wavelengths_mm=tuple(v * 1e-6 for v in lams), spectral_weights=tuple(float(w) for w in weights),
-            lca_D=lca, x_sign=x_sign)
+        common = dict(pupil_radius_mm=float(eye.pupil_radius_mm), pixel_rad=float(pixel_rad), size=int(size),
+                      n_pupil=int(pupil_samples), wavelengths_mm=tuple(v * 1e-6 for v in lams),
+                      spectral_weights=tuple(float(w) for w in weights), lca_D=lca, x_sign=x_sign)
+        if oversample is None:  # exact pixel integration
+            psf, lost = _wave_psfs_exact(zern, defocus, jnp.asarray(amplitude, dtype), **common)
+        else:
+            psf, lost = _wave_psfs(zern, defocus, jnp.asarray(amplitude, dtype), oversample=int(oversample), **common)
+        grid_energy = 1.0 - lost
+        if not traced:  # what the sampled pupil cannot show: its periodic copies' tails on the grid, and the
+            reach = _ray_angles_mrad(eye, np.concatenate([d_np + v for v in lca])).reshape(len(lca), -1).max(axis=0)
+            du_mm = diameter / pupil_samples  # continuous pupil's Airy tail beyond the grid
+            folded = np.array([max(_folded_tail(size * pixel_rad / 2, lam * 1e-6 / du_mm, g * 1e-3, lam, diameter)
+                                   for lam in lams) for g in reach])
+            tail = np.array([max(wave_tail_lost_fraction(int(size), pixel_arcmin, diameter, lam, g)
+                                 if g < 0.5 * size * pixel_mrad else 0.0 for lam in lams) for g in reach])
+            lost = jnp.maximum(lost + jnp.asarray(folded, dtype), jnp.asarray(tail, dtype))
         nan = jnp.full(defocus.shape, jnp.nan, dtype)
         result = PSFStack(psf, d_np, pixel_arcmin, method, frame, lost, jnp.zeros_like(nan), nan,
-                          pupil_samples=int(pupil_samples), oversample=int(oversample))
+                          pupil_samples=int(pupil_samples), oversample=int(oversample or 0), grid_energy=grid_energy)
 
     if not traced:
-        _report(result, eye, on_clip=on_clip, clip_tolerance=clip_tolerance, noise_tolerance=noise_tolerance)
+        _report(result, eye, on_clip=on_clip, clip_tolerance=clip_tolerance, noise_tolerance=noise_tolerance,
+                size_chosen=size_chosen)
     return result
 
 
-def _report(result: PSFStack, eye: Eye, *, on_clip: str, clip_tolerance: float, noise_tolerance: float) -> None:
+def _report(result: PSFStack, eye: Eye, *, on_clip: str, clip_tolerance: float, noise_tolerance: float,
+            size_chosen: bool = False) -> None:
     lost = np.asarray(result.lost_fraction, dtype=np.float64)
     worst = int(np.argmax(lost))
     if lost[worst] > clip_tolerance and on_clip != "ignore":
+        size = result.psfs.shape[-1]
+        if result.method == "wave":  # the grid whose analytic tail meets the tolerance
+            needed = psf_grid_size(eye, result.defocus_D, pixel_arcmin=result.pixel_arcmin, method="wave",
+                                   lost_fraction=0.9 * clip_tolerance)
+            advice = f"pass size={max(needed, size + 2)} (or raise clip_tolerance)"
+        else:
+            advice = "pass size=None (it holds every ray)" if not size_chosen else "pass a larger size"
         msg = (f"PSF larger than the grid: {lost[worst]:.2%} of the energy fell outside the "
-               f"{result.psfs.shape[-1]}-pixel grid at defocus {result.defocus_D[worst]:+.3f} D "
-               f"(tolerance {clip_tolerance:.2%}); pass a larger size, or size=None")
+               f"{size}-pixel grid at defocus {result.defocus_D[worst]:+.3f} D "
+               f"(tolerance {clip_tolerance:.2%}); {advice}")
         if on_clip == "raise":
             raise ValueError(msg)
         warnings.warn(msg, stacklevel=3)

@@ -97,8 +97,9 @@ def _composite(acc, image, vergence, layer_vergence, psfs, *, spacing, soft, fir
     size = psfs.shape[-1]
     pad = size // 2
     # The image sits at the origin of the FFT buffer; zero padding of at least the kernel radius after
-    # it keeps the circular convolution from wrapping around.
-    fh, fw = fast_fft_size(h + pad), fast_fft_size(w + pad)
+    # it keeps the circular convolution from wrapping around, and the buffer holds the whole kernel
+    # (which may be larger than the image: a one-row image, a wide blur on a small frame).
+    fh, fw = fast_fft_size(max(h + pad, size)), fast_fft_size(max(w + pad, size))
     kernels = jnp.zeros((psfs.shape[0], fh, fw), psfs.dtype).at[:, :size, :size].set(psfs)
     kernels = jnp.fft.rfft2(jnp.roll(kernels, (-pad, -pad), axis=(1, 2)))
     image_c = jnp.moveaxis(image, -1, 0)
@@ -172,6 +173,9 @@ def _fill(acc_c, acc_a, downsample: int, levels: int):
 
 def _check_inputs(image, depth_m, fov_deg):
     img = np.asarray(image)
+    if not np.issubdtype(img.dtype, np.floating):
+        raise ValueError(f"image has dtype {img.dtype}: pass linear light as floats (an 8/16-bit image is sRGB-encoded "
+                         f"counts; decode it with vrr_jax.io.read_image or srgb_to_linear(image / 255))")
     if img.ndim == 2:
         img = img[..., None]
     if img.ndim != 3:
@@ -209,6 +213,8 @@ def plan_render(depth_m: ArrayLike, *, fov_deg: float, width_px: int, pupil_diam
                 focus_m: float = math.inf, layer_spacing_D: float | None = None, max_layers: int = MAX_LAYERS,
                 soft_layers: bool = True) -> LayerSetup:
     """Layers at constant dioptric spacing (default θ/p) over the vergences present in ``depth_m``."""
+    if not (focus_m > 0):  # inf (optical infinity) is allowed; 0, negative and NaN are not distances
+        raise ValueError(f"focus_m must be a positive distance in metres (inf for optical infinity), got {focus_m}")
     vergence = vergence_D(depth_m)  # checks NaN / non-positive depth
     spacing = default_spacing_D(pupil_diameter_mm) if layer_spacing_D is None else float(layer_spacing_D)
     plan = plan_layers(vergence, spacing_D=spacing, max_layers=max_layers)

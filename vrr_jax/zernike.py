@@ -319,6 +319,11 @@ def rescale_pupil(zernike_um: ArrayLike, from_diameter_mm: float, to_diameter_mm
 # ---------------------------------------------------------------------------------------------
 # Monomial form (fast evaluation of many points, e.g. 10^6 rays)
 # ---------------------------------------------------------------------------------------------
+# float32 Horner evaluation of the monomial gradient: max relative error 2.5e-5 at n = 14, 1.1e-4 at
+# n = 16, 2.6e-3 at n = 20 (random coefficients, against float64); higher orders need float64.
+MONOMIAL_FLOAT32_MAX_ORDER = 14
+
+
 def _poly_mul(a: dict, b: dict) -> dict:
     out: dict = {}
     for (p1, q1), v1 in a.items():
@@ -391,6 +396,11 @@ def wavefront_gradient_fn(zernike_um, pupil_radius_mm: float):
     when a whole pupil's worth of rays shares one coefficient vector.
     """
     c, n_max = _padded(zernike_um)
+    if c.dtype == jnp.float32 and n_max > MONOMIAL_FLOAT32_MAX_ORDER:
+        raise ValueError(
+            f"radial order {n_max} is too high for float32 ray gradients: the monomial form loses accuracy "
+            f"(relative error 1e-4 at n = 16, 3e-3 at n = 20); enable float64 (jax.config.update('jax_enable_x64', "
+            f"True)) or truncate the eye to n_max <= {MONOMIAL_FLOAT32_MAX_ORDER}")
     dx, dy = gradient_monomials(n_max)
     ax = jnp.tensordot(c, jnp.asarray(dx, c.dtype), axes=1) / pupil_radius_mm
     ay = jnp.tensordot(c, jnp.asarray(dy, c.dtype), axes=1) / pupil_radius_mm
