@@ -26,9 +26,11 @@ from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 from .eye import Eye
 from .io import read_population_statistics
 from .layers import vergence_D
-from .render import _check_inputs, plan_render, render_planned
+from .render import _check_inputs, layer_bytes, plan_render, render_planned
 
-__all__ = ["draw_population", "render_cohort"]
+__all__ = ["draw_population", "render_cohort", "COHORT_MEMORY_BUDGET_BYTES"]
+
+COHORT_MEMORY_BUDGET_BYTES = 2 << 30  # default working set of one batched call (sets batch_size)
 
 
 def draw_population(path: str | Path, n: int, *, key: PRNGKeyArray, pupil_diameter_mm: float | None = None,
@@ -64,8 +66,9 @@ def render_cohort(image: ArrayLike, depth_m: ArrayLike, eyes: Eye, *, fov_deg: f
 
     ``psf_size`` is required (one PSF grid for the whole cohort: take the largest eye's blur).
     ``devices`` (default ``jax.devices()``) are the mesh the eye axis is split over;
-    ``batch_size`` eyes per compiled call bounds memory (default: all, rounded up to a multiple of
-    the device count). Other options as :func:`~vrr_jax.render.render`. Returns ``[N, H, W, C]``.
+    ``batch_size`` eyes per compiled call bounds memory (default: as many as fit
+    ``COHORT_MEMORY_BUDGET_BYTES`` by :func:`~vrr_jax.render.layer_bytes`, rounded up to a multiple
+    of the device count). Other options as :func:`~vrr_jax.render.render`. Returns ``[N, H, W, C]``.
     """
     img = _check_inputs(image, depth_m, fov_deg)
     zern = jnp.asarray(eyes.zernike_um)
@@ -90,7 +93,13 @@ def render_cohort(image: ArrayLike, depth_m: ArrayLike, eyes: Eye, *, fov_deg: f
     batched = jax.jit(jax.vmap(one, in_axes=(0, None)), in_shardings=(split, replicated), out_shardings=split)
     n = zern.shape[0]
     n_dev = len(devices)
-    step = n if batch_size is None else max(1, int(batch_size))
+    if batch_size is None:  # eyes per call: every eye blurs all its layers at once inside the vmap
+        h, w, c = img.shape
+        per_eye = len(setup.used_layers) * layer_bytes(h, w, c, int(psf_size))
+        batch_size = max(1, min(n, COHORT_MEMORY_BUDGET_BYTES // max(1, per_eye)))
+    elif int(batch_size) != batch_size or batch_size < 1:
+        raise ValueError(f"batch_size must be a positive integer, got {batch_size}")
+    step = int(batch_size)
     step = -(-step // n_dev) * n_dev  # a multiple of the device count
     outputs = []
     for a in range(0, n, step):

@@ -14,7 +14,8 @@ sub-folder and collects one ``sweep.csv`` table.
     scene: {name: room, downsample: 1} # room | eye-chart | motorcycle | {file: in.exr} (+ depth, fov_deg)
     optics: {psf_method: histogram, n_rays: 1000000, tolerance: 0.005}   # "auto" for psf_method / n_rays;
                                        # pupil_diameter_mm, wavelengths_nm + spectral_weights (wave)
-    rendering: {focus_m: 1.5, max_layers: 24, layer_spacing_D: null, soft_layers: true}  # spacing "auto"
+    rendering: {focus_m: 1.5, max_layers: 24, layer_spacing_D: null, soft_layers: true}  # spacing "auto";
+                                       # layer_chunk / cohort_batch_size: memory (default: from the frame size)
     fitting: {enabled: false, n_max: 2, noise_level: 0.01}   # fit the eye back from a simulated photo
     sampling: {n_steps: 0, n_walkers: 32, prior: null}       # emcee posterior of that fit
     sweep: {rendering.focus_m: [0.5, 1.5, 4.0]}
@@ -79,6 +80,8 @@ class RenderingConfig:
     soft_layers: bool = True
     normalize: bool = True
     fill_hidden: bool = True
+    layer_chunk: int | None = None  # layers per compiled call (None: chosen from the frame size to bound memory)
+    cohort_batch_size: int | None = None  # eyes per compiled call of a population run (None: from memory)
 
 
 @dataclasses.dataclass
@@ -315,6 +318,9 @@ def validate_config(config: RunConfig) -> RunConfig:
                  o.psf_method)
     _positive("rendering.focus_m", r.focus_m, allow_inf=True)
     _require(r.max_layers >= 1, "rendering.max_layers", "an integer >= 1", r.max_layers)
+    _require(r.layer_chunk is None or r.layer_chunk >= 1, "rendering.layer_chunk", "an integer >= 1", r.layer_chunk)
+    _require(r.cohort_batch_size is None or r.cohort_batch_size >= 1, "rendering.cohort_batch_size",
+             "an integer >= 1", r.cohort_batch_size)
     if r.layer_spacing_D != "auto":
         _positive("rendering.layer_spacing_D", r.layer_spacing_D)
     _existing_file("fitting.observed", f.observed)

@@ -40,10 +40,13 @@ from .layers import LayerPlan, plan_layers, pull_push_fill, vergence_D
 from .ospsf import default_spacing_D
 from .psf import PSFStack, psf_stack
 
-__all__ = ["render", "render_layers", "render_planned", "plan_render", "LayerSetup", "RenderInfo", "fast_fft_size", "MAX_LAYERS"]
+__all__ = ["render", "render_layers", "render_planned", "plan_render", "LayerSetup", "RenderInfo", "fast_fft_size",
+           "fft_shape", "layer_bytes", "default_layer_chunk", "MAX_LAYERS", "LAYER_MEMORY_BUDGET_BYTES"]
 
 MAX_LAYERS = 24
 _EPS = 1e-6
+# Working memory one compiled layer chunk may use by default (the chunk size is chosen to fit it).
+LAYER_MEMORY_BUDGET_BYTES = 1 << 30
 
 
 def fast_fft_size(n: int) -> int:
@@ -60,6 +63,27 @@ def fast_fft_size(n: int) -> int:
             p3 *= 3
         p2 *= 2
     return best
+
+
+def fft_shape(h: int, w: int, psf_size: int) -> tuple[int, int]:
+    """The FFT buffer of a layer blur: the frame plus the kernel radius (no wrap-around), and at least
+    the whole kernel (which may be larger than the frame), each 2·3·5-smooth."""
+    pad = psf_size // 2
+    return fast_fft_size(max(h + pad, psf_size)), fast_fft_size(max(w + pad, psf_size))
+
+
+def layer_bytes(h: int, w: int, c: int, psf_size: int, itemsize: int = 4) -> int:
+    """Peak working memory of blurring one layer: its ``c + 2`` channels (colour, coverage, cumulative
+    coverage) on the FFT buffer as real input, complex spectrum, product and real output (≈ 4 copies)."""
+    fh, fw = fft_shape(h, w, psf_size)
+    return 4 * (c + 2) * fh * fw * itemsize + 2 * fh * fw * itemsize  # + the kernel spectrum
+
+
+def default_layer_chunk(h: int, w: int, c: int, psf_size: int, n_layers: int,
+                        budget_bytes: int = LAYER_MEMORY_BUDGET_BYTES) -> int:
+    """Layers per compiled call so one call's working set stays within ``budget_bytes``: all layers
+    of a 1280×720 frame with small PSFs, 1–2 at a time for 4K."""
+    return int(max(1, min(n_layers, budget_bytes // max(1, layer_bytes(h, w, c, psf_size)))))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,7 +123,7 @@ def _composite(acc, image, vergence, layer_vergence, psfs, *, spacing, soft, fir
     # The image sits at the origin of the FFT buffer; zero padding of at least the kernel radius after
     # it keeps the circular convolution from wrapping around, and the buffer holds the whole kernel
     # (which may be larger than the image: a one-row image, a wide blur on a small frame).
-    fh, fw = fast_fft_size(max(h + pad, size)), fast_fft_size(max(w + pad, size))
+    fh, fw = fft_shape(h, w, size)
     kernels = jnp.zeros((psfs.shape[0], fh, fw), psfs.dtype).at[:, :size, :size].set(psfs)
     kernels = jnp.fft.rfft2(jnp.roll(kernels, (-pad, -pad), axis=(1, 2)))
     image_c = jnp.moveaxis(image, -1, 0)
@@ -245,7 +269,12 @@ def render_planned(image: Float[Array, "H W C"], vergence_D: Float[Array, "H W"]
     vergence_j = jnp.asarray(vergence_D, dtype)
     acc = (jnp.zeros((h, w, c), dtype), jnp.zeros((h, w), dtype))
     n_used = len(setup.used_layers)
-    chunk = n_used if layer_chunk is None else max(1, int(layer_chunk))
+    if layer_chunk is None:
+        chunk = default_layer_chunk(h, w, c, int(stack.psfs.shape[-1]), n_used)
+    elif int(layer_chunk) != layer_chunk or layer_chunk < 1:
+        raise ValueError(f"layer_chunk must be a positive integer, got {layer_chunk}")
+    else:
+        chunk = int(layer_chunk)
     runs = [(a, min(a + chunk, n_used)) for a in range(0, n_used, chunk)]  # layers per compiled call
     if progress:
         from tqdm.auto import tqdm
@@ -307,7 +336,8 @@ def render(image: ArrayLike, depth_m: ArrayLike, eye: Eye, *, fov_deg: float, fo
     relative to the image contrast, default 0.005) and ``render_layers`` reports it in ``info.auto``. Options: ``layer_spacing_D`` (default θ/p), ``max_layers``, ``soft_layers``,
     ``fill_hidden``, ``normalize`` (the occlusion switches), ``n_rays``, ``key`` (default
     ``jax.random.key(0)``), ``psf_size``, ``pupil_diameter_mm``, ``layer_chunk`` (layers per
-    compiled call: bounds memory for 4K frames), ``progress`` and any :func:`vrr_jax.psf.psf_stack`
+    compiled call; default :func:`default_layer_chunk`, which keeps one call within
+    ``LAYER_MEMORY_BUDGET_BYTES``: a 4K frame renders 1–2 layers at a time), ``progress`` and any :func:`vrr_jax.psf.psf_stack`
     option. Returns the rendered linear image ``[H, W, C]``.
     """
     out, _ = render_layers(image, depth_m, eye, fov_deg=fov_deg, focus_m=focus_m, psf_method=psf_method,

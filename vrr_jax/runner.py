@@ -109,7 +109,7 @@ def _render_options(config: RunConfig) -> dict:
     out = dict(focus_m=r.focus_m, psf_method=o.psf_method, n_rays=o.n_rays, max_layers=r.max_layers,
                layer_spacing_D=r.layer_spacing_D, soft_layers=r.soft_layers, normalize=r.normalize,
                fill_hidden=r.fill_hidden, tolerance=o.tolerance, psf_size=o.psf_size,
-               pupil_diameter_mm=o.pupil_diameter_mm)
+               pupil_diameter_mm=o.pupil_diameter_mm, layer_chunk=r.layer_chunk)
     if o.wavelengths_nm is not None:
         out.update(wavelengths_nm=o.wavelengths_nm, spectral_weights=o.spectral_weights)
     return out
@@ -136,7 +136,7 @@ def _run_cohort(config: RunConfig, folder: Path, image, depth, fov, eyes) -> tup
     opts.pop("tolerance")
     t0 = time.perf_counter()
     outs = np.asarray(render_cohort(image, depth, eyes, fov_deg=fov, psf_size=size, key=jax.random.key(config.seed),
-                                    **opts))
+                                    batch_size=config.rendering.cohort_batch_size, **opts))
     seconds = time.perf_counter() - t0
     labels = []
     for i, out in enumerate(outs):
