@@ -124,12 +124,20 @@ def main():
     arr = LensletArray()
     geometry = dict(pixel_size_um=10.0, lenslet_pitch_mm=0.4, focal_length_mm=24.0, pupil_diameter_mm=6.0)
     ref_img = simulate_spots(vrr.preset("aberration-free"), arr, illuminated_diameter_mm=arr.sensor_size_mm)
-    meas_kc, msg = reported(lambda: slopes_from_spots(simulate_spots(kc, arr), ref_img, **geometry))
-    _, msg_fit = reported(lambda: meas_kc.fit(n_max=6))
-    rows.append(dict(case="keratoconus: Shack-Hartmann", setting="0.4 mm / 24 mm lenslets",
-                     damage=f"{meas_kc.n_lenslets} lenslets kept, {len(meas_kc.excluded)} excluded",
-                     reported=(msg + " | " + msg_fit).replace("(nothing) | ", ""),
-                     test="test_shack_hartmann::test_spots_beyond_dynamic_range_are_excluded_and_the_fit_warns"))
+    for scale, test in ((1.0, "test_shack_hartmann::test_spots_beyond_dynamic_range_are_sorted_and_measured"),
+                        (2.0, "test_shack_hartmann::test_beyond_what_sorting_can_unwrap_the_fit_is_flagged_and_the_cli_exits_3")):
+        eye_s = kc.with_zernike(scale * kc.zernike_um)
+        truth = np.pad(np.asarray(eye_s.zernike_um), (0, 30))
+        for sorting in ("never", "auto") if scale == 1.0 else ("auto",):
+            meas_kc, msg = reported(lambda: slopes_from_spots(simulate_spots(eye_s, arr, key=KEY), ref_img,
+                                                              spot_sorting=sorting, **geometry))
+            fit_kc, msg_fit = reported(lambda: meas_kc.fit(n_max=5))
+            err = float(np.sqrt(np.mean((np.asarray(fit_kc.eye.zernike_um)[3:21] - truth[3:21]) ** 2)))
+            rows.append(dict(case=f"keratoconus{'' if scale == 1 else f' x{scale:g}'}: Shack-Hartmann",
+                             setting=f"0.4 mm / 24 mm lenslets, spot_sorting={sorting}",
+                             damage=f"{meas_kc.n_lenslets} lenslets kept, {len(meas_kc.excluded)} excluded, "
+                                    f"RMS error j=3..20 {err:.3f} µm",
+                             reported=(msg + " | " + msg_fit).replace("(nothing) | ", ""), test=test))
     _, msg = reported(lambda: psf_stack(kc, [12.0], pixel_arcmin=2.0, size=45, method="wave", on_clip="ignore"))
     rows.append(dict(case="keratoconus: wave optics", setting="+12 D layer, 2' px", damage="-", reported=msg,
                      test="test_psf_failures::test_wavefront_too_steep_for_the_wave_sampling_raises"))

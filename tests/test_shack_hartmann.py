@@ -79,12 +79,45 @@ def test_missing_spots_are_excluded_with_a_report(reference):
     m.fit(n_max=6)  # the rest still fits
 
 
-def test_spots_beyond_dynamic_range_are_excluded_and_the_fit_warns(reference):
-    img = simulate_spots(vrr.preset("keratoconus"), LENSLETS)  # ~10 mrad of coma at the edge > 8.3 mrad range
-    m = slopes_from_spots(img, reference, **GEOMETRY)
+@pytest.fixture(scope="module")
+def keratoconus_spots():
+    return simulate_spots(vrr.preset("keratoconus"), LENSLETS, key=jax.random.key(3))  # photon + read noise
+
+
+def test_spots_beyond_dynamic_range_are_sorted_and_measured(reference, keratoconus_spots):
+    # ~10 mrad of coma at the edge > the 8.3 mrad range: 32 spots move more than half a pitch (up to 1.05).
+    truth = np.pad(np.asarray(vrr.preset("keratoconus").zernike_um), (0, 30))
+    m = slopes_from_spots(keratoconus_spots, reference, **GEOMETRY)
+    assert m.sorted_spots and m.n_lenslets == 145 and not m.excluded
+    fit = m.fit(n_max=5)
+    err = np.asarray(fit.eye.zernike_um)[3:21] - truth[3:21]
+    assert np.sqrt(np.mean(err**2)) <= 0.05  # j = 3..20 (measured: 0.0006 µm)
+
+
+def test_without_sorting_out_of_range_spots_are_excluded_and_the_fit_warns(reference, keratoconus_spots):
+    m = slopes_from_spots(keratoconus_spots, reference, spot_sorting="never", **GEOMETRY)
     assert any("out of window" in e.reason for e in m.excluded)
     with pytest.warns(UserWarning, match="dynamic range"):
         m.fit(n_max=6)
+
+
+def test_beyond_what_sorting_can_unwrap_the_fit_is_flagged_and_the_cli_exits_3(reference, tmp_path, capsys):
+    from vrr_jax.cli import EXIT_UNTRUSTWORTHY, main
+
+    kc = vrr.preset("keratoconus")
+    eye = kc.with_zernike(2.0 * kc.zernike_um)  # spots merge: 25 of 145 lenslets unassignable
+    img = simulate_spots(eye, LENSLETS, key=jax.random.key(3))
+    m = slopes_from_spots(img, reference, **GEOMETRY)
+    with pytest.warns(UserWarning, match="do not trust this fit"):
+        m.fit(n_max=5)
+    np.save(tmp_path / "s.npy", img)
+    np.save(tmp_path / "r.npy", reference)
+    out = tmp_path / "eye.json"
+    code = main(["fit-slopes", "--spots", str(tmp_path / "s.npy"), "--reference", str(tmp_path / "r.npy"),
+                 "--pixel-size-um", "10", "--lenslet-pitch-mm", "0.4", "--focal-length-mm", "24",
+                 "--pupil-diameter-mm", "6", "--n-max", "5", "-o", str(out)])
+    assert code == EXIT_UNTRUSTWORTHY and "untrustworthy" in capsys.readouterr().err
+    assert vrr.Eye.load(out).notes.startswith("UNTRUSTWORTHY")
 
 
 def test_pupil_larger_than_measured_is_refused(reference):

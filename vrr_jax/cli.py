@@ -97,7 +97,23 @@ def _cmd_fit_slopes(args) -> int:
             pixel_size_um=args.pixel_size_um, lenslet_pitch_mm=args.lenslet_pitch_mm,
             focal_length_mm=args.focal_length_mm, pupil_diameter_mm=args.pupil_diameter_mm)
         print(meas.report(), file=sys.stderr)
-        fit = meas.fit(args.n_max, wavelength_nm=args.wavelength_nm)
+        import warnings
+
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            fit = meas.fit(args.n_max, wavelength_nm=args.wavelength_nm)
+        doubts = [str(w.message) for w in caught if "do not trust" in str(w.message)]
+        for w in caught:
+            if str(w.message) not in doubts:
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+        if doubts:
+            import dataclasses
+
+            flagged = dataclasses.replace(fit.eye, notes=f"UNTRUSTWORTHY: {doubts[0]}")
+            flagged.save(args.output)
+            print(f"vrr fit-slopes: untrustworthy: {doubts[0]} (wrote {args.output}, marked so in its notes)",
+                  file=sys.stderr)
+            return EXIT_UNTRUSTWORTHY
     elif args.slopes:
         cols = io.read_slopes_csv(args.slopes)
         fit = fit_slopes(cols["x_mm"], cols["y_mm"], cols["slope_x_mrad"], cols["slope_y_mrad"],

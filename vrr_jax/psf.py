@@ -198,7 +198,7 @@ def _ray_psfs(zernike_um, defocus_D, key, *, pupil_radius_mm, pixel_mrad, size, 
     psf = acc[:, :plane].reshape(n_depths, size, size).astype(dtype)
     captured = psf.sum(axis=(1, 2))
     psf = psf / jnp.where(captured > 0, captured, 1.0)[:, None, None]
-    lost = 1.0 - captured / total
+    lost = jnp.clip(1.0 - captured / total, 0.0, 1.0)  # float32 rounding must not report negative loss
     n_eff = total**2 / sum_w2
     # Multinomial counts: E[sum p̂²] = sum p² + (1 - sum p²)/N, so de-bias before using it.
     p2_hat = jnp.sum(psf * psf, axis=(1, 2))

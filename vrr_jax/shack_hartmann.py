@@ -20,6 +20,16 @@ iterate a window centred on the current estimate, subtracting a threshold of 10%
 symmetric about the spot and the bias goes away (measured in ``tests/test_shack_hartmann.py`` and
 ``experiments/bench_shack_hartmann.py``). The reference image (flat wavefront) is centroided the
 same way and supplies each lenslet's spot origin, as real devices do.
+
+Spot sorting (dynamic range). A spot displaced by more than half a pitch leaves its lenslet's
+area and the area search finds nothing, or a neighbour's spot. ``spot_sorting="auto"`` then
+assigns spots by unwrapping outward from the pupil centre (after Smith & Greivenkamp 2008): every
+spot in the image is detected; the lenslets within 1.5 pitches of the centre take the spot nearest
+their reference; then ring by ring a Zernike fit to the lenslets assigned so far (its order grows
+with their number) predicts the next ring's displacements, and each lenslet takes the detected spot
+nearest its prediction (within 0.35 pitch, each spot at most once). The final centroid is searched
+around the assigned spot. Spots closer than ~0.35 pitch (merged, a caustic) stay unassignable and
+are excluded with that reason.
 """
 
 from __future__ import annotations
@@ -271,28 +281,44 @@ class SlopeMeasurement:
     lenslet_pitch_mm: float
     pupil_diameter_mm: float
     excluded: tuple[Exclusion, ...] = ()
+    sorted_spots: bool = False  # spots were assigned by unwrapping (they had left their lenslets' areas)
 
     @property
     def n_lenslets(self) -> int:
         return int(self.x_mm.shape[0])
 
     def report(self) -> str:
-        lines = [f"{self.n_lenslets} lenslets measured, {len(self.excluded)} excluded"]
+        lines = [f"{self.n_lenslets} lenslets measured, {len(self.excluded)} excluded"
+                 + (" (spots sorted: they had left their lenslets' areas)" if self.sorted_spots else "")]
         lines += [f"  excluded lenslet at ({e.x_mm:+.2f}, {e.y_mm:+.2f}) mm: {e.reason}" for e in self.excluded]
         return "\n".join(lines)
 
     def fit(self, n_max: int, **kwargs) -> SlopeFit:
         """:func:`vrr_jax.fit_slopes` on these slopes (lenslet-averaged design).
 
-        Warns when spots left their lenslet's area *and* the fit leaves more than 5% of the slope RMS
-        unexplained: spots beyond the sensor's dynamic range have probably crossed into neighbouring
-        lenslets' areas (this module does not unwrap crossed spots; use a shorter focal length).
+        Warns ("do not trust this fit") when spots left their lenslet's area and were not sorted
+        (``spot_sorting="never"``) and the fit leaves more than 5% of the slope RMS unexplained, or
+        when spots were sorted but the fit leaves more than 1% unexplained or more than 10% of the
+        lenslets could not be assigned (the wavefront is beyond what sorting can unwrap).
         """
         fit = fit_slopes(self.x_mm, self.y_mm, self.slope_x_mrad, self.slope_y_mrad,
                          pupil_diameter_mm=self.pupil_diameter_mm, n_max=n_max,
                          lenslet_pitch_mm=self.lenslet_pitch_mm, **kwargs)
         slope_rms = float(np.sqrt(np.mean(np.concatenate([self.slope_x_mrad, self.slope_y_mrad]) ** 2)))
         out_of_range = sum("out of window" in e.reason for e in self.excluded)
+        if self.sorted_spots:
+            # Calibrated on the keratoconus preset scaled 1-2x at the default geometry: a sorting that
+            # followed the wavefront leaves < 1% of the slope RMS unexplained (0.25% at 1x, 0.8% at 1.5x,
+            # errors <= 0.012 µm); 1.75x leaves 1.2% (0.05 µm error) and 2x 3% (0.17 µm).
+            lost = sum("spot sorting" in e.reason for e in self.excluded)
+            n_all = self.n_lenslets + len(self.excluded)
+            if fit.residual_rms_mrad > 0.01 * slope_rms or lost > 0.1 * n_all:
+                warnings.warn(
+                    f"spots left their lenslets' areas and spot sorting could not follow the wavefront everywhere "
+                    f"({lost} of {n_all} lenslets unassignable, {fit.residual_rms_mrad / slope_rms:.1%} of the slope "
+                    f"RMS unexplained): the aberration is beyond what this sensor can unwrap (spots merge); use a "
+                    f"shorter focal length or a smaller pupil; do not trust this fit", stacklevel=2)
+            return fit
         if out_of_range and fit.residual_rms_mrad > 0.05 * slope_rms:
             warnings.warn(
                 f"{out_of_range} spots left their lenslet's area and the fit leaves "
@@ -332,6 +358,70 @@ def _patches(image: np.ndarray, centre_rc: np.ndarray, size: int) -> tuple[np.nd
     return padded[rows, cols], top_left
 
 
+def _detect_spots(image: np.ndarray, pitch_px: float, threshold: float, window_half: float, method: str) -> np.ndarray:
+    """Sub-pixel (row, col) of every spot in ``image`` (local maxima, then the windowed centroid)."""
+    from skimage.feature import peak_local_max
+
+    peaks = peak_local_max(image, min_distance=max(2, int(0.3 * pitch_px)), threshold_rel=0.05,
+                           exclude_border=False).astype(np.float64)
+    if peaks.shape[0] == 0:
+        return peaks.reshape(0, 2)
+    size = int(2 * math.ceil(0.5 * pitch_px)) + 1
+    patches, tl = _patches(image, peaks, size)
+    c, _, _ = _centroid(patches, peaks - tl, 0.3 * pitch_px, window_half, threshold, method)
+    return c + tl
+
+
+def _sort_spots(candidates: np.ndarray, ref_rc: np.ndarray, x_l: np.ndarray, y_l: np.ndarray, *, pitch_px: float,
+                lenslet_pitch_mm: float, focal_length_mm: float, pixel_size_um: float) -> np.ndarray:
+    """Assign detected spots to lenslets by unwrapping outward (module docstring); NaN where none fits."""
+    from .zernike import basis_grad, n_modes
+
+    n = x_l.size
+    assigned = np.full((n, 2), np.nan)
+    if candidates.shape[0] == 0:
+        return assigned
+    taken = np.zeros(candidates.shape[0], dtype=bool)
+    radius = np.hypot(x_l, y_l)
+    px_per_mrad = focal_length_mm / pixel_size_um  # displacement px per mrad of slope
+
+    def take(idx, predicted_rc):
+        """Each lenslet in ``idx`` takes the nearest free candidate within 0.35 pitch (nearest first)."""
+        d = np.hypot(*(candidates[None, :, :] - predicted_rc[:, None, :]).transpose(2, 0, 1))
+        d[:, taken] = np.inf
+        for k in np.argsort(d.min(axis=1)):
+            j = int(np.argmin(d[k]))
+            if d[k, j] <= 0.35 * pitch_px and not taken[j]:
+                assigned[idx[k]] = candidates[j]
+                taken[j] = True
+                d[:, j] = np.inf
+
+    first = np.flatnonzero(radius <= 1.5 * lenslet_pitch_mm + 1e-9)
+    take(first, ref_rc[first])
+    ring = 1.5 * lenslet_pitch_mm
+    while True:
+        ring += lenslet_pitch_mm
+        todo = np.flatnonzero((radius <= ring + 1e-9) & np.isnan(assigned[:, 0]))
+        done = np.flatnonzero(~np.isnan(assigned[:, 0]))
+        if done.size < 3:
+            break
+        if todo.size:
+            r_fit = float(radius[done].max()) + 0.5 * lenslet_pitch_mm
+            order = max(1, min(6, max(o for o in range(1, 8) if n_modes(o) - 1 <= max(2, done.size))))
+            gx, gy = (np.asarray(g, np.float64)[:, 1:] / r_fit for g in
+                      basis_grad(x_l[done] / r_fit, y_l[done] / r_fit, order))
+            d_rc = assigned[done] - ref_rc[done]
+            slopes = np.concatenate([d_rc[:, 1], -d_rc[:, 0]]) / px_per_mrad
+            coef, *_ = np.linalg.lstsq(np.concatenate([gx, gy]), slopes, rcond=1e-6)
+            px, py = (np.asarray(g, np.float64)[:, 1:] / r_fit for g in
+                      basis_grad(x_l[todo] / r_fit, y_l[todo] / r_fit, order))
+            predicted = ref_rc[todo] + np.stack([-(py @ coef), px @ coef], axis=1) * px_per_mrad
+            take(todo, predicted)
+        if ring > radius.max() + lenslet_pitch_mm:
+            break
+    return assigned
+
+
 def slopes_from_spots(
     spot_image: ArrayLike,
     reference_image: ArrayLike,
@@ -344,6 +434,7 @@ def slopes_from_spots(
     threshold: float = 0.1,
     min_energy_fraction: float = 0.3,
     strict: bool = False,
+    spot_sorting: str = "auto",
 ) -> SlopeMeasurement:
     """Wavefront slopes at each fully illuminated lenslet from a spot image and a flat reference.
 
@@ -357,6 +448,9 @@ def slopes_from_spots(
     than ``min_energy_fraction`` of the median spot energy), has left its lenslet's area, is too wide
     (merged or badly blurred spots), or when two lenslets lock onto the same spot. ``strict=True``
     raises instead. Fewer than 3 usable lenslets is an error.
+
+    ``spot_sorting``: ``"auto"`` (default) re-assigns the spots by unwrapping from the centre (module
+    docstring) when any spot has left its lenslet's area; ``"always"`` / ``"never"`` force it.
     """
     from skimage.feature import peak_local_max
 
@@ -370,6 +464,8 @@ def slopes_from_spots(
             raise ValueError(f"{name} must be a positive number, got {v}")
     if method not in ("windowed", "cog"):
         raise ValueError(f"method must be 'windowed' or 'cog', got {method!r}")
+    if spot_sorting not in ("auto", "always", "never"):
+        raise ValueError(f"spot_sorting must be 'auto', 'always' or 'never', got {spot_sorting!r}")
     pix_mm = pixel_size_um / 1000.0
     pitch_px = lenslet_pitch_mm / pix_mm
     if pitch_px < 6:
@@ -405,6 +501,21 @@ def slopes_from_spots(
     c, energy, width = _centroid(patches, ref_rc - tl, search_half, window_half, threshold, method)
     spot_rc = c + tl
     d_rc = spot_rc - ref_rc
+    out_of_area = np.max(np.abs(d_rc), axis=1) > 0.5 * pitch_px - 1.0
+    lit = energy >= min_energy_fraction * np.median(energy)  # a dark lenslet is a missing spot, not a moved one
+    sorted_spots = spot_sorting == "always" or (spot_sorting == "auto" and bool(np.any(out_of_area & lit)))
+    unassigned = np.zeros(x_l.size, dtype=bool)
+    if sorted_spots:  # 2b. Spots left their areas: assign them by unwrapping, centroid around the assigned spot
+        candidates = _detect_spots(spots, pitch_px, threshold, window_half, method)
+        guess = _sort_spots(candidates, ref_rc, x_l, y_l, pitch_px=pitch_px, lenslet_pitch_mm=lenslet_pitch_mm,
+                            focal_length_mm=focal_length_mm, pixel_size_um=pixel_size_um)
+        unassigned = np.isnan(guess[:, 0])
+        guess = np.where(unassigned[:, None], ref_rc, guess)
+        patches, tl = _patches(spots, guess, size)
+        c, energy, width = _centroid(patches, guess - tl, 0.3 * pitch_px, window_half, threshold, method)
+        spot_rc = c + tl
+        d_rc = spot_rc - ref_rc
+        out_of_area = np.hypot(*(spot_rc - guess).T) > 0.3 * pitch_px  # drifted off the assigned spot
 
     # 3. Quality control.
     reasons: list[str | None] = [None] * x_l.size
@@ -413,8 +524,11 @@ def slopes_from_spots(
     for i in range(x_l.size):
         if not np.all(np.isfinite(d_rc[i])) or energy[i] < min_energy_fraction * typical_energy:
             reasons[i] = f"missing spot ({energy[i] / typical_energy:.0%} of the median spot energy)"
-        elif np.max(np.abs(d_rc[i])) > 0.5 * pitch_px - 1.0:
-            reasons[i] = "spot at or beyond the edge of its lenslet's area (out of window: slope beyond range)"
+        elif unassigned[i]:
+            reasons[i] = "no spot near the position predicted from its neighbours (spot sorting: merged or lost spot)"
+        elif out_of_area[i]:
+            reasons[i] = ("centroid left the assigned spot (spot sorting)" if sorted_spots else
+                          "spot at or beyond the edge of its lenslet's area (out of window: slope beyond range)")
         elif method == "windowed" and width[i] > 2.5 * typical_width:
             reasons[i] = f"spot {width[i] / typical_width:.1f}x wider than the reference (merged or blurred spots)"
     ok = np.array([r is None for r in reasons])
@@ -449,5 +563,5 @@ def slopes_from_spots(
         x_mm=x_l[ok], y_mm=y_l[ok],
         slope_x_mrad=d_rc[ok, 1] * scale, slope_y_mrad=-d_rc[ok, 0] * scale,
         lenslet_pitch_mm=float(lenslet_pitch_mm), pupil_diameter_mm=float(pupil_diameter_mm),
-        excluded=excluded,
+        excluded=excluded, sorted_spots=sorted_spots,
     )
