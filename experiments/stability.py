@@ -138,8 +138,8 @@ def main():
                              damage=f"{meas_kc.n_lenslets} lenslets kept, {len(meas_kc.excluded)} excluded, "
                                     f"RMS error j=3..20 {err:.3f} µm",
                              reported=(msg + " | " + msg_fit).replace("(nothing) | ", ""), test=test))
-    _, msg = reported(lambda: psf_stack(kc, [12.0], pixel_arcmin=2.0, size=45, method="wave", on_clip="ignore"))
-    rows.append(dict(case="keratoconus: wave optics", setting="+12 D layer, 2' px", damage="-", reported=msg,
+    _, msg = reported(lambda: psf_stack(kc, [40.0], pixel_arcmin=2.0, size=45, method="wave", on_clip="ignore"))
+    rows.append(dict(case="keratoconus: wave optics", setting="+40 D layer, 2' px", damage="-", reported=msg,
                      test="test_psf_failures::test_wavefront_too_steep_for_the_wave_sampling_raises"))
     st, msg = reported(lambda: psf_stack(kc, [0.0], pixel_arcmin=1.0, method="histogram", n_rays=1_000_000, key=KEY))
     rows.append(dict(case="keratoconus: rays", setting="auto grid", damage=f"grid {st.psfs.shape[-1]} px, "

@@ -29,7 +29,11 @@ def cli(args, capsys):
 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
-    d = tmp_path_factory.mktemp("inputs")
+    return make_bad_inputs(tmp_path_factory.mktemp("inputs"))
+
+
+def make_bad_inputs(d):
+    """The good and bad input files the CLI cases refer to (``{d}`` in :data:`CLI_CASES`)."""
     scene = room(shape=(24, 32), fov_deg=32 * 3.0 / 60)
     image, depth = scene.flatten()
     io.write_exr(d / "scene.exr", image, depth)
@@ -52,7 +56,7 @@ def files(tmp_path_factory):
 RENDER = ["render", "--eye", "lasik-post", "--fov-deg", "1.6"]
 
 
-@pytest.mark.parametrize("case, args, says", [
+CLI_CASES = [
     ("missing EXR", RENDER + ["--image", "{d}/nope.exr", "-o", "{d}/o.png"], "no such file"),
     ("corrupt EXR", RENDER + ["--image", "{d}/corrupt.exr", "-o", "{d}/o.png"], "not a readable OpenEXR"),
     ("empty PNG", RENDER + ["--image", "{d}/empty.png", "--depth", "{d}/depth.npy", "-o", "{d}/o.png"], "empty"),
@@ -90,7 +94,10 @@ RENDER = ["render", "--eye", "lasik-post", "--fov-deg", "1.6"]
      "give a slopes CSV"),
     ("simulate-spots: bad output", ["simulate-spots", "-o", "{d}/s.txt", "--reference", "{d}/r.npy"],
      "expected a file ending"),
-])
+]
+
+
+@pytest.mark.parametrize("case, args, says", CLI_CASES)
 def test_user_errors_are_one_clear_line_with_exit_code_2(files, capsys, case, args, says):
     before = sorted(p.name for p in files.iterdir())
     code, err = cli([a.format(d=files) for a in args], capsys)
@@ -142,6 +149,9 @@ def test_silent_wrong_inputs_are_refused():
                       spectral_weights=[1.0, math.nan])
     with pytest.raises(ValueError, match="max_layers"):
         vrr.render(image, depth, eye, fov_deg=1.0, max_layers=0)
+    for pupil in (0.0, -1.0, math.nan):  # found by the fuzz study: a ZeroDivisionError in the layer spacing
+        with pytest.raises(ValueError, match="pupil_diameter_mm"):
+            vrr.render(image, depth, eye, fov_deg=1.0, pupil_diameter_mm=pupil)
 
 
 def test_gradients_through_histogram_psfs_are_refused_not_zero():

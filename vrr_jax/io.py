@@ -94,6 +94,9 @@ def read_slopes_csv(path: str | Path) -> dict[str, np.ndarray]:
             out[c] = np.array([float(r[c]) for r in rows])
         except (TypeError, ValueError) as err:
             raise ValueError(f"{path}: column {c!r} has a non-numeric entry ({err})") from err
+        bad = np.flatnonzero(~np.isfinite(out[c]))
+        if bad.size:
+            raise ValueError(f"{path}: column {c!r} has NaN/inf at line {int(bad[0]) + 2}")
     return out
 
 

@@ -237,6 +237,8 @@ def plan_render(depth_m: ArrayLike, *, fov_deg: float, width_px: int, pupil_diam
                 focus_m: float = math.inf, layer_spacing_D: float | None = None, max_layers: int = MAX_LAYERS,
                 soft_layers: bool = True) -> LayerSetup:
     """Layers at constant dioptric spacing (default θ/p) over the vergences present in ``depth_m``."""
+    if not (pupil_diameter_mm > 0 and math.isfinite(pupil_diameter_mm)):
+        raise ValueError(f"pupil_diameter_mm must be a positive number, got {pupil_diameter_mm}")
     if not (focus_m > 0):  # inf (optical infinity) is allowed; 0, negative and NaN are not distances
         raise ValueError(f"focus_m must be a positive distance in metres (inf for optical infinity), got {focus_m}")
     vergence = vergence_D(depth_m)  # checks NaN / non-positive depth
