@@ -157,6 +157,23 @@ GOOD_FILES = {
     ".json": json.dumps({"zernike_um": [0, 0, 0, 0.1, 0.2], "pupil_diameter_mm": 6}).encode(),
     ".pop": json.dumps({"mean": [0, 0, 0, 0.1], "cov": np.eye(4).tolist(), "pupil_diameter_mm": 6}).encode(),
 }
+
+
+def _good_image_files() -> dict:
+    """Bytes of small valid PNG / EXR (with Z) / .npy files, written by our own writers."""
+    out = {}
+    rgb = np.linspace(0.0, 1.0, 4 * 5 * 3).reshape(4, 5, 3)
+    with tempfile.TemporaryDirectory() as tmp:
+        writers = {".png": lambda p: io.write_png(p, rgb), ".exr": lambda p: io.write_exr(p, rgb, 1.0 + rgb[..., 0]),
+                   ".npy": lambda p: np.save(p, 0.5 + rgb[..., 0])}
+        for name, write in writers.items():
+            path = Path(tmp) / f"g{name}"
+            write(path)
+            out[name] = path.read_bytes()
+    return out
+
+
+GOOD_FILES.update(_good_image_files())
 BAD_FILES = [b"", b"x_mm,y_mm,slope_x_mrad,slope_y_mrad\n0,0,1,nan\n", b"x_mm,y_mm,slope_x_mrad,slope_y_mrad\n0,0,1",
              json.dumps({"mean": [0, 0], "cov": [[1, 2], [2, 1]]}).encode(), b"[1, 2]",
              json.dumps({"zernike_um": [0, "a"], "pupil_diameter_mm": 6}).encode(), b"\x93NUMPY\x01\x00garbage",
@@ -168,10 +185,11 @@ def file_reads(draw):
     """Each reader on a good file, a known-bad file, or random bytes / text."""
     reader, suffix, good = draw(st.sampled_from([
         (io.read_slopes_csv, ".csv", ".csv"), (vrr.Eye.load, ".json", ".json"),
-        (io.read_population_statistics, ".json", ".pop"), (io.read_image, ".png", None), (io.read_image, ".exr", None),
-        (io.read_image, ".npy", None), (io.read_depth, ".npy", None), (io.read_depth, ".exr", None)]))
+        (io.read_population_statistics, ".json", ".pop"), (io.read_image, ".png", ".png"),
+        (io.read_image, ".exr", ".exr"), (io.read_image, ".npy", ".npy"), (io.read_depth, ".npy", ".npy"),
+        (io.read_depth, ".exr", ".exr")]))
     choice = draw(st.sampled_from(["good", "bad", "random"]))
-    if choice == "good" and good is not None:
+    if choice == "good":
         content = GOOD_FILES[good]
     elif choice == "bad":
         content = draw(st.sampled_from(BAD_FILES))
