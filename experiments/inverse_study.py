@@ -81,7 +81,8 @@ def main():
     def fitter(sc, n_max, method="splat", pupil=6.0, **opts):
         sharp, depth, fov = sc
         return ImageFitter(sharp, depth, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=pupil, n_max=n_max, key=KEY,
-                           psf_method=method, psf_size=PSF_SIZE, **opts)
+                           psf_method=method, psf_size=PSF_SIZE, border="keep", depth_edges="keep",  # self-consistency
+                           **opts)
 
     if want("recovery"):
         rows = []
@@ -165,7 +166,8 @@ def main():
         # (h) timings: one loss + gradient; a 256 x 256 scene, 12 coefficients (j = 3..14), 1% noise
         big = make_scene((256, 256))
         t0 = time.perf_counter()
-        f4 = ImageFitter(*big[:2], fov_deg=big[2], focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=4, key=KEY)  # auto PSF size
+        f4 = ImageFitter(*big[:2], fov_deg=big[2], focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=4, key=KEY,  # auto PSF size
+                         border="keep", depth_edges="keep")
         truth4 = draw_eyes(1, 4, 9)[0]
         obs4 = observe(big, truth4, 0.01, 10)
         fit4 = f4.fit(obs4)

@@ -90,10 +90,13 @@ FIT = [
                   "clean = vrr.render(sharp, depth_m, vrr.Eye(jnp.asarray(truth, jnp.float32)), fov_deg=scene.fov_deg,\n"
                   "                   focus_m=1.5, psf_method='splat', n_rays=20_000, key=key, psf_size=41)\n"
                   "observed = np.asarray(clean) + 0.01 * np.random.default_rng(0).normal(size=clean.shape)"),
-    new_markdown_cell("## Fit\nLevenberg–Marquardt through the renderer (splat PSFs), restarted from the twin; "
-                      "Fisher covariance."),
+    new_markdown_cell("## Fit\nLevenberg–Marquardt through the renderer (splat PSFs), restarted from the twin. "
+                      "This photo is the model's own render, so this is a *self-consistency* check and the model is "
+                      "trusted everywhere (`border='keep', depth_edges='keep'`); for a photo made by an independent "
+                      "model (exact occlusion, scene beyond the frame, sensor noise, 8-bit) use "
+                      "`vrr_jax.photos.simulate_photo`, and keep the defaults."),
     new_code_cell("fit = vrr.fit_image(sharp, depth_m, observed, fov_deg=scene.fov_deg, focus_m=1.5, pupil_diameter_mm=6.0,\n"
-                  "                    n_max=2, key=key, psf_size=41)\n"
+                  "                    n_max=2, key=key, psf_size=41, border='keep', depth_edges='keep')\n"
                   "for name, value, se, t in zip(fit.parameter_names, fit.zernike_um[3:], fit.standard_error_um, truth[3:]):\n"
                   "    print(f'{name}: {value:+.4f} ± {se:.4f} µm (truth {t:+.4f})')\nprint('ambiguous:', fit.ambiguous)"),
     new_markdown_cell("## Posterior\nemcee with differential-evolution moves; τ, acceptance and a corner plot."),

@@ -15,6 +15,9 @@ from vrr_jax.scenes import room
 
 KEY = jax.random.key(0)
 FOCUS = 1.5
+# These tests fit the model's own renders: self-consistency checks, so the model is trusted everywhere
+# (no border or depth-edge exclusion). Fits of independent photos: tests/test_independent_photos.py.
+SELF = dict(border="keep", depth_edges="keep")
 
 
 def test_meridian_flip_has_the_same_geometric_psf():
@@ -65,7 +68,7 @@ def test_recovers_coefficients_from_a_blurred_photo_with_depth(scene):
     truth[3:] = [0.1, 0.3, -0.15, 0.05, -0.2, 0.1, 0.0]
     obs = observe(sharp, depth, truth, fov, noise=0.01)
     fit = fit_image(sharp, depth, obs, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=3, key=KEY,
-                    psf_size=41)
+                    psf_size=41, **SELF)
     err = np.sqrt(np.mean((fit.zernike_um - truth)[3:] ** 2))
     assert fit.converged and err < 0.02
     assert not fit.ambiguous  # depth diversity resolves the twin
@@ -83,7 +86,7 @@ def test_single_depth_twin_is_reported(scene):
     obs = observe(sharp, flat, truth, fov, noise=0.005)
     with pytest.warns(UserWarning, match="single depth"):
         fit = fit_image(sharp, flat, obs, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=2, key=KEY,
-                        psf_size=41)
+                        psf_size=41, **SELF)
     assert fit.ambiguous and 1 <= len(fit.alternatives) <= 3
     solutions = [fit.zernike_um] + [a.zernike_um for a in fit.alternatives]
     assert min(np.abs(b - truth)[3:].max() for b in solutions) < 0.03  # one of them is the truth
@@ -96,7 +99,7 @@ def test_fisher_information_agrees_with_the_hessian_of_the_log_likelihood(scene)
     truth[3:] = [0.1, 0.3, -0.15]
     obs = observe(sharp, depth, truth, fov, noise=0.01, seed=4)
     fitter = ImageFitter(sharp, depth, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=2, key=KEY,
-                         psf_size=41, noise_sigma=0.01, covariance="hessian")
+                         psf_size=41, noise_sigma=0.01, covariance="hessian", **SELF)
     fit = fitter.fit(obs)
     jac = np.asarray(jax.jacfwd(lambda t: fitter.predict(t).ravel())(jnp.asarray(fit.theta, jnp.float32)))
     fisher_cov = np.linalg.inv(jac.T @ jac / 0.01**2)
@@ -125,6 +128,6 @@ def test_poisson_noise_model_recovers_from_photon_counts(scene):
     clean = observe(sharp, depth, truth, fov, noise=0.0)
     counts = np.random.default_rng(3).poisson(2000.0 * np.clip(clean, 0, None)).astype(np.float64)
     fit = fit_image(sharp, depth, counts, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=2, key=KEY,
-                    psf_size=41, noise_model="poisson", max_steps=200)
+                    psf_size=41, noise_model="poisson", max_steps=200, **SELF)
     assert fit.gain == pytest.approx(2000.0, rel=0.05)
     assert np.abs(fit.zernike_um - truth)[3:].max() < 0.03

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["contact_sheet", "psf_chart", "fit_chart", "save_figure"]
+__all__ = ["contact_sheet", "psf_chart", "fit_chart", "residual_chart", "save_figure"]
 
 
 def _plt():
@@ -84,4 +84,20 @@ def fit_chart(path: str | Path, names, fitted_um, standard_error_um, truth_um=No
     ax.set_xticks(x, names, fontsize=8)
     ax.set_ylabel("µm")
     ax.legend(fontsize=7)
+    return save_figure(fig, path)
+
+
+def residual_chart(path: str | Path, residual, noise_sigma: float) -> Path:
+    """The fit's residual image (prediction − observed, channel mean) in units of the noise σ;
+    left-out pixels (border, depth edges, user mask) are exactly 0 and shown grey."""
+    plt = _plt()
+    r = np.asarray(residual, dtype=np.float64)
+    r = r.mean(axis=-1) if r.ndim == 3 else r
+    scale = noise_sigma if noise_sigma and np.isfinite(noise_sigma) and noise_sigma > 0 else max(np.std(r), 1e-12)
+    fig, ax = plt.subplots(figsize=(4.2, 3.4), constrained_layout=True)
+    im = ax.imshow(r / scale, cmap="RdBu_r", vmin=-4, vmax=4)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title("residual (prediction − photo) / σ", fontsize=8)
+    fig.colorbar(im, ax=ax, shrink=0.8)
     return save_figure(fig, path)

@@ -191,7 +191,8 @@ def _cmd_render(args) -> int:
 
 FIT_SETTINGS = ("sharp", "depth", "observed", "fov_deg", "focus_m", "pupil_diameter_mm", "n_max", "psf_method",
                 "n_rays", "noise_sigma", "seed")
-FIT_PATHS = ("sharp", "depth", "observed")
+FIT_PATHS = ("sharp", "depth", "observed", "weights")
+
 
 
 def _fit_from_settings(settings: dict, start_um=None):
@@ -205,20 +206,23 @@ def _fit_from_settings(settings: dict, start_um=None):
     return fit_image(sharp, depth, observed, fov_deg=settings["fov_deg"], focus_m=settings["focus_m"],
                      pupil_diameter_mm=settings["pupil_diameter_mm"], n_max=settings["n_max"],
                      key=jax.random.key(settings["seed"]), psf_method=settings["psf_method"],
-                     n_rays=settings["n_rays"], noise_sigma=settings.get("noise_sigma"), start_um=start_um)
+                     n_rays=settings["n_rays"], noise_sigma=settings.get("noise_sigma"), start_um=start_um,
+                     border=settings.get("border", "auto"), depth_edges=settings.get("depth_edges", "exclude"),
+                     weights=None if settings.get("weights") is None else io.read_weights(settings["weights"]))
 
 
 def _cmd_fit_image(args) -> int:
     from . import io
 
     _check_output(args.output, (".json",))
-    for flag, value in (("--sharp", args.sharp), ("--depth", args.depth), ("--observed", args.observed)):
+    for flag, value in (("--sharp", args.sharp), ("--depth", args.depth), ("--observed", args.observed),
+                        ("--weights", args.weights)):
         if value is not None and not Path(value).is_file():
             raise UsageError(f"{flag} {value}: no such file")
     settings = {"sharp": args.sharp, "depth": args.depth, "observed": args.observed, "fov_deg": args.fov_deg,
                 "focus_m": args.focus_m, "pupil_diameter_mm": args.eye_pupil_mm, "n_max": args.n_max,
                 "psf_method": args.psf_method, "n_rays": args.n_rays, "noise_sigma": args.noise_sigma,
-                "seed": args.seed}
+                "seed": args.seed, "border": args.border, "depth_edges": args.depth_edges, "weights": args.weights}
     for key in FIT_PATHS:  # absolute: the fit file can be moved or read from another folder
         if settings[key] is not None:
             settings[key] = str(Path(settings[key]).resolve())
@@ -235,10 +239,21 @@ def _cmd_fit_image(args) -> int:
            "parameter_names": list(fit.parameter_names), "covariance": fit.covariance.tolist(),
            "noise_sigma": fit.noise_sigma, "neg_log_likelihood": fit.neg_log_likelihood,
            "converged": fit.converged, "ambiguous": fit.ambiguous,
+           "goodness": {"reduced_chi2": fit.reduced_chi2, "residual_correlation": fit.residual_correlation,
+                        "noise_sigma_estimate": fit.noise_sigma_estimate, "used_fraction": fit.used_fraction,
+                        "misfit": fit.misfit},
            "alternatives": [{"zernike_um": a.zernike_um.tolist(), "neg_log_likelihood": a.neg_log_likelihood}
                             for a in fit.alternatives]}
+    from .charts import residual_chart
+
+    residual_png = Path(args.output).with_name(Path(args.output).stem + "_residual.png")
+    residual_chart(residual_png, fit.residual, fit.noise_sigma)
     io.write_json(args.output, out)
-    print(f"wrote {args.output}: {fit.eye.refraction()}" + ("  (AMBIGUOUS: another solution fits equally well, see alternatives)" if fit.ambiguous else ""))
+    print(f"wrote {args.output} and {residual_png}: {fit.eye.refraction()}; reduced chi-square {fit.reduced_chi2:.2f} "
+          f"on {fit.used_fraction:.0%} of the pixels"
+          + ("  (AMBIGUOUS: another solution fits equally well, see alternatives)" if fit.ambiguous else "")
+          + ("  (MISFIT: the model does not explain the photo to its noise; errors are the robust ones — see the "
+             "residual image)" if fit.misfit else ""))
     return 0
 
 
@@ -261,7 +276,7 @@ def _read_fit_file(path: str) -> dict:
     if missing:
         raise UsageError(f"{path}: missing {', '.join(missing)} (a truncated or hand-edited fit file?)")
     for key in FIT_PATHS:
-        if settings[key] is not None:
+        if settings.get(key) is not None:
             q = Path(settings[key])
             settings[key] = str(q if q.is_absolute() else (p.parent / q).resolve())
             if not Path(settings[key]).is_file():
@@ -397,6 +412,11 @@ def _parser() -> argparse.ArgumentParser:
     fi.add_argument("--start-population", help="population statistics file (README format): start from its mean "
                     "eye (a population-typical start) instead of zero; the twin restarts follow either way")
     fi.add_argument("--seed", type=_count(0), default=0)
+    fi.add_argument("--border", choices=["auto", "keep"], default="auto",
+                    help="auto: leave out pixels the blur reaches from beyond the frame")
+    fi.add_argument("--depth-edges", choices=["exclude", "keep"], default="exclude",
+                    help="exclude: leave out the blur band around depth discontinuities (hidden surfaces)")
+    fi.add_argument("--weights", help="per-pixel weights of the photo (.npy, or a grey PNG/TIFF: black = ignore)")
     fi.add_argument("-o", "--output", required=True, help="fit.json")
     fi.set_defaults(func=_cmd_fit_image)
 

@@ -93,6 +93,9 @@ class FittingConfig:
     psf_method: str = "splat"
     n_rays: int = 20_000
     noise_sigma: float | None = None  # None: fitted
+    border: str = "auto"  # auto | keep: leave out pixels the blur reaches from beyond the frame
+    depth_edges: str = "exclude"  # exclude | keep: leave out the blur band around depth discontinuities
+    weights: str | None = None  # per-pixel weights of the photo (.npy or grey PNG/TIFF)
 
 
 @dataclasses.dataclass
@@ -330,6 +333,9 @@ def validate_config(config: RunConfig) -> RunConfig:
              f.psf_method)
     _require(f.n_rays >= 16, "fitting.n_rays", "an integer >= 16", f.n_rays)
     _positive("fitting.noise_sigma", f.noise_sigma)
+    _require(f.border in ("auto", "keep"), "fitting.border", "'auto' or 'keep'", f.border)
+    _require(f.depth_edges in ("exclude", "keep"), "fitting.depth_edges", "'exclude' or 'keep'", f.depth_edges)
+    _existing_file("fitting.weights", f.weights)
     _require(sa.n_steps >= 0, "sampling.n_steps", "an integer >= 0", sa.n_steps)
     _require(sa.n_walkers >= 2, "sampling.n_walkers", "an integer >= 2", sa.n_walkers)
     _existing_file("sampling.prior", sa.prior)

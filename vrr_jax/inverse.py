@@ -36,6 +36,30 @@ landed on neither the truth nor its twin): the PSF of the second-order wavefront
 the *magnitudes* of its two principal powers, so flipping one meridian's sign
 (:func:`meridian_flip_coefficients`) is invisible too. Single-depth fits therefore also restart
 from the meridian flip and its twin — four starts, up to four equally good minima.
+
+Where the model can be trusted. A real photo differs from the model where an image + depth map
+cannot know the answer, so those pixels get weight 0 (``ImageFit.used_fraction`` reports what is
+left); user ``weights`` ([H, W], ≥ 0) multiply in:
+
+* ``sharp`` may be *larger* than ``observed`` (a margin of known scene around the photo, e.g. a
+  displayed or printed target): the model renders the larger scene and compares the centre crop;
+* ``border="auto"``: pixels closer to the frame than the blur reach (the largest defocus blur
+  radius of the scene plus ``aberration_mrad``, less the margin) are left out — light from beyond
+  the frame reaches them;
+* ``depth_edges="exclude"``: pixels within the blur reach of a depth discontinuity (neighbouring
+  vergences differing by more than 3 layer spacings) are left out — what lies behind an occluder
+  is unknown to the model. ``"keep"`` / ``border="keep"`` switch these off.
+
+Honest uncertainty. Each fit reports its goodness: ``reduced_chi2`` = residual variance over the
+noise variance (the known ``noise_sigma``, or the white-noise σ of the residual itself from the
+finest-scale wavelet MAD, :func:`white_noise_sigma`, which a smooth model error does not reach) and
+``residual_correlation`` (lag-1 autocorrelation of the residual image: ~0 for white noise, large for
+a smooth model error). Above ``MISFIT_CHI2`` or
+``MISFIT_CORRELATION`` the fit is flagged (``misfit``, with a warning). The default covariance is
+the cluster-robust sandwich ``A⁻¹ (Σ_tiles g gᵀ) A⁻¹`` (A the Fisher information, g the score
+summed over ``tile_px``² tiles): it equals the Fisher covariance when the residuals are the
+model's white noise and widens when they are not (spatially correlated misfit, under-parameterised
+eyes). ``covariance="fisher"`` or ``"hessian"`` give the model-based ones.
 """
 
 from __future__ import annotations
@@ -140,12 +164,61 @@ class ImageFit:
     alternatives: tuple["ImageFit", ...] = ()
     theta: np.ndarray = dataclasses.field(default=None, repr=False)
     neg_log_likelihood_fn: typing.Callable = dataclasses.field(default=None, repr=False, compare=False)
+    fisher_covariance: np.ndarray = dataclasses.field(default=None, repr=False)
+    used_fraction: float = 1.0  # of the photo's pixels (border, depth-edge and user masks)
+    reduced_chi2: float = float("nan")  # residual variance / noise variance (known σ, or estimated from the photo)
+    residual_correlation: float = float("nan")  # lag-1 autocorrelation of the residual image (white noise: ~0)
+    noise_sigma_estimate: float = float("nan")  # white-noise σ of the residual (wavelet MAD)
+    misfit: bool = False  # reduced_chi2 > MISFIT_CHI2 or residual_correlation > MISFIT_CORRELATION
+    residual: np.ndarray = dataclasses.field(default=None, repr=False)  # prediction − observed, 0 where unused
 
     @property
     def standard_error_um(self) -> np.ndarray:
         """1-σ errors of c_3 … c_{J-1} (µm) from ``covariance`` (Fisher, or Laplace with covariance="hessian")."""
         n = len(self.zernike_um) - 3
         return np.sqrt(np.clip(np.diag(self.covariance)[:n], 0.0, None))
+
+
+COVARIANCES = ("robust", "fisher", "hessian")
+MISFIT_CHI2 = 1.25  # residual variance above 1.25x the noise variance: the model does not explain the photo
+MISFIT_CORRELATION = 0.1  # white noise has lag-1 autocorrelation ~ 1/sqrt(N); model misfit is smooth
+
+
+def white_noise_sigma(image, used=None) -> float:
+    """σ of the white noise in ``image`` (e.g. a fit's residual): the median absolute finest diagonal
+    Haar wavelet coefficient / 0.6745 (Donoho & Johnstone 1994) over the 2×2 blocks wholly inside
+    ``used``, averaged over channels. A smooth model error has almost nothing at that scale, so
+    this sees the noise (and quantisation) only."""
+    x = np.asarray(image, np.float64)
+    x = x[..., None] if x.ndim == 2 else x
+    h, w = (x.shape[0] // 2) * 2, (x.shape[1] // 2) * 2
+    x = x[:h, :w]
+    u = np.ones((h, w), bool) if used is None else np.asarray(used, bool)[:h, :w]
+    block = u[0::2, 0::2] & u[0::2, 1::2] & u[1::2, 0::2] & u[1::2, 1::2]
+    if not block.any():
+        return float("nan")
+    d = 0.5 * (x[0::2, 0::2] - x[0::2, 1::2] - x[1::2, 0::2] + x[1::2, 1::2])[block]
+    return float(np.mean(np.median(np.abs(d), axis=0) / 0.6745))
+
+
+def _goodness(resid, w, obs, rss, dof, noise_sigma, noise_model) -> dict:
+    """Reduced χ², residual autocorrelation and the misfit flag of a fit (see the module docstring)."""
+    used = w > 0
+    r = resid * used[..., None]
+    pairs = [(r[1:] * r[:-1], used[1:] & used[:-1]), (r[:, 1:] * r[:, :-1], used[:, 1:] & used[:, :-1])]
+    num = sum(float((p * m[..., None]).sum()) for p, m in pairs)
+    den_n = sum(int(m.sum()) for _, m in pairs) * r.shape[-1]
+    variance = float((r**2).sum()) / max(int(used.sum()) * r.shape[-1], 1)
+    rho = num / max(den_n, 1) / max(variance, 1e-300)
+    sigma_photo = white_noise_sigma(resid, used) if noise_model == "gaussian" else float("nan")
+    if noise_model == "poisson":
+        chi2 = float("nan")
+    else:
+        reference = noise_sigma if noise_sigma is not None else sigma_photo
+        chi2 = rss / dof / max(reference, 1e-12) ** 2
+    misfit = bool((np.isfinite(chi2) and chi2 > MISFIT_CHI2) or rho > MISFIT_CORRELATION)
+    return dict(reduced_chi2=float(chi2), residual_correlation=float(rho), noise_sigma_estimate=sigma_photo,
+                misfit=misfit)
 
 
 def _psf_size_for(depth_m, focus_m, pupil_diameter_mm, pixel_arcmin, aberration_mrad):
@@ -167,7 +240,9 @@ class ImageFitter:
                  key: PRNGKeyArray, psf_method: str = "splat", n_rays: int = 20_000, psf_size: int | None = None,
                  noise_sigma: float | None = None, noise_model: str = "gaussian", wavelength_nm: float = 550.0,
                  max_steps: int = 100, rtol: float = 1e-3, atol: float = 1e-3, twin_tolerance: float = 1.0,
-                 covariance: str = "fisher", aberration_mrad: float = 3.0, **render_options):
+                 covariance: str = "robust", aberration_mrad: float = 3.0, observed_shape=None,
+                 border: str = "auto", depth_edges: str = "exclude", weights=None, tile_px: int = 8,
+                 **render_options):
         sharp = np.asarray(sharp, dtype=np.float64)
         if sharp.ndim == 2:
             sharp = sharp[..., None]
@@ -176,17 +251,27 @@ class ImageFitter:
             raise ValueError(f"depth_m {depth_np.shape} does not match the images {sharp.shape[:2]}")
         if noise_model not in ("gaussian", "poisson"):
             raise ValueError(f"noise_model must be 'gaussian' or 'poisson', got {noise_model!r}")
-        if covariance not in ("fisher", "hessian"):
-            raise ValueError(f"covariance must be 'fisher' or 'hessian', got {covariance!r}")
+        if covariance not in COVARIANCES:
+            raise ValueError(f"covariance must be one of {COVARIANCES}, got {covariance!r}")
+        if border not in ("auto", "keep") or depth_edges not in ("exclude", "keep"):
+            raise ValueError(f"border must be 'auto' or 'keep' and depth_edges 'exclude' or 'keep', got "
+                             f"{border!r}, {depth_edges!r}")
         if n_max < 2:
             raise ValueError("n_max must be at least 2 (tilt and piston are not fitted)")
         self.vergence = vergence_D(depth_np)
         self.single_depth = bool(np.ptp(self.vergence) < 1e-9)
-        self.shape = sharp.shape
+        obs_hw = sharp.shape[:2] if observed_shape is None else tuple(int(v) for v in observed_shape[:2])
+        margin = ((sharp.shape[0] - obs_hw[0]) // 2, (sharp.shape[1] - obs_hw[1]) // 2)
+        if min(margin) < 0 or any(2 * m != s - o for m, s, o in zip(margin, sharp.shape, obs_hw)):
+            raise ValueError(f"observed {obs_hw} and sharp {sharp.shape[:2]} differ in size: the photo must be the "
+                             f"centre crop of sharp (equal, or sharp larger by the same margin on both sides)")
+        self.margin = margin
+        self.shape = obs_hw + sharp.shape[2:]
         self.n_coef = n_modes(n_max)
         n_fit = self.n_fit = self.n_coef - 3
         self.focus_m, self.pupil_diameter_mm = focus_m, pupil_diameter_mm
         self.noise_sigma, self.noise_model, self.twin_tolerance = noise_sigma, noise_model, twin_tolerance
+        self.covariance_method, self.tile_px = covariance, int(tile_px)
         pixel_arcmin = 60.0 * fov_deg / sharp.shape[1]
         size = psf_size or _psf_size_for(depth_np, focus_m, pupil_diameter_mm, pixel_arcmin, aberration_mrad)
         self.dtype = dtype = jnp.result_type(float)
@@ -200,80 +285,162 @@ class ImageFitter:
                                                                                   "soft_layers") if k in render_options})
         self._scene = (jnp.asarray(sharp, dtype), jnp.asarray(self.vergence, dtype))
 
+        (m_r, m_c), (h_o, w_o) = margin, obs_hw
+
         def predict(theta, scene):
             c = jnp.concatenate([jnp.zeros(3, theta.dtype), theta[:n_fit]])
             img, _ = render_planned(scene[0], scene[1], base.with_zernike(c), setup, psf_method=psf_method,
                                     n_rays=n_rays, key=key, psf_size=size, **render_options)
-            img = fourier_shift(img, theta[n_fit:n_fit + 2])
+            img = fourier_shift(img, theta[n_fit:n_fit + 2])[m_r:m_r + h_o, m_c:m_c + w_o]  # the photo's frame
             return theta[n_fit + 2] * img + theta[n_fit + 3]
 
-        def nll_of_prediction(pred, obs, sigma_value):
+        def nll_of_prediction(pred, obs, sigma_value, w):
             if noise_model == "poisson":
                 pred = jnp.maximum(pred, 1e-9)
-                return jnp.sum(pred - obs * jnp.log(pred))
-            return 0.5 * jnp.sum((pred - obs) ** 2) / sigma_value**2
+                return jnp.sum(w[..., None] * (pred - obs * jnp.log(pred)))
+            return 0.5 * jnp.sum(w[..., None] * (pred - obs) ** 2) / sigma_value**2
 
-        def neg_log_likelihood(theta, obs, sigma_value, scene):
-            return nll_of_prediction(predict(theta, scene), obs, sigma_value)
+        def neg_log_likelihood(theta, obs, sigma_value, scene, w):
+            return nll_of_prediction(predict(theta, scene), obs, sigma_value, w)
 
         @jax.jit
-        def solve(theta0, obs, scene):
+        def solve(theta0, obs, scene, w):
             if noise_model == "gaussian":
-                sol = optx.least_squares(lambda t, a: (predict(t, a[1]) - a[0]).ravel() / sigma,
-                                         _LevenbergMarquardt(rtol=rtol, atol=atol, norm=optx.rms_norm), theta0, args=(obs, scene),
-                                         max_steps=max_steps, throw=False)
+                root_w = jnp.sqrt(w)[..., None]
+                sol = optx.least_squares(lambda t, a: ((predict(t, a[1]) - a[0]) * a[2]).ravel() / sigma,
+                                         _LevenbergMarquardt(rtol=rtol, atol=atol, norm=optx.rms_norm), theta0,
+                                         args=(obs, scene, root_w), max_steps=max_steps, throw=False)
             else:
-                sol = optx.minimise(lambda t, a: neg_log_likelihood(t, a[0], 1.0, a[1]),
-                                    optx.BFGS(rtol=rtol, atol=atol), theta0, args=(obs, scene),
+                sol = optx.minimise(lambda t, a: neg_log_likelihood(t, a[0], 1.0, a[1], a[2]),
+                                    optx.BFGS(rtol=rtol, atol=atol), theta0, args=(obs, scene, w),
                                     max_steps=max_steps, throw=False)
             return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
 
         self._solve = solve
         self._predict = jax.jit(predict)
         self._nll = jax.jit(neg_log_likelihood)
+        tile = self.tile_px
 
         @jax.jit
-        def summary(theta, obs, sigma_value, scene):
-            """RSS, NLL and the information matrix (Fisher or Hessian) at ``theta``, in one program."""
+        def summary(theta, obs, sigma_value, scene, w):
+            """Weighted RSS, NLL, the information matrix (Fisher or Hessian), the tile-summed scores
+            (the sandwich's meat) and the residual image at ``theta``, in one program."""
             pred = predict(theta, scene)
-            rss = jnp.sum((pred - obs) ** 2)
-            nll = nll_of_prediction(pred, obs, sigma_value)
-            if covariance == "hessian":
-                return rss, nll, jax.hessian(neg_log_likelihood)(theta, obs, sigma_value, scene)
+            resid = pred - obs
+            rss = jnp.sum(w[..., None] * resid**2)
+            nll = nll_of_prediction(pred, obs, sigma_value, w)
             jac = jax.jacfwd(lambda t: predict(t, scene).ravel())(theta)  # [N, P]
-            # Fisher weight per datum: 1/σ² (Gaussian) or 1/μ (Poisson).
-            weight = 1.0 / jnp.maximum(pred.ravel(), 1e-9)[:, None] if noise_model == "poisson" else 1.0 / sigma_value**2
-            return rss, nll, jac.T @ (jac * weight)
+            # Fisher weight per datum: w/σ² (Gaussian) or w/μ (Poisson); score per datum ∝ J·w·r (/μ).
+            pixel_w = jnp.broadcast_to(w[..., None], pred.shape).ravel()[:, None]
+            inv_var = 1.0 / jnp.maximum(pred.ravel(), 1e-9)[:, None] if noise_model == "poisson" else 1.0
+            info = jac.T @ (jac * pixel_w * inv_var)
+            scores = (jac * pixel_w * inv_var * resid.ravel()[:, None]).reshape(pred.shape + (-1,))
+            hp, wp = -(-pred.shape[0] // tile) * tile, -(-pred.shape[1] // tile) * tile
+            scores = jnp.pad(scores, ((0, hp - pred.shape[0]), (0, wp - pred.shape[1]), (0, 0), (0, 0)))
+            g = scores.reshape(hp // tile, tile, wp // tile, tile, -1, scores.shape[-1]).sum(axis=(1, 3, 4))
+            g = g.reshape(-1, g.shape[-1])
+            meat = g.T @ g
+            if covariance == "hessian":
+                info = jax.hessian(neg_log_likelihood)(theta, obs, 1.0, scene, w)
+            return rss, nll, info, meat, resid
 
         self._summary = summary
+        self.weights = self._trust_weights(weights, border, depth_edges, setup, pixel_arcmin, aberration_mrad)
+        self._w = jnp.asarray(self.weights, self.dtype)
+
+    def _trust_weights(self, weights, border, depth_edges, setup, pixel_arcmin, aberration_mrad) -> np.ndarray:
+        """Per-pixel weights of the photo: the user's, times 0 where the model cannot be trusted
+        (see the module docstring: the frame border within the blur reach, depth-edge bands)."""
+        h_o, w_o = self.shape[:2]
+        w = np.ones((h_o, w_o))
+        if weights is not None:
+            user = np.asarray(weights, dtype=np.float64)
+            if user.shape != (h_o, w_o) or not np.all(np.isfinite(user)) or np.any(user < 0):
+                raise ValueError(f"weights must be a finite, non-negative {h_o}x{w_o} map (the photo's size), got "
+                                 f"shape {user.shape}")
+            w = w * user
+        pixel_mrad = pixel_arcmin * ARCMIN_IN_MRAD
+        radius_mm = 0.5 * self.pupil_diameter_mm
+
+        def reach_px(vergence):  # geometric blur radius (defocus + the aberration allowance), pixels
+            return (np.abs(1.0 / self.focus_m - vergence) * radius_mm + aberration_mrad) / pixel_mrad + 1.0
+
+        if border == "auto":
+            b = int(math.ceil(reach_px(np.array([self.vergence.min(), self.vergence.max()])).max())) - min(self.margin)
+            if b > 0:
+                if 2 * b >= min(h_o, w_o):
+                    raise ValueError(f"the blur reach ({b} px) covers the whole {h_o}x{w_o} photo from its border: "
+                                     f"give a sharp scene larger than the photo, or border='keep'")
+                w[:b], w[-b:], w[:, :b], w[:, -b:] = 0.0, 0.0, 0.0, 0.0
+        if depth_edges == "exclude" and not self.single_depth:
+            v = self.vergence
+            threshold = 3.0 * float(setup.plan.spacing_D)
+            edge = np.zeros(v.shape, dtype=bool)
+            for axis in (0, 1):
+                jump = np.abs(np.diff(v, axis=axis)) > threshold
+                lo = [slice(None)] * 2
+                hi = [slice(None)] * 2
+                lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+                edge[tuple(lo)] |= jump
+                edge[tuple(hi)] |= jump
+            if edge.any():
+                from scipy.ndimage import distance_transform_edt
+
+                radius = float(reach_px(v[edge]).max())
+                band = distance_transform_edt(~edge) <= radius
+                m_r, m_c = self.margin
+                w = w * ~band[m_r:m_r + h_o, m_c:m_c + w_o]
+        if w.sum() <= 0 or (w > 0).sum() < 4 * (self.n_fit + 4):
+            raise ValueError(f"only {(w > 0).sum()} of {h_o * w_o} photo pixels are left after the border, depth-edge "
+                             f"and user masks: too few to fit {self.n_fit + 4} parameters (use a larger photo or scene, "
+                             f"or border='keep' / depth_edges='keep')")
+        return w
 
     def predict(self, theta) -> jax.Array:
-        """The model image for a parameter vector (c_3 … c_{J−1}, shift, gain, offset)."""
+        """The model image for a parameter vector (c_3 … c_{J−1}, shift, gain, offset), in the photo's frame."""
         return self._predict(jnp.asarray(theta, self.dtype), self._scene)
 
     def _finish(self, theta, ok, steps, obs) -> ImageFit:
         theta = jnp.asarray(theta)
-        n_data, n_par = obs.size, theta.size
+        w = self.weights
+        n_used = int((w > 0).sum()) * int(obs.shape[-1])  # data that enter the likelihood
+        n_par = theta.size
         # Evaluated at σ = 1; the Gaussian NLL and information scale as 1/σ².
-        rss, nll, info = self._summary(theta, obs, jnp.asarray(1.0, self.dtype), self._scene)
-        rss, nll, info = float(rss), float(nll), np.asarray(info, dtype=np.float64)
+        rss, nll, info, meat, resid = self._summary(theta, obs, jnp.asarray(1.0, self.dtype), self._scene, self._w)
+        rss, nll = float(rss), float(nll)
+        info, meat = np.asarray(info, dtype=np.float64), np.asarray(meat, dtype=np.float64)
+        dof = max(n_used - n_par, 1)
         if self.noise_model == "poisson":
             sig = 1.0
         else:
-            sig = math.sqrt(rss / max(n_data - n_par, 1)) if self.noise_sigma is None else float(self.noise_sigma)
+            sig = math.sqrt(rss / dof) if self.noise_sigma is None else float(self.noise_sigma)
             nll, info = nll / sig**2, info / sig**2
+            meat = meat / sig**4
             if self.noise_sigma is None:  # σ fitted: the profile (concentrated) likelihood, comparable between fits
-                nll = 0.5 * n_data * (math.log(2 * math.pi * max(rss, 1e-300) / n_data) + 1.0)
+                nll = 0.5 * n_used * (math.log(2 * math.pi * max(rss, 1e-300) / n_used) + 1.0)
         sig_j = jnp.asarray(sig, self.dtype)
-        cov = np.linalg.pinv(0.5 * (info + info.T))
+        fisher_cov = np.linalg.pinv(0.5 * (info + info.T))
+        if self.covariance_method == "robust":
+            # Cluster-robust sandwich A⁻¹ (Σ_tiles g gᵀ) A⁻¹ (tiles of tile_px², CR1 small-sample factor):
+            # right when the residuals are not the model's white noise (model misfit is spatially correlated).
+            n_tiles = -(-obs.shape[0] // self.tile_px) * -(-obs.shape[1] // self.tile_px)
+            factor = n_tiles / max(n_tiles - 1, 1) * (n_used - 1) / dof
+            cov = factor * fisher_cov @ meat @ fisher_cov
+            cov = 0.5 * (cov + cov.T)
+        else:
+            cov = fisher_cov
+        goodness = _goodness(np.asarray(resid, np.float64), w, np.asarray(obs, np.float64), rss, dof,
+                             self.noise_sigma if self.noise_model == "gaussian" else None, self.noise_model)
         n_fit = self.n_fit
         c = np.concatenate([np.zeros(3), np.asarray(theta[:n_fit], dtype=np.float64)])
         names = tuple(f"c{j}" for j in range(3, self.n_coef)) + ("shift_col_px", "shift_row_px", "gain", "offset")
-        scene = self._scene
-        nll_fn = lambda t: self._nll(t, obs.astype(t.dtype), sig_j.astype(t.dtype), scene)  # noqa: E731
+        scene, w_j = self._scene, self._w
+        nll_fn = lambda t: self._nll(t, obs.astype(t.dtype), sig_j.astype(t.dtype), scene, w_j.astype(t.dtype))  # noqa: E731
         return ImageFit(self.base.with_zernike(jnp.asarray(c, self.dtype)), c, np.asarray(theta[n_fit:n_fit + 2]),
                         float(theta[n_fit + 2]), float(theta[n_fit + 3]), sig, nll, int(steps), bool(ok), cov, names,
-                        theta=np.asarray(theta, dtype=np.float64), neg_log_likelihood_fn=nll_fn)
+                        theta=np.asarray(theta, dtype=np.float64), neg_log_likelihood_fn=nll_fn,
+                        fisher_covariance=fisher_cov, used_fraction=float((w > 0).mean()),
+                        residual=np.asarray(resid, np.float64) * (w > 0)[..., None], **goodness)
 
     def fit(self, observed, *, start_um=None) -> ImageFit:
         """Fit one observation (same size as the scene), from ``start_um`` and from the twin of that fit
@@ -293,9 +460,11 @@ class ImageFitter:
         start = np.zeros(self.n_coef) if start_um is None else np.asarray(start_um, dtype=np.float64)
         start = np.pad(start, (0, max(0, self.n_coef - start.size)))[: self.n_coef]
         theta0 = jnp.asarray(np.concatenate([start[3:], [0.0, 0.0, 1.0, 0.0]]), self.dtype)
-        gain0 = float(jnp.mean(obs) / jnp.maximum(jnp.mean(self.predict(theta0)), 1e-12))  # exposure guess
+        used = self._w[..., None] > 0  # exposure guess from the pixels the fit uses
+        gain0 = float(jnp.sum(jnp.where(used, obs, 0.0)) / jnp.maximum(jnp.sum(jnp.where(used, self.predict(theta0), 0.0)),
+                                                                         1e-12))
         theta0 = theta0.at[self.n_fit + 2].set(gain0)
-        first = self._finish(*self._solve(theta0, obs, self._scene), obs)
+        first = self._finish(*self._solve(theta0, obs, self._scene, self._w), obs)
         # The twin about the scene's median dioptric error (exact for a single depth).
         median_defocus_D = 1.0 / self.focus_m - float(np.median(self.vergence))
         c20 = median_defocus_D * (self.pupil_diameter_mm / 2) ** 2 / (4 * math.sqrt(3))
@@ -306,7 +475,7 @@ class ImageFitter:
         fits = [first]
         for start in starts:
             theta = np.concatenate([start[3:], first.shift_px, [first.gain, first.offset]])
-            fits.append(self._finish(*self._solve(jnp.asarray(theta, self.dtype), obs, self._scene), obs))
+            fits.append(self._finish(*self._solve(jnp.asarray(theta, self.dtype), obs, self._scene, self._w), obs))
         fits.sort(key=lambda f: f.neg_log_likelihood)
         best = fits[0]
         scale = 0.25 * max(np.linalg.norm(best.zernike_um), 1e-3)
@@ -315,6 +484,11 @@ class ImageFitter:
             if all(np.linalg.norm(f.zernike_um - g.zernike_um) > scale for g in [best, *distinct]):
                 distinct.append(f)
         ambiguous = any(f.neg_log_likelihood - best.neg_log_likelihood < self.twin_tolerance for f in distinct)
+        if best.misfit:
+            warnings.warn(f"the model does not fit this photo to its noise (reduced chi-square {best.reduced_chi2:.2f}, "
+                          f"residual correlation {best.residual_correlation:.2f}): the eye may have more aberration than "
+                          f"n_max models, or the scene/photo differ from the model; the covariance is the robust "
+                          f"(sandwich) one — check the residual image", stacklevel=2)
         return dataclasses.replace(best, ambiguous=ambiguous, alternatives=tuple(distinct))
 
 
@@ -328,6 +502,8 @@ def fit_image(sharp: ArrayLike, depth_m: ArrayLike, observed: ArrayLike, *, fov_
     (default: the scene's largest defocus blur plus ``aberration_mrad``), ``noise_sigma`` (None =
     fitted), ``noise_model`` ("gaussian" | "poisson"), ``max_steps``, ``twin_tolerance``, render options.
     """
+    observed = np.asarray(observed)
     fitter = ImageFitter(sharp, depth_m, fov_deg=fov_deg, focus_m=focus_m, pupil_diameter_mm=pupil_diameter_mm,
-                         n_max=n_max, key=key, **options)
+                         n_max=n_max, key=key, observed_shape=observed.shape[:2] if observed.ndim >= 2 else None,
+                         **options)
     return fitter.fit(observed, start_um=start_um)

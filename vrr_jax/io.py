@@ -19,7 +19,8 @@ import numpy as np
 
 __all__ = ["read_slopes_csv", "write_slopes_csv", "read_sensor_image", "write_sensor_image", "srgb_to_linear",
            "linear_to_srgb", "read_image", "read_depth", "read_rgbd", "check_depth", "write_png", "write_exr",
-           "read_population_statistics", "check_covariance", "atomic_output", "write_text", "write_json"]
+           "read_population_statistics", "check_covariance", "read_weights", "atomic_output", "write_text",
+           "write_json"]
 
 SLOPE_COLUMNS = ("x_mm", "y_mm", "slope_x_mrad", "slope_y_mrad")
 
@@ -417,3 +418,21 @@ def write_exr(path: str | Path, linear_image, depth_m=None) -> Path:
     with atomic_output(path) as tmp, OpenEXR.File(header, channels) as f:
         f.write(str(tmp))
     return path
+
+
+def read_weights(path: str | Path) -> np.ndarray:
+    """A per-pixel weight map ``[H, W]``: ``.npy`` (floats ≥ 0) or an 8/16-bit grey PNG/TIFF scaled to
+    [0, 1] (black = leave the pixel out, white = full weight)."""
+    path = Path(path)
+    if path.suffix.lower() == ".npy":
+        w = _npload(path).astype(np.float64)
+    else:
+        raw = _imread(path)
+        scale = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(raw.dtype)
+        if scale is None:
+            raise ValueError(f"{path}: a weight image must be 8 or 16 bit, got {raw.dtype}")
+        w = raw.astype(np.float64) / scale
+        w = w if w.ndim == 2 else w[..., 0]
+    if w.ndim != 2 or not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise ValueError(f"{path}: weights must be a finite, non-negative single-channel map, got shape {w.shape}")
+    return w

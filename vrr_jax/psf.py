@@ -29,8 +29,10 @@ Methods (``method=``)
   comparison), binned to the nearest pixel by an integer scatter-add (one depth at a time, so the
   histogram stays in cache), in chunks of ~2.6·10⁵ rays so memory stays bounded whatever ``n_rays``. The same rays serve every depth (only ``defocus_D·u``
   changes), so the eye's gradient is evaluated once per ray. Fast, not differentiable. Knob: ``n_rays``.
-* ``"splat"`` — each ray spreads over its 4 nearest pixels with bilinear weights: a continuous
-  function of the ray angles, so the PSF is differentiable in ``eye.zernike_um``. Knob: ``n_rays``.
+* ``"splat"`` — each ray spreads over its 4 nearest cells of a 4× finer grid (2× above 129 pixels,
+  1× above 257) with bilinear weights, and the cells are summed into pixels: a continuous function
+  of the ray angles, so the PSF is differentiable in ``eye.zernike_um``, and the tent adds only a
+  quarter-pixel blur to the histogram's pixel integral. Knob: ``n_rays``.
 * ``"wave"`` — the pupil function ``P = A exp(2πi W_total/λ)`` sampled on ``pupil_samples²``
   points. Its intensity PSF is the trigonometric polynomial ``I(θ) = Σ_d R[d] e^{−2πi θ·d du/λ}``
   over the pupil's autocorrelation ``R`` (the OTF, by FFT), so the *pixel integral* is exact:
@@ -146,20 +148,21 @@ def _not_differentiable_jvp(primals, tangents):
 
 
 @partial(jax.jit, static_argnames=("pupil_radius_mm", "pixel_mrad", "size", "n_side", "rows_per_chunk", "splat",
-                                   "sc_rho", "x_sign", "sampling"))
+                                   "sc_rho", "x_sign", "sampling", "sub"))
 def _ray_psfs(zernike_um, defocus_D, key, *, pupil_radius_mm, pixel_mrad, size, n_side, rows_per_chunk, splat,
-              sc_rho, x_sign, sampling):
+              sc_rho, x_sign, sampling, sub=1):
     grad = zk.wavefront_gradient_fn(zernike_um, pupil_radius_mm)
     n_depths = defocus_D.shape[0]
-    plane = size * size
+    fine = size * sub  # splat: deposit on a sub× finer grid, then sum sub×sub blocks into pixels
+    plane = fine * fine
     centre = size // 2
     dtype = zernike_um.dtype
     counting = not splat and not sc_rho  # unit weights: integer counts scatter ~3x faster on CPU
     acc_dtype = jnp.int32 if counting else dtype
 
     def deposit(hist, col, row, weight):
-        inside = (col >= 0) & (col < size) & (row >= 0) & (row < size)
-        idx = jnp.where(inside, row * size + col, plane)  # slot `plane` collects the rays off the grid
+        inside = (col >= 0) & (col < fine) & (row >= 0) & (row < fine)
+        idx = jnp.where(inside, row * fine + col, plane)  # slot `plane` collects the rays off the grid
         return hist.at[idx].add(1 if counting else weight)
 
     def body(carry, chunk):
@@ -178,6 +181,7 @@ def _ray_psfs(zernike_um, defocus_D, key, *, pupil_radius_mm, pixel_mrad, size, 
             hist = jnp.zeros(plane + 1, acc_dtype)
             col, row = col0 + d * dcol, row0 + d * drow
             if splat:
+                col, row = (col + 0.5) * sub - 0.5, (row + 0.5) * sub - 0.5  # fine-grid coordinates
                 c0, r0 = jnp.floor(col), jnp.floor(row)
                 fc, fr = col - c0, row - r0
                 c0i, r0i = c0.astype(jnp.int32), r0.astype(jnp.int32)
@@ -195,20 +199,20 @@ def _ray_psfs(zernike_um, defocus_D, key, *, pupil_radius_mm, pixel_mrad, size, 
     n_total = n_side * n_side
     (acc, sums), _ = jax.lax.scan(body, (acc0, jnp.zeros(2, dtype)), jnp.arange(n_side // rows_per_chunk))
     total, sum_w2 = (sums[0], sums[1]) if sc_rho else (jnp.asarray(n_total, dtype), jnp.asarray(n_total, dtype))
-    psf = acc[:, :plane].reshape(n_depths, size, size).astype(dtype)
+    psf = acc[:, :plane].reshape(n_depths, size, sub, size, sub).sum(axis=(2, 4)).astype(dtype)
     captured = psf.sum(axis=(1, 2))
     psf = psf / jnp.where(captured > 0, captured, 1.0)[:, None, None]
     lost = jnp.clip(1.0 - captured / total, 0.0, 1.0)  # float32 rounding must not report negative loss
     n_eff = total**2 / sum_w2
     # Multinomial counts: E[sum p̂²] = sum p² + (1 - sum p²)/N, so de-bias before using it.
     p2_hat = jnp.sum(psf * psf, axis=(1, 2))
-    p2 = jnp.maximum((p2_hat - 1.0 / n_eff) / (1.0 - 1.0 / n_eff), 1.0 / plane)
+    p2 = jnp.maximum((p2_hat - 1.0 / n_eff) / (1.0 - 1.0 / n_eff), 1.0 / (size * size))
     rel_noise = jnp.sqrt(jnp.clip(1.0 - p2, 0.0) / n_eff / p2)
     # Geometric RMS radius of the captured rays (grid moments, the pixel's own variance removed).
     offsets = (jnp.arange(size, dtype=dtype) - centre) * pixel_mrad / ARCMIN_IN_MRAD
     px = psf.sum(axis=1) @ offsets, psf.sum(axis=2) @ offsets
     pxx = psf.sum(axis=1) @ offsets**2 + psf.sum(axis=2) @ offsets**2
-    pixel_var = (2.0 / 6.0 if splat else 2.0 / 12.0) * (pixel_mrad / ARCMIN_IN_MRAD) ** 2
+    pixel_var = (2.0 / 12.0 + (2.0 / 6.0 / sub**2 if splat else 0.0)) * (pixel_mrad / ARCMIN_IN_MRAD) ** 2
     rms = jnp.sqrt(jnp.clip(pxx - px[0] ** 2 - px[1] ** 2 - pixel_var, 0.0))
     return psf, lost, rel_noise, rms
 
@@ -356,6 +360,12 @@ def _ray_angles_mrad(eye: Eye, defocus_D: np.ndarray, n: int = 96) -> np.ndarray
     return np.array([float(np.max(np.hypot(gx + d * x, gy + d * y))) for d in np.atleast_1d(defocus_D)])
 
 
+def _splat_supersample(size: int) -> int:
+    """Sub-pixels per side for the splat: its bilinear tent then blurs by 1/sub of a pixel (a 1-pixel
+    tent biased PSFs by L1 ≈ 0.075 against converged rays), within ~2.7·10⁵ fine pixels."""
+    return 4 if size <= 129 else 2 if size <= 257 else 1
+
+
 def _odd_size(radius_px: float, cap: int = 2049) -> int:
     return int(min(2 * math.ceil(radius_px) + 1, cap))
 
@@ -455,6 +465,7 @@ def psf_stack(
         psf, lost, noise, rms = _ray_psfs(
             zern if method == "splat" else _not_differentiable(zern), defocus, key, pupil_radius_mm=float(eye.pupil_radius_mm), pixel_mrad=float(pixel_mrad), size=int(size),
             n_side=n_side, rows_per_chunk=rows_per_chunk, splat=(method == "splat"),
+            sub=_splat_supersample(int(size)) if method == "splat" else 1,
             sc_rho=STILES_CRAWFORD_RHO_PER_MM2 if stiles_crawford else 0.0, x_sign=x_sign, sampling=sampling)
         result = PSFStack(psf, d_np, pixel_arcmin, method, frame, lost, noise, rms, n_rays=n_side * n_side)
     else:

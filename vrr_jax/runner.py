@@ -224,18 +224,22 @@ def _fit(config: RunConfig, folder: Path, inputs: _Inputs) -> dict:
     t0 = time.perf_counter()
     fit = fit_image(image, depth, observed, fov_deg=fov, focus_m=config.rendering.focus_m,
                     pupil_diameter_mm=eye.pupil_diameter_mm, n_max=f.n_max, key=key, psf_method=f.psf_method,
-                    n_rays=f.n_rays, noise_sigma=f.noise_sigma)
+                    n_rays=f.n_rays, noise_sigma=f.noise_sigma, border=f.border, depth_edges=f.depth_edges,
+                    weights=None if f.weights is None else io.read_weights(f.weights))
     seconds = time.perf_counter() - t0
     n = len(fit.zernike_um)
     out = {"zernike_um": fit.zernike_um.tolist(), "standard_error_um": fit.standard_error_um.tolist(),
            "converged": fit.converged, "ambiguous": fit.ambiguous, "iterations": fit.iterations,
-           "noise_sigma": fit.noise_sigma, "seconds_with_compilation": seconds}
+           "noise_sigma": fit.noise_sigma, "seconds_with_compilation": seconds, "reduced_chi2": fit.reduced_chi2,
+           "residual_correlation": fit.residual_correlation, "used_fraction": fit.used_fraction,
+           "misfit": fit.misfit}
     if truth is not None:
         t = np.zeros(n)
         t[: min(n, truth.size)] = truth[:n]
         out["truth_um"] = t.tolist()
         out["rms_error_um"] = float(np.sqrt(np.mean((fit.zernike_um - t)[3:] ** 2)))
     io.write_json(folder / "fit.json", out)
+    charts.residual_chart(folder / "fit_residual.png", fit.residual, fit.noise_sigma)
     charts.fit_chart(folder / "fit.png", fit.parameter_names[: n - 3], fit.zernike_um[3:], fit.standard_error_um,
                      None if truth is None else out["truth_um"][3:])
     metrics = {"fit_" + k: v for k, v in out.items() if not isinstance(v, list)}

@@ -1,0 +1,100 @@
+r"""Honest test photos for inverse fitting: made by a model other than the one that fits them.
+
+A fit's accuracy or coverage is only worth claiming on data that the fitting model did not make
+(no "inverse crime"). :func:`simulate_photo` makes such a photo of a
+:class:`~vrr_jax.reference.LayeredScene`:
+
+1. **Exact optics with true hidden surfaces** — :func:`vrr_jax.reference.render_reference`: every
+   pupil ray sees the planes front to back, so the background behind an occluder is the plane's
+   real content, not a guess from an image + depth map.
+2. **A scene larger than the frame** — the scene is rendered with ``margin_px`` of extra scene on
+   every side and the photo is the centre crop, so light from beyond the frame enters it as in a
+   real photo. The sharp image the fit is given is either the same crop (``sharp`` / ``depth_m``)
+   or the whole larger scene (``sharp_wide`` / ``depth_wide``: a known target bigger than the
+   photo).
+3. **Registration, exposure** — a sub-pixel shift (``shift_px``, Fourier), ``gain`` and ``offset``.
+4. **Sensor noise** — Poisson photon noise at ``photons`` per unit linear intensity plus Gaussian
+   read noise ``read_noise`` (in the same photon units), returned in linear units; or Gaussian
+   ``noise_sigma`` (linear) alone when ``photons`` is None.
+5. **Encoding** — ``bits`` = 8 or 16: sRGB-encoded, rounded and decoded, as a PNG/TIFF would be
+   (``None`` keeps floats).
+
+The fitting model differs from this one in every respect the issue list names: compositing of
+layers (vs exact occlusion), what lies behind occluders, the frame border, the noise law and the
+quantisation. Diffraction is not in this generator (its rays are geometric); use wave-optics PSFs on
+a single plane for diffraction truth.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import PRNGKeyArray
+
+from .eye import Eye
+from .io import linear_to_srgb, srgb_to_linear
+from .reference import LayeredScene, render_reference
+
+__all__ = ["TestPhoto", "simulate_photo"]
+
+
+@dataclasses.dataclass(frozen=True)
+class TestPhoto:
+    """A simulated photo and what the fit may know about the scene (all linear light)."""
+
+    observed: np.ndarray  # [H, W, 3] the photo (noise, encoding)
+    clean: np.ndarray  # [H, W, 3] the exact render before shift, exposure, noise and encoding
+    sharp: np.ndarray  # [H, W, 3] the all-in-focus scene, cropped like the photo
+    depth_m: np.ndarray  # [H, W]
+    sharp_wide: np.ndarray  # [H + 2m, W + 2m, 3] the whole scene (the photo is its centre crop)
+    depth_wide: np.ndarray
+    fov_deg: float  # of ``sharp`` (the photo's frame)
+    fov_wide_deg: float  # of ``sharp_wide``
+    margin_px: int
+    noise_sigma: float  # RMS of the noise added (linear units), for reference
+
+
+def simulate_photo(scene: LayeredScene, eye: Eye, *, focus_m: float, key: PRNGKeyArray, margin_px: int = 16,
+                   n_rays: int | None = None, shift_px=(0.0, 0.0), gain: float = 1.0, offset: float = 0.0,
+                   noise_sigma: float = 0.01, photons: float | None = None, read_noise: float = 0.0,
+                   bits: int | None = 8) -> TestPhoto:
+    """A photo of ``scene`` as ``eye`` focused at ``focus_m`` sees it (see the module docstring).
+
+    ``scene`` is the *whole* scene; its centre crop, ``margin_px`` smaller on every side, is the
+    photo. ``key`` seeds the pupil rays and the noise.
+    """
+    m = int(margin_px)
+    h, w = scene.shape
+    if m < 0 or 2 * m >= min(h, w):
+        raise ValueError(f"margin_px must be >= 0 and leave a photo inside the {h}x{w} scene, got {margin_px}")
+    if bits not in (None, 8, 16):
+        raise ValueError(f"bits must be 8, 16 or None, got {bits}")
+    if photons is not None and not (photons > 0):
+        raise ValueError(f"photons must be positive, got {photons}")
+    ray_key, noise_key = jax.random.split(key)
+    full = np.asarray(render_reference(scene, eye, focus_m=focus_m, key=ray_key, n_rays=n_rays), np.float64)
+    crop = (slice(m, h - m), slice(m, w - m))
+    image = full
+    if any(s != 0 for s in shift_px):
+        from .inverse import fourier_shift
+
+        image = np.asarray(fourier_shift(jnp.asarray(full), jnp.asarray(shift_px, full.dtype)), np.float64)
+    image = gain * image[crop] + offset
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(noise_key), dtype=np.uint32).ravel())
+    if photons is not None:
+        counts = rng.poisson(np.clip(image, 0, None) * photons) + read_noise * rng.normal(size=image.shape)
+        noisy = counts / photons
+    else:
+        noisy = image + noise_sigma * rng.normal(size=image.shape)
+    if bits is not None:
+        top = 2**bits - 1
+        noisy = srgb_to_linear(np.round(linear_to_srgb(noisy) * top) / top)
+    sharp_wide, depth_wide = scene.flatten()
+    fov_wide = scene.fov_deg
+    return TestPhoto(observed=np.asarray(noisy, np.float64), clean=full[crop], sharp=sharp_wide[crop],
+                     depth_m=depth_wide[crop], sharp_wide=sharp_wide, depth_wide=depth_wide,
+                     fov_deg=fov_wide * (w - 2 * m) / w, fov_wide_deg=fov_wide, margin_px=m,
+                     noise_sigma=float(np.std(noisy - image)))
