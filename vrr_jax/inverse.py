@@ -77,7 +77,7 @@ from jaxtyping import ArrayLike, PRNGKeyArray
 
 from .eye import Eye
 from .layers import vergence_D
-from .psf import ARCMIN_IN_MRAD
+from .psf import ARCMIN_IN_MRAD, splat_supersample_for
 from .render import plan_render, render_planned
 from .zernike import n_modes, nm_from_osa
 
@@ -242,7 +242,7 @@ class ImageFitter:
                  max_steps: int = 100, rtol: float = 1e-3, atol: float = 1e-3, twin_tolerance: float = 1.0,
                  covariance: str = "robust", aberration_mrad: float = 3.0, observed_shape=None,
                  border: str = "auto", depth_edges: str = "exclude", weights=None, tile_px: int = 8,
-                 **render_options):
+                 refine_supersample: int | None = None, **render_options):
         sharp = np.asarray(sharp, dtype=np.float64)
         if sharp.ndim == 2:
             sharp = sharp[..., None]
@@ -287,12 +287,24 @@ class ImageFitter:
 
         (m_r, m_c), (h_o, w_o) = margin, obs_hw
 
-        def predict(theta, scene):
-            c = jnp.concatenate([jnp.zeros(3, theta.dtype), theta[:n_fit]])
-            img, _ = render_planned(scene[0], scene[1], base.with_zernike(c), setup, psf_method=psf_method,
-                                    n_rays=n_rays, key=key, psf_size=size, **render_options)
-            img = fourier_shift(img, theta[n_fit:n_fit + 2])[m_r:m_r + h_o, m_c:m_c + w_o]  # the photo's frame
-            return theta[n_fit + 2] * img + theta[n_fit + 3]
+        def make_predict(supersample):
+            extra = {"splat_supersample": supersample} if psf_method == "splat" else {}
+
+            def predict(theta, scene):
+                c = jnp.concatenate([jnp.zeros(3, theta.dtype), theta[:n_fit]])
+                img, _ = render_planned(scene[0], scene[1], base.with_zernike(c), setup, psf_method=psf_method,
+                                        n_rays=n_rays, key=key, psf_size=size, **extra, **render_options)
+                img = fourier_shift(img, theta[n_fit:n_fit + 2])[m_r:m_r + h_o, m_c:m_c + w_o]  # the photo's frame
+                return theta[n_fit + 2] * img + theta[n_fit + 3]
+
+            return predict
+
+        # Splat PSFs: a smooth (1-pixel tent) model finds the minimum from far away; the refined model
+        # (deposits on a refine_supersample× finer grid: tent bias L1 0.075 → 0.008) polishes it.
+        refine_supersample = splat_supersample_for(size) if refine_supersample is None else int(refine_supersample)
+        refine = psf_method == "splat" and refine_supersample > 1
+        coarse_predict = make_predict(1)
+        predict = make_predict(refine_supersample) if refine else coarse_predict
 
         def nll_of_prediction(pred, obs, sigma_value, w):
             if noise_model == "poisson":
@@ -303,18 +315,31 @@ class ImageFitter:
         def neg_log_likelihood(theta, obs, sigma_value, scene, w):
             return nll_of_prediction(predict(theta, scene), obs, sigma_value, w)
 
-        @jax.jit
+        def make_solve(model):
+            @jax.jit
+            def solve(theta0, obs, scene, w):
+                if noise_model == "gaussian":
+                    root_w = jnp.sqrt(w)[..., None]
+                    sol = optx.least_squares(lambda t, a: ((model(t, a[1]) - a[0]) * a[2]).ravel() / sigma,
+                                             _LevenbergMarquardt(rtol=rtol, atol=atol, norm=optx.rms_norm), theta0,
+                                             args=(obs, scene, root_w), max_steps=max_steps, throw=False)
+                else:
+                    sol = optx.minimise(lambda t, a: nll_of_prediction(model(t, a[1]), a[0], 1.0, a[2]),
+                                        optx.BFGS(rtol=rtol, atol=atol), theta0, args=(obs, scene, w),
+                                        max_steps=max_steps, throw=False)
+                return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+
+            return solve
+
+        coarse_solve = make_solve(coarse_predict)
+        fine_solve = make_solve(predict) if refine else None
+
         def solve(theta0, obs, scene, w):
-            if noise_model == "gaussian":
-                root_w = jnp.sqrt(w)[..., None]
-                sol = optx.least_squares(lambda t, a: ((predict(t, a[1]) - a[0]) * a[2]).ravel() / sigma,
-                                         _LevenbergMarquardt(rtol=rtol, atol=atol, norm=optx.rms_norm), theta0,
-                                         args=(obs, scene, root_w), max_steps=max_steps, throw=False)
-            else:
-                sol = optx.minimise(lambda t, a: neg_log_likelihood(t, a[0], 1.0, a[1], a[2]),
-                                    optx.BFGS(rtol=rtol, atol=atol), theta0, args=(obs, scene, w),
-                                    max_steps=max_steps, throw=False)
-            return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+            theta, ok, steps = coarse_solve(theta0, obs, scene, w)
+            if fine_solve is None:
+                return theta, ok, steps
+            theta, ok, more = fine_solve(theta, obs, scene, w)
+            return theta, ok, steps + more
 
         self._solve = solve
         self._predict = jax.jit(predict)

@@ -29,10 +29,12 @@ Methods (``method=``)
   comparison), binned to the nearest pixel by an integer scatter-add (one depth at a time, so the
   histogram stays in cache), in chunks of ~2.6·10⁵ rays so memory stays bounded whatever ``n_rays``. The same rays serve every depth (only ``defocus_D·u``
   changes), so the eye's gradient is evaluated once per ray. Fast, not differentiable. Knob: ``n_rays``.
-* ``"splat"`` — each ray spreads over its 4 nearest cells of a 4× finer grid (2× above 129 pixels,
-  1× above 257) with bilinear weights, and the cells are summed into pixels: a continuous function
-  of the ray angles, so the PSF is differentiable in ``eye.zernike_um``, and the tent adds only a
-  quarter-pixel blur to the histogram's pixel integral. Knob: ``n_rays``.
+* ``"splat"`` — each ray spreads over its 4 nearest pixels with bilinear weights: a continuous
+  function of the ray angles, so the PSF is differentiable in ``eye.zernike_um``. The deposit grid
+  is ``splat_supersample``× finer than the pixels (default :func:`splat_supersample_for`: 4× up to
+  129-pixel grids) and is summed into pixels, so the tent adds only a quarter-pixel blur to the
+  histogram's pixel integral (L1 0.008 against converged rays; a 1× tent: 0.075). Knobs:
+  ``n_rays``, ``splat_supersample``.
 * ``"wave"`` — the pupil function ``P = A exp(2πi W_total/λ)`` sampled on ``pupil_samples²``
   points. Its intensity PSF is the trigonometric polynomial ``I(θ) = Σ_d R[d] e^{−2πi θ·d du/λ}``
   over the pupil's autocorrelation ``R`` (the OTF, by FFT), so the *pixel integral* is exact:
@@ -75,6 +77,7 @@ __all__ = [
     "PSFStack",
     "psf_stack",
     "psf_grid_size",
+    "splat_supersample_for",
     "depth_psfs",
     "airy_radius_arcmin",
     "defocus_for_depth",
@@ -360,9 +363,11 @@ def _ray_angles_mrad(eye: Eye, defocus_D: np.ndarray, n: int = 96) -> np.ndarray
     return np.array([float(np.max(np.hypot(gx + d * x, gy + d * y))) for d in np.atleast_1d(defocus_D)])
 
 
-def _splat_supersample(size: int) -> int:
-    """Sub-pixels per side for the splat: its bilinear tent then blurs by 1/sub of a pixel (a 1-pixel
-    tent biased PSFs by L1 ≈ 0.075 against converged rays), within ~2.7·10⁵ fine pixels."""
+def splat_supersample_for(size: int) -> int:
+    """Default sub-pixels per side of the splat's deposit grid: 4 up to 129-pixel PSFs, 2 up to 257,
+    then 1 (≤ 2.7·10⁵ fine cells). The finer grid shrinks the tent's bias (L1 0.075 → 0.008 against
+    converged rays) but makes the loss surface rougher at few rays, so fits start on the 1× model and
+    refine on this one (:class:`vrr_jax.inverse.ImageFitter`)."""
     return 4 if size <= 129 else 2 if size <= 257 else 1
 
 
@@ -403,6 +408,7 @@ def psf_stack(
     clip_tolerance: float = 1e-3,
     noise_tolerance: float = 0.25,
     sampling: Literal["stratified", "random", "grid"] = "stratified",
+    splat_supersample: int | None = None,
 ) -> PSFStack:
     """Depth PSFs of ``eye`` for each ``defocus_D`` with diagnostics (see the module docstring).
 
@@ -465,7 +471,8 @@ def psf_stack(
         psf, lost, noise, rms = _ray_psfs(
             zern if method == "splat" else _not_differentiable(zern), defocus, key, pupil_radius_mm=float(eye.pupil_radius_mm), pixel_mrad=float(pixel_mrad), size=int(size),
             n_side=n_side, rows_per_chunk=rows_per_chunk, splat=(method == "splat"),
-            sub=_splat_supersample(int(size)) if method == "splat" else 1,
+            sub=(splat_supersample_for(int(size)) if splat_supersample is None else int(splat_supersample))
+            if method == "splat" else 1,
             sc_rho=STILES_CRAWFORD_RHO_PER_MM2 if stiles_crawford else 0.0, x_sign=x_sign, sampling=sampling)
         result = PSFStack(psf, d_np, pixel_arcmin, method, frame, lost, noise, rms, n_rays=n_side * n_side)
     else:

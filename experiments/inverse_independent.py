@@ -1,0 +1,203 @@
+"""Inverse fits on photos the fitting model did not make: error, error in units of the reported σ,
+and interval coverage, as each mismatch between model and photo is added in turn.
+
+Setup (the reliability issue's case): 128×128 photos at 3.75′ pixels, scenes of three textured
+planes at 0.4 / 1 / 2.5 m, eye focused at 1 m, 5 mm pupil, n_max = 4 (j = 3…14). Eyes are drawn from
+the Indiana Aberration Study statistics (Thibos et al. 2002, 6 mm, ``../shared/data/thibos2002``),
+truncated to n ≤ 4 and rescaled exactly to 5 mm; c(2,0) is replaced by N(0, 0.15 µm) (a corrected
+refraction; the population's ±1.5 D would dominate the blur). Two scenes: ``room`` (brick wall,
+poster, cup) and ``cards`` (gravel, a cat card, a text card).
+
+Ladder (photo → what the fit is given):
+
+1. ``self-consistent`` — the fitting model's own render + 1% Gaussian noise; fit trusts every pixel.
+2. ``+ exact occlusion`` — `vrr_jax.reference` (per-ray, front-to-back, true hidden surfaces).
+3. ``+ scene beyond the frame`` — the photo is the centre crop of a wider scene; the fit gets the crop.
+4. ``+ 8-bit sRGB`` — encoded, rounded, decoded.
+5. ``+ Poisson & read noise`` — 10⁴ photons per unit intensity, 3 e⁻ read noise, instead of Gaussian.
+6. ``+ misregistration`` — the photo shifted by (0.3, −0.2) px.
+
+Steps 2–6 are fitted twice: with the previous likelihood (every pixel trusted, Fisher covariance:
+``old``) and with the defaults (``new``: border and depth-edge bands left out, cluster-robust
+covariance). Step 6 also with the wide scene given (``new, wide sharp``). Diffraction truth is not
+in the ladder (the photo generator is geometric).
+
+    .venv/bin/python experiments/inverse_independent.py [--eyes 30] [--ladder-eyes 6]
+
+Output: experiments/results/inverse_independent.{csv,md,png}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from common import RESULTS, machine, write_csv  # noqa: E402
+
+import vrr_jax as vrr  # noqa: E402
+from vrr_jax.inverse import ImageFitter  # noqa: E402
+from vrr_jax.photos import simulate_photo  # noqa: E402
+from vrr_jax.reference import LayeredScene  # noqa: E402
+from vrr_jax.scenes import _texture, room  # noqa: E402
+
+KEY = jax.random.key(0)
+SIZE, MARGIN, PIXEL_ARCMIN, FOCUS, PUPIL, N_MAX = 128, 16, 3.75, 1.0, 5.0, 4
+DEPTHS = np.array([0.4, 1.0, 2.5])
+POPULATION = HERE.parents[1] / "shared" / "data" / "thibos2002" / "thibos2002_pupil6mm.json"
+
+
+def scenes() -> dict:
+    full = SIZE + 2 * MARGIN
+    fov = full * PIXEL_ARCMIN / 60
+    r = room(shape=(full, full), fov_deg=fov)
+    rows, cols = np.mgrid[0:full, 0:full]
+    back = np.concatenate([_texture("gravel", (full, full)), np.ones((full, full, 1))], axis=-1)
+    cat = np.zeros((full, full, 4))
+    cat[..., :3] = _texture("chelsea", (full, full))
+    cat[..., 3] = ((cols > 0.45 * full) & (rows > 0.15 * full) & (rows < 0.7 * full)).astype(float)
+    text = np.zeros((full, full, 4))
+    text[..., :3] = np.repeat(_texture("text", (full, full))[..., :1], 3, axis=-1) * 0.9 + 0.05
+    text[..., 3] = ((cols < 0.5 * full) & (rows > 0.55 * full)).astype(float)
+    return {"room": LayeredScene(r.rgba, DEPTHS, fov, "room"),
+            "cards": LayeredScene(np.stack([text, cat, back]), DEPTHS, fov, "cards")}
+
+
+def draw_eyes(n: int, seed: int) -> np.ndarray:
+    from vrr_jax.cohort import draw_population
+    from vrr_jax.zernike import n_modes
+
+    eyes = draw_population(POPULATION, n, key=jax.random.key(seed), n_modes=n_modes(N_MAX))
+    out = []
+    rng = np.random.default_rng(seed)
+    for z in np.asarray(eyes.zernike_um):
+        c = np.asarray(vrr.Eye(jnp.asarray(z), pupil_diameter_mm=6.0).with_pupil(PUPIL).zernike_um, np.float64)
+        c[:3] = 0.0
+        c[4] = rng.normal(0.0, 0.15)
+        out.append(c)
+    return np.array(out)
+
+
+def crop(scene: LayeredScene) -> LayeredScene:
+    m = MARGIN
+    return LayeredScene(scene.rgba[:, m:-m, m:-m], scene.depth_m, scene.fov_deg * SIZE / (SIZE + 2 * m), scene.name)
+
+
+def photos(scene: LayeredScene, c: np.ndarray, seed: int) -> dict:
+    """Each ladder step's photo (and the scene the fit is given)."""
+    eye = vrr.Eye(jnp.asarray(c, jnp.float32), pupil_diameter_mm=PUPIL)
+    key = jax.random.key(seed)
+    small = crop(scene)
+    sharp, depth = small.flatten()
+    rng = np.random.default_rng(seed)
+    own = np.asarray(vrr.render(sharp, depth, eye, fov_deg=small.fov_deg, focus_m=FOCUS, psf_method="splat",
+                                n_rays=20_000, key=KEY, psf_size=None))
+    out = {"self-consistent": (own + 0.01 * rng.normal(size=own.shape), "crop")}
+    exact = simulate_photo(small, eye, focus_m=FOCUS, key=key, margin_px=0, bits=None)
+    out["+ exact occlusion"] = (exact.observed, "crop")
+    common = dict(focus_m=FOCUS, key=key, margin_px=MARGIN)
+    out["+ scene beyond the frame"] = (simulate_photo(scene, eye, bits=None, **common).observed, "crop")
+    out["+ 8-bit sRGB"] = (simulate_photo(scene, eye, bits=8, **common).observed, "crop")
+    out["+ Poisson & read noise"] = (simulate_photo(scene, eye, bits=8, photons=1e4, read_noise=3.0,
+                                                    **common).observed, "crop")
+    out["+ misregistration"] = (simulate_photo(scene, eye, bits=8, photons=1e4, read_noise=3.0,
+                                               shift_px=(0.3, -0.2), **common).observed, "crop")
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--eyes", type=int, default=30, help="eyes per scene for the full-mismatch step (coverage)")
+    p.add_argument("--ladder-eyes", type=int, default=6, help="eyes per scene for the other steps")
+    args = p.parse_args()
+    rows = []
+    for s_index, (name, scene) in enumerate(scenes().items()):
+        small = crop(scene)
+        sharp, depth = small.flatten()
+        wide_sharp, wide_depth = scene.flatten()
+        fitters = {
+            "old": ImageFitter(sharp, depth, fov_deg=small.fov_deg, focus_m=FOCUS, pupil_diameter_mm=PUPIL,
+                               n_max=N_MAX, key=KEY, border="keep", depth_edges="keep", covariance="fisher"),
+            "new": ImageFitter(sharp, depth, fov_deg=small.fov_deg, focus_m=FOCUS, pupil_diameter_mm=PUPIL,
+                               n_max=N_MAX, key=KEY),
+            "new, wide sharp": ImageFitter(wide_sharp, wide_depth, fov_deg=scene.fov_deg, focus_m=FOCUS,
+                                           pupil_diameter_mm=PUPIL, n_max=N_MAX, key=KEY,
+                                           observed_shape=(SIZE, SIZE)),
+        }
+        eyes = draw_eyes(args.eyes, seed=100 + s_index)
+        for i, truth in enumerate(eyes):
+            steps = photos(scene, truth, seed=1000 * s_index + i)
+            for step, (observed, _) in steps.items():
+                last = step == "+ misregistration"
+                if i >= args.ladder_eyes and not last:
+                    continue
+                variants = ["old"] if step == "self-consistent" else ["old", "new"] + (["new, wide sharp"] if last else [])
+                for variant in variants:
+                    t0 = time.perf_counter()
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        fit = fitters[variant].fit(observed)
+                    err = fit.zernike_um[3:] - truth[3:]
+                    z = err / np.maximum(fit.standard_error_um, 1e-12)
+                    rows.append(dict(scene=name, eye=i, step=step, fit=variant if step != "self-consistent" else "model",
+                                     rms_error_um=float(np.sqrt(np.mean(err**2))), worst_error_um=float(np.abs(err).max()),
+                                     max_abs_z=float(np.abs(z).max()), inside_68=float(np.mean(np.abs(z) <= 1.0)),
+                                     inside_95=float(np.mean(np.abs(z) <= 1.96)), within_3_sigma=bool(np.all(np.abs(z) <= 3)),
+                                     reduced_chi2=fit.reduced_chi2, misfit=fit.misfit, used_fraction=fit.used_fraction,
+                                     seconds=time.perf_counter() - t0))
+                    print(rows[-1], flush=True)
+            write_csv(RESULTS / "inverse_independent.csv", rows)
+    summarize(rows)
+
+
+def summarize(rows) -> None:
+    keys = list(dict.fromkeys((r["step"], r["fit"]) for r in rows))
+    lines = [f"Machine: {machine()}", "", "| step | fit | eyes | RMS error (µm, median) | worst coef. (µm, median) | "
+             "max abs z (median) | all within 3σ | inside 68% | inside 95% | misfit flagged | fit (s, median) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for step, fit in keys:
+        sel = [r for r in rows if r["step"] == step and r["fit"] == fit]
+        med = lambda k: float(np.median([r[k] for r in sel]))  # noqa: E731
+        lines.append(f"| {step} | {fit} | {len(sel)} | {med('rms_error_um'):.4f} | {med('worst_error_um'):.4f} | "
+                     f"{med('max_abs_z'):.1f} | {np.mean([r['within_3_sigma'] for r in sel]):.0%} | "
+                     f"{np.mean([r['inside_68'] for r in sel]):.0%} | {np.mean([r['inside_95'] for r in sel]):.0%} | "
+                     f"{np.mean([r['misfit'] for r in sel]):.0%} | {med('seconds'):.1f} |")
+    (RESULTS / "inverse_independent.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
+    steps = list(dict.fromkeys(r["step"] for r in rows))
+    for fit, marker in (("model", "s"), ("old", "o"), ("new", "^"), ("new, wide sharp", "*")):
+        xs, rms, z = [], [], []
+        for k, step in enumerate(steps):
+            sel = [r for r in rows if r["step"] == step and r["fit"] == fit]
+            if sel:
+                xs.append(k)
+                rms.append(np.median([r["rms_error_um"] for r in sel]))
+                z.append(np.median([r["max_abs_z"] for r in sel]))
+        axes[0].semilogy(xs, rms, marker + "-", label=fit)
+        axes[1].semilogy(xs, z, marker + "-", label=fit)
+    for ax, label in zip(axes, ("RMS error j = 3…14 (µm), median", "max |error| / reported σ, median")):
+        ax.set_xticks(range(len(steps)), steps, rotation=25, ha="right", fontsize=7)
+        ax.set_ylabel(label)
+        ax.legend(fontsize=7)
+    axes[0].axhline(0.01, color="gray", lw=0.8, ls=":")
+    axes[1].axhline(3.0, color="gray", lw=0.8, ls=":")
+    fig.savefig(RESULTS / "inverse_independent.png", dpi=110)
+
+
+if __name__ == "__main__":
+    main()
