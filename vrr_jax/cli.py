@@ -259,16 +259,14 @@ def _cmd_fit_image(args) -> int:
 
 def _read_fit_file(path: str) -> dict:
     """A ``vrr fit-image`` result, checked; relative input paths resolved against the file's folder."""
-    import json
+    from . import io
 
     p = Path(path)
-    if not p.is_file():
-        raise UsageError(f"{path}: no such fit file")
     try:
-        saved = json.loads(p.read_text())
-    except (ValueError, UnicodeDecodeError) as err:
-        raise UsageError(f"{path}: not a JSON fit file ({err})") from None
-    if not isinstance(saved, dict) or saved.get("format") != "vrr_jax.image_fit/1":
+        saved = io.read_json_object(p, "fit")
+    except (ValueError, FileNotFoundError) as err:
+        raise UsageError(str(err)) from None
+    if saved.get("format") != "vrr_jax.image_fit/1":
         raise UsageError(f"{path}: not a 'vrr fit-image' result (format 'vrr_jax.image_fit/1')")
     settings = saved.get("settings")
     missing = [k for k in FIT_SETTINGS if not isinstance(settings, dict) or k not in settings]

@@ -354,6 +354,9 @@ class ImageFitter:
             resid = pred - obs
             rss = jnp.sum(w[..., None] * resid**2)
             nll = nll_of_prediction(pred, obs, sigma_value, w)
+            if covariance == "hessian":  # the observed information; no sandwich
+                info = jax.hessian(neg_log_likelihood)(theta, obs, 1.0, scene, w)
+                return rss, nll, info, jnp.zeros_like(info), resid
             jac = jax.jacfwd(lambda t: predict(t, scene).ravel())(theta)  # [N, P]
             # Fisher weight per datum: w/σ² (Gaussian) or w/μ (Poisson); score per datum ∝ J·w·r (/μ).
             pixel_w = jnp.broadcast_to(w[..., None], pred.shape).ravel()[:, None]
@@ -364,10 +367,7 @@ class ImageFitter:
             scores = jnp.pad(scores, ((0, hp - pred.shape[0]), (0, wp - pred.shape[1]), (0, 0), (0, 0)))
             g = scores.reshape(hp // tile, tile, wp // tile, tile, -1, scores.shape[-1]).sum(axis=(1, 3, 4))
             g = g.reshape(-1, g.shape[-1])
-            meat = g.T @ g
-            if covariance == "hessian":
-                info = jax.hessian(neg_log_likelihood)(theta, obs, 1.0, scene, w)
-            return rss, nll, info, meat, resid
+            return rss, nll, info, g.T @ g, resid
 
         self._summary = summary
         self.weights = self._trust_weights(weights, border, depth_edges, setup, pixel_arcmin, aberration_mrad)

@@ -54,6 +54,20 @@ def atomic_output(path: str | Path) -> Iterator[Path]:
         raise
 
 
+def read_json_object(path: str | Path, what: str = "JSON") -> dict:
+    """A JSON file holding an object (a dict); clear errors for a missing, non-JSON or non-object file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such {what} file")
+    try:
+        data = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: not a JSON {what} file ({err})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: a {what} file holds a JSON object, got a JSON {type(data).__name__}")
+    return data
+
+
 def write_text(path: str | Path, text: str) -> Path:
     """Write ``text`` atomically (see :func:`atomic_output`)."""
     with atomic_output(path) as tmp:
@@ -116,17 +130,8 @@ def read_population_statistics(path: str | Path, *, pupil_diameter_mm: float | N
     Given ``pupil_diameter_mm``, a file for another pupil is refused (statistics do not rescale
     linearly: use the file for that pupil).
     """
-    import json
-
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such population statistics file")
-    try:
-        data = json.loads(path.read_text())
-    except (ValueError, UnicodeDecodeError) as err:
-        raise ValueError(f"{path}: not a JSON file ({err})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a JSON object with 'mean' and 'cov'")
+    data = read_json_object(path, "population statistics")
     for key in ("mean", "cov"):
         if key not in data:
             raise ValueError(f"{path}: missing {key!r} (expected the Thibos-2002 JSON format, see README)")

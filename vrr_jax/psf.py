@@ -230,17 +230,30 @@ def _pupil_amplitude(n: int, supersample: int = 4) -> np.ndarray:
     return inside.reshape(n, supersample, n, supersample).mean(axis=(1, 3))
 
 
+def _pupil_grid(zernike_um, pupil_radius_mm: float, n_pupil: int):
+    """``(du, u, W_eye, r²/2)`` on the n×n pupil grid of cell centres (x of columns; y of row a is −u[a])."""
+    r = pupil_radius_mm
+    du = 2.0 * r / n_pupil
+    u = (jnp.arange(n_pupil, dtype=zernike_um.dtype) + 0.5) * du - r
+    xx, yy = jnp.meshgrid(u, -u, indexing="xy")
+    return du, u, zk.wavefront_um(zernike_um, xx, yy, r), (xx * xx + yy * yy) * 0.5  # defocus_D · r²/2 µm
+
+
+def _spectral_sum(mono, defocus_D, wavelengths_mm, spectral_weights, lca_D):
+    """Σ_λ weight · PSF(defocus + LCA(λ), λ) per depth, renormalized; and the energy off the grid."""
+    psf = 0.0
+    for lam, weight, lca in zip(wavelengths_mm, spectral_weights, lca_D):
+        psf = psf + weight * jax.lax.map(lambda d: mono(d + lca, lam), defocus_D)
+    captured = psf.sum(axis=(1, 2))
+    return psf / captured[:, None, None], 1.0 - captured
+
+
 @partial(jax.jit, static_argnames=("pupil_radius_mm", "pixel_rad", "size", "oversample", "n_pupil", "wavelengths_mm",
                                    "spectral_weights", "lca_D", "x_sign"))
 def _wave_psfs(zernike_um, defocus_D, amplitude, *, pupil_radius_mm, pixel_rad, size, oversample, n_pupil,
                wavelengths_mm, spectral_weights, lca_D, x_sign):
     dtype = zernike_um.dtype
-    r = pupil_radius_mm
-    du = 2.0 * r / n_pupil
-    u = (jnp.arange(n_pupil, dtype=dtype) + 0.5) * du - r  # x of columns; y of row a is -u[a]
-    xx, yy = jnp.meshgrid(u, -u, indexing="xy")
-    w_eye = zk.wavefront_um(zernike_um, xx, yy, r)
-    r2 = (xx * xx + yy * yy) * 0.5  # defocus_D · r²/2 µm (D · mm² = µm·1e-3·1e3)
+    du, u, w_eye, r2 = _pupil_grid(zernike_um, pupil_radius_mm, n_pupil)
     centre = size // 2
     t = ((jnp.arange(size * oversample, dtype=dtype) + 0.5) / oversample - 0.5 - centre) * pixel_rad
     theta_x, theta_y = x_sign * t, -t  # columns → ±x, rows → −y
@@ -255,12 +268,7 @@ def _wave_psfs(zernike_um, defocus_D, amplitude, *, pupil_radius_mm, pixel_rad, 
         total = lam_mm**2 * jnp.sum(jnp.abs(field) ** 2) * du * du  # Parseval: energy in the whole plane
         return inten * pixel_rad**2 / total
 
-    psf = 0.0
-    for lam, weight, lca in zip(wavelengths_mm, spectral_weights, lca_D):
-        psf = psf + weight * jax.lax.map(lambda d: mono(d + lca, lam), defocus_D)
-    captured = psf.sum(axis=(1, 2))
-    psf = psf / captured[:, None, None]
-    return psf, 1.0 - captured
+    return _spectral_sum(mono, defocus_D, wavelengths_mm, spectral_weights, lca_D)
 
 
 @partial(jax.jit, static_argnames=("pupil_radius_mm", "pixel_rad", "size", "n_pupil", "wavelengths_mm",
@@ -270,12 +278,7 @@ def _wave_psfs_exact(zernike_um, defocus_D, amplitude, *, pupil_radius_mm, pixel
     """Pixel-integrated wave PSFs: the OTF (pupil autocorrelation) times the pixel sinc, evaluated
     at the pixel centres by a matrix Fourier transform (see the module docstring)."""
     dtype = zernike_um.dtype
-    r = pupil_radius_mm
-    du = 2.0 * r / n_pupil
-    u = (jnp.arange(n_pupil, dtype=dtype) + 0.5) * du - r  # x of columns; y of row a is -u[a]
-    xx, yy = jnp.meshgrid(u, -u, indexing="xy")
-    w_eye = zk.wavefront_um(zernike_um, xx, yy, r)
-    r2 = (xx * xx + yy * yy) * 0.5
+    du, _, w_eye, r2 = _pupil_grid(zernike_um, pupil_radius_mm, n_pupil)
     n_fft = 2 * n_pupil  # ≥ 2n − 1: the autocorrelation's lags −(n−1)…n−1 do not wrap
     lag = jnp.asarray(np.fft.fftfreq(n_fft) * n_fft, dtype) * du  # mm, in FFT order
     t = (jnp.arange(size, dtype=dtype) - size // 2) * pixel_rad
@@ -294,12 +297,7 @@ def _wave_psfs_exact(zernike_um, defocus_D, amplitude, *, pupil_radius_mm, pixel
         total = lam_mm**2 * jnp.sum(jnp.abs(field) ** 2) * du * du  # Parseval: energy in the whole plane
         return inten * pixel_rad**2 / total
 
-    psf = 0.0
-    for lam, weight, lca in zip(wavelengths_mm, spectral_weights, lca_D):
-        psf = psf + weight * jax.lax.map(lambda d: mono(d + lca, lam), defocus_D)
-    captured = psf.sum(axis=(1, 2))
-    psf = psf / captured[:, None, None]
-    return psf, 1.0 - captured
+    return _spectral_sum(mono, defocus_D, wavelengths_mm, spectral_weights, lca_D)
 
 
 def _folded_tail(half_width_rad: float, period_rad: float, geometric_radius_rad: float, wavelength_nm: float,
