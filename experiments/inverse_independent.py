@@ -117,7 +117,16 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--eyes", type=int, default=30, help="eyes per scene for the full-mismatch step (coverage)")
     p.add_argument("--ladder-eyes", type=int, default=6, help="eyes per scene for the other steps")
+    p.add_argument("--summarize", action="store_true", help="only redo the table and chart from the saved CSV")
     args = p.parse_args()
+    if args.summarize:
+        import csv
+
+        with (RESULTS / "inverse_independent.csv").open() as fh:
+            rows = [{k: (v == "True" if v in ("True", "False") else float(v) if k not in ("scene", "step", "fit") else v)
+                     for k, v in r.items()} for r in csv.DictReader(fh)]
+        summarize(rows)
+        return
     rows = []
     for s_index, (name, scene) in enumerate(scenes().items()):
         small = crop(scene)
