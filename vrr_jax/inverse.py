@@ -201,7 +201,7 @@ def white_noise_sigma(image, used=None) -> float:
     return float(np.mean(np.median(np.abs(d), axis=0) / 0.6745))
 
 
-def _goodness(resid, w, obs, rss, dof, noise_sigma, noise_model) -> dict:
+def _goodness(resid, w, rss, dof, noise_sigma, noise_model) -> dict:
     """Reduced χ², residual autocorrelation and the misfit flag of a fit (see the module docstring)."""
     used = w > 0
     r = resid * used[..., None]
@@ -454,7 +454,7 @@ class ImageFitter:
             cov = 0.5 * (cov + cov.T)
         else:
             cov = fisher_cov
-        goodness = _goodness(np.asarray(resid, np.float64), w, np.asarray(obs, np.float64), rss, dof,
+        goodness = _goodness(np.asarray(resid, np.float64), w, rss, dof,
                              self.noise_sigma if self.noise_model == "gaussian" else None, self.noise_model)
         n_fit = self.n_fit
         c = np.concatenate([np.zeros(3), np.asarray(theta[:n_fit], dtype=np.float64)])
