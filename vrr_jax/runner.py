@@ -36,7 +36,7 @@ import time
 import uuid
 from pathlib import Path
 
-from .config import (ConfigError, EyeConfig, RunConfig, SceneConfig, apply_overrides, check_run_name,
+from .config import (ConfigError, EyeConfig, RunConfig, SceneConfig, _lookup, apply_overrides, check_run_name,
                      config_from_dict, config_to_dict, validate_config)
 
 __all__ = ["run_config", "RUN_MARKER"]
@@ -51,15 +51,11 @@ def _resolve_scene(cfg: SceneConfig):
 
     if cfg.file:
         image, depth = io.read_rgbd(cfg.file, cfg.depth, depth_scale_m=cfg.depth_scale_m)
-        if cfg.fov_deg is None:
-            raise ConfigError("scene.fov_deg is required for a scene read from a file")
-        fov = cfg.fov_deg
+        fov = cfg.fov_deg  # required with scene.file (validate_config)
     else:
         image, depth, fov = scenes.load_scene(cfg.name)
         fov = cfg.fov_deg or fov
-    f = int(cfg.downsample)
-    if f < 1:
-        raise ConfigError(f"scene.downsample must be >= 1, got {f}")
+    f = int(cfg.downsample)  # >= 1 (validate_config)
     if f > 1:  # block means; depth through its vergence (1/m), so near and far average fairly
         width = image.shape[1]
         h, w = (image.shape[0] // f) * f, (width // f) * f
@@ -382,7 +378,7 @@ def _run_sweep(config: RunConfig, singles: list[RunConfig], inputs: list[_Inputs
     keys = list(config.sweep)
     rows, sheet, labels = [], [], []
     for i, (single, inp) in enumerate(zip(singles, inputs)):
-        values = [_lookup_value(single, k) for k in keys]
+        values = [_lookup(single, k) for k in keys]
         metrics, images = _run_one(single, root / f"{i:03d}", inp)
         flat = {k: v for k, v in metrics.items() if not isinstance(v, (dict, list))}
         rows.append({**dict(zip(keys, values)), **flat, "folder": f"{i:03d}"})
@@ -397,13 +393,6 @@ def _run_sweep(config: RunConfig, singles: list[RunConfig], inputs: list[_Inputs
     writer.writeheader()
     writer.writerows(rows)
     io.write_text(root / "sweep.csv", text.getvalue())  # last: a sweep with its table is complete
-
-
-def _lookup_value(config: RunConfig, dotted: str):
-    node = config
-    for part in dotted.split("."):
-        node = getattr(node, part)
-    return node
 
 
 def run_config(config: RunConfig, *, overwrite: bool = False) -> Path:
