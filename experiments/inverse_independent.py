@@ -1,28 +1,31 @@
 """Inverse fits on photos the fitting model did not make: error, error in units of the reported σ,
 and interval coverage, as each mismatch between model and photo is added in turn.
 
-Setup (the reliability issue's case): 128×128 photos at 3.75′ pixels, scenes of three textured
-planes at 0.4 / 1 / 2.5 m, eye focused at 1 m, 5 mm pupil, n_max = 4 (j = 3…14). Eyes are drawn from
-the Indiana Aberration Study statistics (Thibos et al. 2002, 6 mm, ``../shared/data/thibos2002``),
-truncated to n ≤ 4 and rescaled exactly to 5 mm; c(2,0) is replaced by N(0, 0.15 µm) (a corrected
-refraction; the population's ±1.5 D would dominate the blur). Two scenes: ``room`` (brick wall,
-poster, cup) and ``cards`` (gravel, a cat card, a text card).
+Setup (the inverse-robustness issue's case): 128×128 photos at 3.75′ pixels, scenes of three
+textured planes at 0.4 / 1 / 2.5 m, eye focused at 1 m, 5 mm pupil, n_max = 4 (j = 3…14). Eyes are
+drawn from the Indiana Aberration Study statistics (Thibos et al. 2002, 6 mm,
+``../shared/data/thibos2002``), truncated to n ≤ 4 and rescaled exactly to 5 mm; c(2,0) is replaced
+by N(0, 0.15 µm) (a corrected refraction; the population's ±1.5 D would dominate the blur). Two
+scenes: ``room`` (brick wall, poster, cup) and ``cards`` (gravel, a cat card, a text card).
 
-Ladder (photo → what the fit is given):
+Ladder (photo → what the fit is given); every photo has 1% Gaussian noise unless said otherwise:
 
-1. ``self-consistent`` — the fitting model's own render + 1% Gaussian noise; fit trusts every pixel.
-2. ``+ exact occlusion`` — `vrr_jax.reference` (per-ray, front-to-back, true hidden surfaces).
+1. ``self-consistent`` — the fitting model's own render (labelled so: an inverse crime).
+2. ``+ exact occlusion`` — :func:`vrr_jax.photos.render_truth`: per-ray, front-to-back, true hidden
+   surfaces (16 384 pupil rays).
 3. ``+ scene beyond the frame`` — the photo is the centre crop of a wider scene; the fit gets the crop.
-4. ``+ 8-bit sRGB`` — encoded, rounded, decoded.
-5. ``+ Poisson & read noise`` — 10⁴ photons per unit intensity, 3 e⁻ read noise, instead of Gaussian.
-6. ``+ misregistration`` — the photo shifted by (0.3, −0.2) px.
+4. ``+ diffraction`` — wave-optics truth (each true plane blurred by its wave PSF).
+5. ``+ 8-bit sRGB`` — encoded, rounded, decoded. **The target case** (all mismatches of the issue's
+   target, plus diffraction and 8 bits): every eye.
+6. ``+ Poisson & read noise`` — 10⁴ photons per unit intensity, 3 e⁻ read noise, instead of Gaussian.
+7. ``+ misregistration`` — the photo shifted by (0.3, −0.2) px: every eye.
 
-Steps 2–6 are fitted twice: with the previous likelihood (every pixel trusted, Fisher covariance:
-``old``) and with the defaults (``new``: border and depth-edge bands left out, cluster-robust
-covariance). Step 6 also with the wide scene given (``new, wide sharp``). Diffraction truth is not
-in the ladder (the photo generator is geometric).
+Fits: ``naive`` (every pixel trusted, Fisher covariance, splat PSFs), ``splat`` (the defaults but
+geometric PSFs), ``default`` (the defaults: border and depth-edge bands left out, cluster-robust
+covariance, ``psf_method="auto"`` → wave optics), and ``default, wide sharp`` (the wider scene given
+as ``sharp``).
 
-    .venv/bin/python experiments/inverse_independent.py [--eyes 30] [--ladder-eyes 6]
+    .venv/bin/python experiments/inverse_independent.py [--eyes 30] [--ladder-eyes 4]
 
 Output: experiments/results/inverse_independent.{csv,md,png}.
 """
@@ -45,7 +48,7 @@ from common import RESULTS, machine, write_csv  # noqa: E402
 
 import vrr_jax as vrr  # noqa: E402
 from vrr_jax.inverse import ImageFitter  # noqa: E402
-from vrr_jax.photos import simulate_photo  # noqa: E402
+from vrr_jax.photos import render_truth, simulate_photo  # noqa: E402
 from vrr_jax.reference import LayeredScene  # noqa: E402
 from vrr_jax.scenes import _texture, room  # noqa: E402
 
@@ -91,32 +94,49 @@ def crop(scene: LayeredScene) -> LayeredScene:
     return LayeredScene(scene.rgba[:, m:-m, m:-m], scene.depth_m, scene.fov_deg * SIZE / (SIZE + 2 * m), scene.name)
 
 
-def photos(scene: LayeredScene, c: np.ndarray, seed: int) -> dict:
-    """Each ladder step's photo (and the scene the fit is given)."""
+TARGET, LAST = "+ 8-bit sRGB", "+ misregistration"
+
+
+def photos(scene: LayeredScene, c: np.ndarray, seed: int, own_model, ladder: bool) -> dict:
+    """Each ladder step's photo (the target and last steps only, unless ``ladder``)."""
     eye = vrr.Eye(jnp.asarray(c, jnp.float32), pupil_diameter_mm=PUPIL)
     key = jax.random.key(seed)
-    small = crop(scene)
-    sharp, depth = small.flatten()
-    rng = np.random.default_rng(seed)
-    own = np.asarray(vrr.render(sharp, depth, eye, fov_deg=small.fov_deg, focus_m=FOCUS, psf_method="splat",
-                                n_rays=20_000, key=KEY, psf_size=None))
-    out = {"self-consistent": (own + 0.01 * rng.normal(size=own.shape), "crop")}
-    exact = simulate_photo(small, eye, focus_m=FOCUS, key=key, margin_px=0, bits=None)
-    out["+ exact occlusion"] = (exact.observed, "crop")
     common = dict(focus_m=FOCUS, key=key, margin_px=MARGIN)
-    out["+ scene beyond the frame"] = (simulate_photo(scene, eye, bits=None, **common).observed, "crop")
-    out["+ 8-bit sRGB"] = (simulate_photo(scene, eye, bits=8, **common).observed, "crop")
-    out["+ Poisson & read noise"] = (simulate_photo(scene, eye, bits=8, photons=1e4, read_noise=3.0,
-                                                    **common).observed, "crop")
-    out["+ misregistration"] = (simulate_photo(scene, eye, bits=8, photons=1e4, read_noise=3.0,
-                                               shift_px=(0.3, -0.2), **common).observed, "crop")
+    wave = render_truth(scene, eye, focus_m=FOCUS, key=key, optics="wave")
+    out = {}
+    if ladder:
+        rng = np.random.default_rng(seed)
+        own = np.asarray(own_model(np.concatenate([c[3:], [0.0, 0.0, 1.0, 0.0]])))
+        out["self-consistent"] = own + 0.01 * rng.normal(size=own.shape)
+        out["+ exact occlusion"] = simulate_photo(crop(scene), eye, focus_m=FOCUS, key=key, margin_px=0,
+                                                  optics="rays", bits=None).observed
+        out["+ scene beyond the frame"] = simulate_photo(scene, eye, optics="rays", bits=None, **common).observed
+        out["+ diffraction"] = simulate_photo(scene, eye, truth=wave, bits=None, **common).observed
+    out[TARGET] = simulate_photo(scene, eye, truth=wave, bits=8, **common).observed
+    if ladder:
+        out["+ Poisson & read noise"] = simulate_photo(scene, eye, truth=wave, bits=8, photons=1e4, read_noise=3.0,
+                                                       **common).observed
+    out[LAST] = simulate_photo(scene, eye, truth=wave, bits=8, photons=1e4, read_noise=3.0, shift_px=(0.3, -0.2),
+                               **common).observed
     return out
+
+
+FITS = {  # which fits each step gets
+    "self-consistent": ["default"],
+    "+ exact occlusion": ["naive", "splat"],
+    "+ scene beyond the frame": ["naive", "splat"],
+    "+ diffraction": ["naive", "splat", "default"],
+    TARGET: ["naive", "splat", "default", "default, wide sharp"],
+    "+ Poisson & read noise": ["default"],
+    LAST: ["default", "default, wide sharp"],
+}
+COVERAGE_FITS = {TARGET: ["naive", "default"], LAST: ["default"]}  # for the eyes beyond the ladder
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--eyes", type=int, default=30, help="eyes per scene for the full-mismatch step (coverage)")
-    p.add_argument("--ladder-eyes", type=int, default=6, help="eyes per scene for the other steps")
+    p.add_argument("--eyes", type=int, default=30, help="eyes per scene for the target and last steps (coverage)")
+    p.add_argument("--ladder-eyes", type=int, default=4, help="eyes per scene for every step")
     p.add_argument("--summarize", action="store_true", help="only redo the table and chart from the saved CSV")
     args = p.parse_args()
     if args.summarize:
@@ -132,35 +152,32 @@ def main() -> None:
         small = crop(scene)
         sharp, depth = small.flatten()
         wide_sharp, wide_depth = scene.flatten()
+        common = dict(focus_m=FOCUS, pupil_diameter_mm=PUPIL, n_max=N_MAX, key=KEY)
         fitters = {
-            "old": ImageFitter(sharp, depth, fov_deg=small.fov_deg, focus_m=FOCUS, pupil_diameter_mm=PUPIL,
-                               n_max=N_MAX, key=KEY, border="keep", depth_edges="keep", covariance="fisher"),
-            "new": ImageFitter(sharp, depth, fov_deg=small.fov_deg, focus_m=FOCUS, pupil_diameter_mm=PUPIL,
-                               n_max=N_MAX, key=KEY),
-            "new, wide sharp": ImageFitter(wide_sharp, wide_depth, fov_deg=scene.fov_deg, focus_m=FOCUS,
-                                           pupil_diameter_mm=PUPIL, n_max=N_MAX, key=KEY,
-                                           observed_shape=(SIZE, SIZE)),
+            "naive": ImageFitter(sharp, depth, fov_deg=small.fov_deg, border="keep", depth_edges="keep",
+                                 covariance="fisher", psf_method="splat", **common),
+            "splat": ImageFitter(sharp, depth, fov_deg=small.fov_deg, psf_method="splat", **common),
+            "default": ImageFitter(sharp, depth, fov_deg=small.fov_deg, **common),
+            "default, wide sharp": ImageFitter(wide_sharp, wide_depth, fov_deg=scene.fov_deg,
+                                               observed_shape=(SIZE, SIZE), **common),
         }
         eyes = draw_eyes(args.eyes, seed=100 + s_index)
         for i, truth in enumerate(eyes):
-            steps = photos(scene, truth, seed=1000 * s_index + i)
-            for step, (observed, _) in steps.items():
-                last = step == "+ misregistration"
-                if i >= args.ladder_eyes and not last:
-                    continue
-                variants = ["old"] if step == "self-consistent" else ["old", "new"] + (["new, wide sharp"] if last else [])
-                for variant in variants:
+            ladder = i < args.ladder_eyes
+            steps = photos(scene, truth, 1000 * s_index + i, fitters["default"].predict, ladder)
+            for step, observed in steps.items():
+                for variant in (FITS if ladder else COVERAGE_FITS)[step]:
                     t0 = time.perf_counter()
                     with warnings.catch_warnings():
                         warnings.simplefilter("ignore")
                         fit = fitters[variant].fit(observed)
                     err = fit.zernike_um[3:] - truth[3:]
                     z = err / np.maximum(fit.standard_error_um, 1e-12)
-                    rows.append(dict(scene=name, eye=i, step=step, fit=variant if step != "self-consistent" else "model",
-                                     rms_error_um=float(np.sqrt(np.mean(err**2))), worst_error_um=float(np.abs(err).max()),
-                                     max_abs_z=float(np.abs(z).max()), inside_68=float(np.mean(np.abs(z) <= 1.0)),
-                                     inside_95=float(np.mean(np.abs(z) <= 1.96)), within_3_sigma=bool(np.all(np.abs(z) <= 3)),
-                                     reduced_chi2=fit.reduced_chi2, misfit=fit.misfit, used_fraction=fit.used_fraction,
+                    rows.append(dict(scene=name, eye=i, step=step, fit=variant, rms_error_um=float(np.sqrt(np.mean(err**2))),
+                                     worst_error_um=float(np.abs(err).max()), max_abs_z=float(np.abs(z).max()),
+                                     inside_68=float(np.mean(np.abs(z) <= 1.0)), inside_95=float(np.mean(np.abs(z) <= 1.96)),
+                                     within_3_sigma=bool(np.all(np.abs(z) <= 3)), reduced_chi2=fit.reduced_chi2,
+                                     misfit=fit.misfit, used_fraction=fit.used_fraction,
                                      seconds=time.perf_counter() - t0))
                     print(rows[-1], flush=True)
             write_csv(RESULTS / "inverse_independent.csv", rows)
@@ -169,16 +186,26 @@ def main() -> None:
 
 def summarize(rows) -> None:
     keys = list(dict.fromkeys((r["step"], r["fit"]) for r in rows))
-    lines = [f"Machine: {machine()}", "", "| step | fit | eyes | RMS error (µm, median) | worst coef. (µm, median) | "
-             "max abs z (median) | all within 3σ | inside 68% | inside 95% | misfit flagged | fit (s, median) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [f"Machine: {machine()}", "", "| step | fit | eyes | RMS error (µm, median) | RMS error (µm, worst eye) | "
+             "worst coef. (µm, median) | max abs z (median) | all within 3σ | inside 68% | inside 95% | misfit flagged | "
+             "fit (s, median) |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for step, fit in keys:
         sel = [r for r in rows if r["step"] == step and r["fit"] == fit]
         med = lambda k: float(np.median([r[k] for r in sel]))  # noqa: E731
-        lines.append(f"| {step} | {fit} | {len(sel)} | {med('rms_error_um'):.4f} | {med('worst_error_um'):.4f} | "
+        worst = max(r["rms_error_um"] for r in sel)
+        lines.append(f"| {step} | {fit} | {len(sel)} | {med('rms_error_um'):.4f} | {worst:.4f} | {med('worst_error_um'):.4f} | "
                      f"{med('max_abs_z'):.1f} | {np.mean([r['within_3_sigma'] for r in sel]):.0%} | "
                      f"{np.mean([r['inside_68'] for r in sel]):.0%} | {np.mean([r['inside_95'] for r in sel]):.0%} | "
                      f"{np.mean([r['misfit'] for r in sel]):.0%} | {med('seconds'):.1f} |")
+    lines += ["", "Per scene, default fits (coverage pooled over the 12 coefficients of every eye):", "",
+              "| step | scene | eyes | RMS error (µm, median) | inside 68% | inside 95% | all within 3σ |", "|---|---|---|---|---|---|---|"]
+    for step in (TARGET, LAST):
+        for scene in dict.fromkeys(r["scene"] for r in rows):
+            sel = [r for r in rows if r["step"] == step and r["fit"] == "default" and r["scene"] == scene]
+            if sel:
+                lines.append(f"| {step} | {scene} | {len(sel)} | {np.median([r['rms_error_um'] for r in sel]):.4f} | "
+                             f"{np.mean([r['inside_68'] for r in sel]):.0%} | {np.mean([r['inside_95'] for r in sel]):.0%} | "
+                             f"{np.mean([r['within_3_sigma'] for r in sel]):.0%} |")
     (RESULTS / "inverse_independent.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
@@ -189,7 +216,7 @@ def summarize(rows) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
     steps = list(dict.fromkeys(r["step"] for r in rows))
-    for fit, marker in (("model", "s"), ("old", "o"), ("new", "^"), ("new, wide sharp", "*")):
+    for fit, marker in (("naive", "o"), ("splat", "s"), ("default", "^"), ("default, wide sharp", "*")):
         xs, rms, z = [], [], []
         for k, step in enumerate(steps):
             sel = [r for r in rows if r["step"] == step and r["fit"] == fit]

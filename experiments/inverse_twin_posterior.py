@@ -36,7 +36,7 @@ def main():
                    psf_method="splat", n_rays=20_000, key=KEY, psf_size=41)
     obs = np.asarray(clean) + 0.005 * np.random.default_rng(0).normal(size=clean.shape)
     fitter = ImageFitter(sharp, depth, fov_deg=s.fov_deg, focus_m=1.5, pupil_diameter_mm=6.0, n_max=2, key=KEY,
-                         psf_size=41, border="keep", depth_edges="keep")  # self-consistency: our own render
+                         psf_size=41, border="keep", depth_edges="keep", psf_method="splat")  # self-consistency: our own render
     fit = fitter.fit(obs)
     modes = [fit.theta, fit.alternatives[0].theta]
     log_prob = jax.jit(jax.vmap(lambda t: -fit.neg_log_likelihood_fn(t)))

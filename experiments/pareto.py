@@ -145,7 +145,7 @@ def inverse_stage():
         for n in (2_500, 10_000, 40_000):
             t0 = time.perf_counter()
             fitter = ImageFitter(sharp, depth, fov_deg=s.fov_deg, focus_m=1.5, pupil_diameter_mm=6.0, n_max=3, key=KEY,
-                                 n_rays=n, border="keep", depth_edges="keep")  # self-consistency
+                                 n_rays=n, border="keep", depth_edges="keep", psf_method="splat")  # self-consistency
             fitter.fit(observations[0])
             compile_and_first = time.perf_counter() - t0
             errs, times = [], []

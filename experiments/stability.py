@@ -113,7 +113,8 @@ def main():
                                 psf_method="splat", n_rays=20_000, key=KEY, psf_size=41))
     obs = obs + 0.005 * np.random.default_rng(0).normal(size=obs.shape)
     fit, msg = reported(lambda: fit_image(sharp, flat, obs, fov_deg=small.fov_deg, focus_m=1.5, pupil_diameter_mm=6.0,
-                                          n_max=2, key=KEY, psf_size=41, border="keep", depth_edges="keep"))
+                                          n_max=2, key=KEY, psf_size=41, border="keep", depth_edges="keep",
+                                          psf_method="splat"))
     rows.append(dict(case="single-depth inverse fit", setting="one plane at 0.8 m",
                      damage=f"ambiguous={fit.ambiguous}; {1 + len(fit.alternatives)} minima, (c3, c4, c5) = " + "; ".join(
                          "(" + ", ".join(f"{v:+.2f}" for v in f.zernike_um[3:6]) + ")" for f in (fit, *fit.alternatives))

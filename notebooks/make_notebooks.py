@@ -96,7 +96,8 @@ FIT = [
                       "model (exact occlusion, scene beyond the frame, sensor noise, 8-bit) use "
                       "`vrr_jax.photos.simulate_photo`, and keep the defaults."),
     new_code_cell("fit = vrr.fit_image(sharp, depth_m, observed, fov_deg=scene.fov_deg, focus_m=1.5, pupil_diameter_mm=6.0,\n"
-                  "                    n_max=2, key=key, psf_size=41, border='keep', depth_edges='keep')\n"
+                  "                    n_max=2, key=key, psf_size=41, border='keep', depth_edges='keep',\n"
+                  "                    psf_method='splat')  # self-consistency: our own splat render\n"
                   "for name, value, se, t in zip(fit.parameter_names, fit.zernike_um[3:], fit.standard_error_um, truth[3:]):\n"
                   "    print(f'{name}: {value:+.4f} ± {se:.4f} µm (truth {t:+.4f})')\nprint('ambiguous:', fit.ambiguous)"),
     new_markdown_cell("## Posterior\nemcee with differential-evolution moves; τ, acceptance and a corner plot."),

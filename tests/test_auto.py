@@ -34,12 +34,15 @@ def test_tighter_tolerance_costs_more_and_the_prediction_bounds_the_error():
     s = room(shape=(96, 128), fov_deg=128 * 2.0 / 60)
     image, depth = s.flatten()
     eye = vrr.preset("lasik-post")
-    kw = dict(fov_deg=s.fov_deg, focus_m=1.5, key=KEY, on_clip="ignore", noise_tolerance=1.0, max_layers=96)
+    # The uniform layer grid (a stack of planes would get exact layers: no layering error to trade).
+    kw = dict(fov_deg=s.fov_deg, focus_m=1.5, key=KEY, on_clip="ignore", noise_tolerance=1.0, max_layers=96,
+              exact_depths=False)
     reference = np.asarray(render_layers(image, depth, eye, n_rays=2_000_000, layer_spacing_D=0.012, **kw)[0])
-    loose = choose_settings(eye, depth, fov_deg=s.fov_deg, width_px=128, focus_m=1.5, tolerance=0.02, image=image,
-                            psf_method="histogram")
-    tight = choose_settings(eye, depth, fov_deg=s.fov_deg, width_px=128, focus_m=1.5, tolerance=0.004, image=image,
-                            psf_method="histogram")
+    common = dict(fov_deg=s.fov_deg, width_px=128, focus_m=1.5, image=image, psf_method="histogram")
+    loose = choose_settings(eye, depth, tolerance=0.02, exact_depths=False, **common)
+    tight = choose_settings(eye, depth, tolerance=0.004, exact_depths=False, **common)
+    exact = choose_settings(eye, depth, tolerance=0.004, **common)
+    assert exact.n_layers == 3 and exact.predicted_error["layers"] == 0.0
     assert tight.n_layers > loose.n_layers and tight.n_rays >= loose.n_rays
     assert tight.predicted_error["total"] <= 0.004 < loose.predicted_error["total"]
     out, info = render_layers(image, depth, eye, psf_method="histogram", n_rays="auto", layer_spacing_D="auto",

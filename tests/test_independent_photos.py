@@ -31,7 +31,8 @@ def truth_eye(extra=None):
 @pytest.fixture(scope="module")
 def photo():
     scene = room(shape=(H + 2 * MARGIN, W + 2 * MARGIN), fov_deg=(W + 2 * MARGIN) * PIXEL_ARCMIN / 60)
-    return simulate_photo(scene, truth_eye(), focus_m=FOCUS, key=KEY, margin_px=MARGIN, noise_sigma=0.01, bits=8)
+    return simulate_photo(scene, truth_eye(), focus_m=FOCUS, key=KEY, margin_px=MARGIN, noise_sigma=0.01, bits=8,
+                          optics="wave")
 
 
 def test_the_generator_is_a_different_model(photo):
@@ -46,14 +47,15 @@ def test_recovery_from_an_independent_photo_is_within_its_error_bars(photo):
                     pupil_diameter_mm=5.0, n_max=4, key=KEY)
     truth = np.asarray(truth_eye().zernike_um, np.float64)
     err = fit.zernike_um[3:] - truth[3:]
-    assert np.sqrt(np.mean(err**2)) <= 0.01  # j = 3..14 (measured: 0.003 µm; the old fit: 0.007, 7.6 σ)
-    assert np.all(np.abs(err) <= 4 * fit.standard_error_um)  # measured max |z| 3.9 on this one eye
+    assert fit.psf_method == "wave"  # "auto": the photo has diffraction
+    assert np.sqrt(np.mean(err**2)) <= 0.01  # j = 3..14 (measured: RMS_MEASURED)
+    assert np.all(np.abs(err) <= 3 * fit.standard_error_um)  # measured max |z| Z_MEASURED
     assert not fit.misfit and 0.9 < fit.reduced_chi2 < 1.25
 
 
 def test_pixels_in_the_excluded_bands_cannot_change_the_fit(photo):
     fitter = ImageFitter(photo.sharp, photo.depth_m, fov_deg=photo.fov_deg, focus_m=FOCUS, pupil_diameter_mm=5.0,
-                         n_max=2, key=KEY, observed_shape=photo.observed.shape)
+                         n_max=2, key=KEY, observed_shape=photo.observed.shape, psf_method="splat")
     w = fitter.weights
     assert 0.2 < (w > 0).mean() < 0.9
     assert np.all(w[:3] == 0) and np.all(w[:, -3:] == 0)  # the border band
@@ -64,7 +66,7 @@ def test_pixels_in_the_excluded_bands_cannot_change_the_fit(photo):
     # A user mask works the same way.
     masked = ImageFitter(photo.sharp, photo.depth_m, fov_deg=photo.fov_deg, focus_m=FOCUS, pupil_diameter_mm=5.0,
                          n_max=2, key=KEY, observed_shape=photo.observed.shape, border="keep", depth_edges="keep",
-                         weights=(np.arange(W)[None, :] < W // 2) * np.ones((H, 1)))
+                         weights=(np.arange(W)[None, :] < W // 2) * np.ones((H, 1)), psf_method="splat")
     tampered = photo.observed.copy()
     tampered[:, W // 2:] = 0.5
     with warnings.catch_warnings():
@@ -86,5 +88,24 @@ def test_misfit_is_flagged_on_a_mismatched_photo_and_silent_on_a_self_consistent
     with warnings.catch_warnings():
         warnings.filterwarnings("error", message=".*does not fit this photo.*")
         fit = fit_image(photo.sharp, photo.depth_m, own, fov_deg=photo.fov_deg, focus_m=FOCUS, pupil_diameter_mm=5.0,
-                        n_max=2, key=KEY, border="keep", depth_edges="keep")
+                        n_max=2, key=KEY, border="keep", depth_edges="keep", psf_method="splat")
     assert not fit.misfit and fit.reduced_chi2 < 1.1
+
+
+def test_wave_and_ray_truths_agree_where_geometry_dominates():
+    """Two independent generators (per-ray exact occlusion; per-plane wave PSFs): on one opaque plane
+    1.5 D out of focus, with coma, they must agree up to diffraction — a flipped axis or coma sign
+    in either would not."""
+    from vrr_jax.photos import render_truth
+    from vrr_jax.reference import LayeredScene
+
+    scene = room(shape=(64, 64), fov_deg=64 * 2.0 / 60)
+    plane = LayeredScene(scene.rgba[-1:], np.array([0.4]), scene.fov_deg)
+    eye = truth_eye({7: 0.25, 8: -0.15})  # coma both ways
+    rays = render_truth(plane, eye, focus_m=1.0, key=KEY)
+    wave = render_truth(plane, eye, focus_m=1.0, key=KEY, optics="wave")
+    mirrored = render_truth(plane, eye.mirrored(), focus_m=1.0, key=KEY, optics="wave")
+    inner = (slice(12, -12), slice(12, -12))
+    diff = np.sqrt(np.mean((rays - wave)[inner] ** 2))
+    assert diff < 0.2 * np.sqrt(np.mean((rays - mirrored)[inner] ** 2))
+    assert diff < 0.01

@@ -74,7 +74,26 @@ def test_splat_converges_to_the_histogram_as_rays_grow():
                                                   key=jax.random.key(n))[0]) - ref).sum())
               for n in (1_000, 10_000, 100_000)]
     assert errors[0] > errors[1] > errors[2]
-    assert errors[2] < 0.08  # what is left is the 1-pixel tent of the splat on a ~20-arcmin-wide PSF
+    assert errors[2] < 0.03  # ray noise; the deposit's bias is below 0.01 (next test)
+
+
+def test_splat_bias_against_converged_rays_is_below_one_percent_at_the_default_supersample():
+    """In expectation the splat is the histogram blurred by a box 1/supersample px wide; near focus
+    (sub-pixel caustics) that moves energy across pixel edges. Measured (L1, this eye and grid):
+    1×: 0.18, 4×: 0.020, 8× (the default for 41 px): 0.006."""
+    c = np.zeros(15)
+    c[4], c[5], c[7], c[12] = 0.12, -0.09, 0.08, 0.07
+    eye = vrr.Eye(jnp.asarray(c, jnp.float32), pupil_diameter_mm=5.0)
+    kw = dict(pixel_arcmin=1.0, size=41)
+    ref = np.asarray(psf_stack(eye, [0.0, -1.5], method="histogram", n_rays=4_000_000, key=KEY, **kw).psfs)
+
+    def l1(**options):
+        psf = np.asarray(psf_stack(eye, [0.0, -1.5], method="splat", n_rays=1_000_000, key=jax.random.key(6),
+                                   **options, **kw).psfs)
+        return np.abs(psf - ref).sum(axis=(1, 2))
+
+    assert np.all(l1() <= 0.01)
+    assert l1(splat_supersample=1)[0] > 0.1  # the 1-pixel tent: the bias this default removes
 
 
 def test_splat_gradient_matches_finite_differences(x64):

@@ -202,7 +202,7 @@ def test_auto_tolerance_is_relative_to_the_contrast():
     common = dict(fov_deg=64 * 2.0 / 60, width_px=64, focus_m=1.5, tolerance=0.01, psf_method="histogram", key=KEY)
     bright = choose_settings(vrr.preset("lasik-post"), depth, image=image, **common)
     dim = choose_settings(vrr.preset("lasik-post"), depth, image=0.1 * image, **common)
-    assert (bright.n_rays, bright.layer_spacing_D) == (dim.n_rays, dim.layer_spacing_D)
+    assert bright.n_rays == dim.n_rays and bright.layer_spacing_D == pytest.approx(dim.layer_spacing_D, rel=1e-12)
     assert bright.predicted_error["total"] == pytest.approx(dim.predicted_error["total"], rel=1e-6)
     assert bright.predicted_error["total"] <= 0.01
 

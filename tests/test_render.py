@@ -113,11 +113,85 @@ def test_reference_equals_convolution_without_occlusion():
 
 def test_empty_layers_are_skipped_and_chunking_changes_nothing(small_room):
     img, depth = small_room.flatten()
-    kw = dict(fov_deg=small_room.fov_deg, focus_m=1.0, key=KEY, n_rays=20_000, noise_tolerance=1.0, on_clip="ignore")
+    kw = dict(fov_deg=small_room.fov_deg, focus_m=1.0, key=KEY, n_rays=20_000, noise_tolerance=1.0, on_clip="ignore",
+              exact_depths=False)
     out, info = render_layers(img, depth, FREE, **kw)
+    assert not info.plan.exact
     assert info.plan.n_layers > len(info.used_layers) <= 6  # three planes touch at most six layers
     chunked, _ = render_layers(img, depth, FREE, layer_chunk=1, **kw)
     np.testing.assert_allclose(np.asarray(chunked), np.asarray(out), atol=1e-6)
+
+
+def test_a_stack_of_planes_gets_one_layer_per_plane_and_matches_the_reference_better(small_room):
+    """Three planes at 0.4 / 1 / 2.5 m span 2.1 D: the uniform grid (24 layers at 0.091 D) puts the
+    1 m plane between two layers and blurs it with a mix of PSFs ±0.05 D off its own."""
+    eye = vrr.preset("lasik-post")
+    scene = LayeredScene(small_room.rgba, np.array([0.4, 1.0, 2.5]), small_room.fov_deg)
+    img, depth = scene.flatten()
+    kw = dict(fov_deg=scene.fov_deg, focus_m=1.0, key=KEY, n_rays=64 * 64, noise_tolerance=1.0, on_clip="ignore")
+    exact, info = render_layers(img, depth, eye, **kw)
+    uniform, info_u = render_layers(img, depth, eye, exact_depths=False, **kw)
+    assert info.plan.exact and np.allclose(np.sort(info.plan.vergence_D), [0.4, 1.0, 2.5])
+    assert len(info.used_layers) == 3 < len(info_u.used_layers)
+    ref = np.asarray(render_reference(scene, eye, focus_m=1.0, key=KEY, n_rays=64 * 64))
+    interior = np.zeros(scene.shape, bool)
+    interior[16:-16, 16:-16] = True
+    inside = interior & ~scene.occlusion_edges(8)  # away from edges the layered model is exact
+    assert psnr(np.asarray(exact), ref, inside) > psnr(np.asarray(uniform), ref, inside) + 3.0
+    assert psnr(np.asarray(exact), ref, inside) > 60.0
+
+
+@pytest.mark.parametrize("soft", [True, False])
+def test_layer_weights_on_an_uneven_grid_partition_every_pixel(soft):
+    from vrr_jax.layers import LayerPlan
+    from vrr_jax.render import _layer_masks
+
+    plan = LayerPlan(np.array([0.1, 0.25, 1.0, 1.1, 3.0]), 0.1, exact=True)
+    v = jnp.asarray(np.random.default_rng(0).uniform(0.1, 3.0, (40, 40)))
+    below, above = plan.gaps_D()
+    masks = [_layer_masks(v, vk, b, a, soft, False) for vk, b, a in zip(plan.vergence_D, below, above)]
+    alpha = np.stack([np.asarray(m[0]) for m in masks])
+    cumulative = np.stack([np.asarray(m[1]) for m in masks])
+    np.testing.assert_allclose(alpha.sum(axis=0), 1.0, atol=1e-6)
+    np.testing.assert_allclose(cumulative, np.cumsum(alpha, axis=0), atol=1e-6)  # S_k = Σ_{j ≤ k} α_j
+    lo, hi, t = plan.weights(np.asarray(v), soft)  # the planner's rule is the renderer's
+    ref = np.zeros_like(alpha)
+    rows, cols = np.indices(v.shape)
+    np.add.at(ref, (lo, rows, cols), 1 - t)
+    np.add.at(ref, (hi, rows, cols), t)
+    np.testing.assert_allclose(alpha, ref, atol=1e-6)
+    if not soft:
+        assert set(np.unique(alpha)) <= {0.0, 1.0}
+
+
+def test_reference_composites_each_ray_exactly():
+    """Brute force: every ray's own front-to-back composite of whole-pixel-shifted planes, averaged."""
+    from vrr_jax.psf import ARCMIN_IN_MRAD
+    from vrr_jax.reference import reference_rays
+
+    rng = np.random.default_rng(1)
+    rgba = rng.uniform(0.1, 0.9, (2, 20, 24, 4))
+    rgba[0, ..., 3] = (rng.uniform(size=(20, 24)) > 0.5).astype(float)
+    rgba[1, ..., 3] = 1.0
+    scene = LayeredScene(rgba, np.array([0.5, 2.0]), fov_deg=24 * 2.0 / 60)
+    eye = vrr.preset("lasik-post")
+    got = np.asarray(render_reference(scene, eye, focus_m=1.0, key=KEY, n_rays=16 * 16), np.float64)
+    x, y, gx, gy = (np.asarray(a, np.float64) for a in reference_rays(eye, KEY, 16))
+    pixel = scene.pixel_arcmin * ARCMIN_IN_MRAD
+    total = np.zeros((20, 24, 3))
+    for xi, yi, gxi, gyi in zip(x, y, gx, gy):
+        out = np.zeros((20, 24, 4))
+        for plane, d in zip(rgba, scene.depth_m):
+            defocus = 1.0 - 1.0 / d
+            dc = int(np.floor(-(gxi + defocus * xi) / pixel + 0.5))
+            dr = int(np.floor(-(gyi + defocus * yi) / pixel + 0.5))
+            pre = np.concatenate([plane[..., :3] * plane[..., 3:], plane[..., 3:]], axis=-1)
+            shifted = np.zeros_like(pre)
+            src = pre[max(0, -dr):20 - max(0, dr), max(0, -dc):24 - max(0, dc)]
+            shifted[max(0, dr):max(0, dr) + src.shape[0], max(0, dc):max(0, dc) + src.shape[1]] = src
+            out = out + (1 - out[..., 3:]) * shifted
+        total += out[..., :3]
+    np.testing.assert_allclose(got, total / x.size, atol=2e-5)
 
 
 def test_render_is_differentiable_in_the_zernike_coefficients(x64):
@@ -135,7 +209,9 @@ def test_render_is_differentiable_in_the_zernike_coefficients(x64):
     c0 = jnp.asarray(eye.zernike_um, jnp.float64)
     g = jax.grad(loss)(c0)
     for j in (4, 12):
-        fd = (loss(c0.at[j].add(1e-3)) - loss(c0.at[j].add(-1e-3))) / 2e-3
+        # The splat is piecewise linear in the ray positions (kinks every 1/supersample pixel): a small
+        # step stays on one piece for almost every ray.
+        fd = (loss(c0.at[j].add(1e-6)) - loss(c0.at[j].add(-1e-6))) / 2e-6
         assert float(g[j]) == pytest.approx(float(fd), rel=0.03, abs=1e-3)
 
 

@@ -91,7 +91,8 @@ def _diffraction_error(eye: Eye, defocus_D: float, pixel_arcmin: float, key, lum
 def choose_settings(eye: Eye, depth_m, *, fov_deg: float, width_px: int, focus_m: float = math.inf,
                     tolerance: float = 0.005, contrast: float = 1.0, psf_method: str = "auto",
                     n_rays: int | str | None = "auto", layer_spacing_D: float | str | None = "auto",
-                    differentiable: bool = False, max_layers: int = 24, key=None, image=None) -> AutoSettings:
+                    differentiable: bool = False, max_layers: int = 24, key=None, image=None,
+                    exact_depths: bool = True) -> AutoSettings:
     """Pick the ``"auto"`` knobs (others are kept as given) so the predicted error stays ≤ ``tolerance``.
 
     ``tolerance`` is the RMS render error relative to ``contrast`` (the image's max − min; taken from
@@ -124,14 +125,16 @@ def choose_settings(eye: Eye, depth_m, *, fov_deg: float, width_px: int, focus_m
         wanted = float(layer_spacing_D) if layer_spacing_D is not None else ACUITY_20_20_RAD / pupil_m
     with warnings.catch_warnings():  # the render itself warns about a widened spacing it is given
         warnings.simplefilter("ignore")
-        plan = plan_layers(vergence, spacing_D=wanted, max_layers=max_layers)
+        plan = plan_layers(vergence, spacing_D=wanted, max_layers=max_layers, exact_depths=exact_depths)
     spacing, n_layers = plan.spacing_D, plan.n_layers
-    if layer_spacing_D == "auto":
+    if plan.exact and n_layers > 1:
+        reasons.append(f"layers: {n_layers}, one at each of the scene's depths (no layering error)")
+    elif layer_spacing_D == "auto":
         if spacing > wanted * (1 + 1e-9) and n_layers > 1:
             reasons.append(f"layers: capped at max_layers={max_layers}")
         reasons.append(f"layers: {n_layers} at {spacing:.3f} D (blur-diameter step "
                        f"{spacing * pupil_m / pixel_rad:.2f} px)")
-    predicted["layers"] = 0.0 if n_layers == 1 else c * K_LAYERS * (spacing * pupil_m / pixel_rad) ** 1.5
+    predicted["layers"] = 0.0 if plan.exact else c * K_LAYERS * (spacing * pupil_m / pixel_rad) ** 1.5
 
     # PSF method: diffraction at the layer nearest focus.
     method = psf_method

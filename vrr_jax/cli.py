@@ -242,6 +242,7 @@ def _cmd_fit_image(args) -> int:
            "goodness": {"reduced_chi2": fit.reduced_chi2, "residual_correlation": fit.residual_correlation,
                         "noise_sigma_estimate": fit.noise_sigma_estimate, "used_fraction": fit.used_fraction,
                         "misfit": fit.misfit},
+           "psf_method": fit.psf_method,
            "alternatives": [{"zernike_um": a.zernike_um.tolist(), "neg_log_likelihood": a.neg_log_likelihood}
                             for a in fit.alternatives]}
     from .charts import residual_chart
@@ -404,7 +405,8 @@ def _parser() -> argparse.ArgumentParser:
     fi.add_argument("--focus-m", type=_DISTANCE, default=float("inf"))
     fi.add_argument("--eye-pupil-mm", type=_POSITIVE, required=True)
     fi.add_argument("--n-max", type=_count(2), default=4)
-    fi.add_argument("--psf-method", default="splat", choices=["splat", "wave"])
+    fi.add_argument("--psf-method", default="auto", choices=["auto", "wave", "splat"],
+                    help="forward-model PSFs (auto: wave optics where it can sample the blur, else splat)")
     fi.add_argument("--n-rays", type=_count(16), default=20_000)
     fi.add_argument("--noise-sigma", type=_POSITIVE, help="known Gaussian noise (linear units); default: fitted")
     fi.add_argument("--start-population", help="population statistics file (README format): start from its mean "

@@ -61,7 +61,8 @@ def draw_population(path: str | Path, n: int, *, key: PRNGKeyArray, pupil_diamet
 def render_cohort(image: ArrayLike, depth_m: ArrayLike, eyes: Eye, *, fov_deg: float, psf_size: int,
                   focus_m: float = math.inf, psf_method: str = "histogram", key: PRNGKeyArray | None = None,
                   devices=None, batch_size: int | None = None, layer_spacing_D: float | None = None,
-                  max_layers: int = 24, soft_layers: bool = True, **options) -> Float[Array, "N H W C"]:
+                  max_layers: int = 24, soft_layers: bool = True, exact_depths: bool = True,
+                  **options) -> Float[Array, "N H W C"]:
     """Render ``image`` for every eye of the batched ``eyes`` (``zernike_um`` [N, J]).
 
     ``psf_size`` is required (one PSF grid for the whole cohort: take the largest eye's blur).
@@ -76,7 +77,7 @@ def render_cohort(image: ArrayLike, depth_m: ArrayLike, eyes: Eye, *, fov_deg: f
         raise ValueError(f"eyes.zernike_um must be [N, J] (a batched Eye), got shape {zern.shape}")
     setup = plan_render(depth_m, fov_deg=fov_deg, width_px=img.shape[1], pupil_diameter_mm=eyes.pupil_diameter_mm,
                         focus_m=focus_m, layer_spacing_D=layer_spacing_D, max_layers=max_layers,
-                        soft_layers=soft_layers)
+                        soft_layers=soft_layers, exact_depths=exact_depths)
     key = jax.random.key(0) if key is None else key
     devices = list(jax.devices() if devices is None else devices)
     mesh = Mesh(np.asarray(devices), ("eyes",))

@@ -78,6 +78,7 @@ class RenderingConfig:
     max_layers: int = 24
     layer_spacing_D: float | str | None = None  # or "auto"
     soft_layers: bool = True
+    exact_depths: bool = True  # a scene with few distinct depths gets one layer at each (vrr_jax.layers)
     normalize: bool = True
     fill_hidden: bool = True
     layer_chunk: int | None = None  # layers per compiled call (None: chosen from the frame size to bound memory)
@@ -90,7 +91,7 @@ class FittingConfig:
     observed: str | None = None  # a photo to fit; default: the scene rendered by the fitting model + noise_level
     noise_level: float = 0.01
     n_max: int = 2
-    psf_method: str = "splat"
+    psf_method: str = "auto"  # auto (wave where it can sample the blur, else splat) | wave | splat
     n_rays: int = 20_000
     noise_sigma: float | None = None  # None: fitted
     border: str = "auto"  # auto | keep: leave out pixels the blur reaches from beyond the frame
@@ -329,8 +330,8 @@ def validate_config(config: RunConfig) -> RunConfig:
     _existing_file("fitting.observed", f.observed)
     _positive("fitting.noise_level", f.noise_level, allow_zero=True)
     _require(2 <= f.n_max <= 10, "fitting.n_max", "an integer in [2, 10] (piston and tilt are not fitted)", f.n_max)
-    _require(f.psf_method in ("splat", "wave"), "fitting.psf_method", "'splat' or 'wave' (differentiable)",
-             f.psf_method)
+    _require(f.psf_method in ("auto", "wave", "splat"), "fitting.psf_method",
+             "'auto', 'wave' or 'splat' (differentiable)", f.psf_method)
     _require(f.n_rays >= 16, "fitting.n_rays", "an integer >= 16", f.n_rays)
     _positive("fitting.noise_sigma", f.noise_sigma)
     _require(f.border in ("auto", "keep"), "fitting.border", "'auto' or 'keep'", f.border)

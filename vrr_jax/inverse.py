@@ -9,6 +9,14 @@ Model. ``observed ≈ gain · shift_s(render(sharp, depth_m, eye(c))) + offset``
   solutions are then compared by the profile likelihood ``N/2 (log(2π RSS/N) + 1)``); or Poisson
   (``noise_model="poisson"``, observed in counts).
 
+Forward model. The layered renderer (:mod:`vrr_jax.render`; a stack of planes gets one layer per
+plane) with differentiable PSFs: ``psf_method="auto"`` (default) uses wave optics — a real photo
+has diffraction, and even where it changes pixels by < 0.1% it biases a geometric fit by several σ
+(``FIT_WAVE_MAX_PUPIL_SAMPLES``) — and falls back to the splat, with a warning, when the scene's
+blur would need too fine a pupil grid. ``"splat"`` / ``"wave"`` force one. The pupil grid of a wave
+fit is fixed before the eye is known, from the scene's defocus plus ``aberration_mrad``
+(:func:`wave_pupil_samples`).
+
 Gaussian fits are solved with optimistix's Levenberg–Marquardt on the residuals, Poisson fits with
 BFGS on the negative log-likelihood. The covariance of the fitted parameters is the inverse of
 
@@ -51,15 +59,17 @@ left); user ``weights`` ([H, W], ≥ 0) multiply in:
   is unknown to the model. ``"keep"`` / ``border="keep"`` switch these off.
 
 Honest uncertainty. Each fit reports its goodness: ``reduced_chi2`` = residual variance over the
-noise variance (the known ``noise_sigma``, or the white-noise σ of the residual itself from the
-finest-scale wavelet MAD, :func:`white_noise_sigma`, which a smooth model error does not reach) and
+noise variance (the known ``noise_sigma``, or the white-noise σ of the residual itself from its
+finest-scale wavelet coefficients, :func:`white_noise_sigma`, which a smooth model error does not reach) and
 ``residual_correlation`` (lag-1 autocorrelation of the residual image: ~0 for white noise, large for
 a smooth model error). Above ``MISFIT_CHI2`` or
 ``MISFIT_CORRELATION`` the fit is flagged (``misfit``, with a warning). The default covariance is
-the cluster-robust sandwich ``A⁻¹ (Σ_tiles g gᵀ) A⁻¹`` (A the Fisher information, g the score
-summed over ``tile_px``² tiles): it equals the Fisher covariance when the residuals are the
-model's white noise and widens when they are not (spatially correlated misfit, under-parameterised
-eyes). ``covariance="fisher"`` or ``"hessian"`` give the model-based ones.
+the cluster-robust sandwich ``S = A⁻¹ (Σ_tiles g gᵀ) A⁻¹`` (A the Fisher information, g the score
+summed over ``tile_px``² tiles), used only to widen: ``A⁻¹ + (S − A⁻¹)₊`` (the positive part, by
+eigen-decomposition). S matches the Fisher covariance when the residuals are the model's white
+noise and exceeds it when they are not (spatially correlated misfit, under-parameterised eyes);
+being estimated from a few hundred tiles it also scatters below it, which is not evidence of a
+better fit. ``covariance="fisher"`` or ``"hessian"`` give the model-based ones.
 """
 
 from __future__ import annotations
@@ -90,14 +100,19 @@ class _LevenbergMarquardt(optx.LevenbergMarquardt):
     In float32 the loss of a 256² image carries ~1e-5 relative rounding noise (the sum of 10⁵
     squared residuals), about ΔNLL ≈ 0.5 at 1% noise: once the minimum is reached to that precision,
     the trust region shrinks by 4× per rejected step and never accepts again. Four rejections in a
-    row (a 256× smaller region) mean the loss can no longer resolve the minimum: the fit is done.
+    row (a 256× smaller region) after the fit has moved mean the loss can no longer resolve the
+    minimum: the fit is done. Before the first accepted move the rule waits three times as long:
+    from a start far from the minimum the first Gauss–Newton steps can overshoot many times over
+    (measured: an eye with small aberrations, started from zero, stopped there after four).
     """
 
     stall_steps: int = 4
 
     def terminate(self, fn, y, args, options, state, tags):
         done, result = super().terminate(fn, y, args, options, state, tags)
-        return done | (state.num_steps_since_acceptance >= self.stall_steps), result
+        moved = state.num_accepted_steps >= 2  # the first "accepted step" is the start itself
+        limit = jnp.where(moved, self.stall_steps, 3 * self.stall_steps)
+        return done | (state.num_steps_since_acceptance >= limit), result
 
 
 def twin_coefficients(zernike_um, defocus_um: float = 0.0):
@@ -168,9 +183,10 @@ class ImageFit:
     used_fraction: float = 1.0  # of the photo's pixels (border, depth-edge and user masks)
     reduced_chi2: float = float("nan")  # residual variance / noise variance (known σ, or estimated from the photo)
     residual_correlation: float = float("nan")  # lag-1 autocorrelation of the residual image (white noise: ~0)
-    noise_sigma_estimate: float = float("nan")  # white-noise σ of the residual (wavelet MAD)
+    noise_sigma_estimate: float = float("nan")  # white-noise σ of the residual (finest Haar wavelet RMS)
     misfit: bool = False  # reduced_chi2 > MISFIT_CHI2 or residual_correlation > MISFIT_CORRELATION
     residual: np.ndarray = dataclasses.field(default=None, repr=False)  # prediction − observed, 0 where unused
+    psf_method: str = ""  # the forward model's PSFs ("wave" or "splat"; what "auto" chose)
 
     @property
     def standard_error_um(self) -> np.ndarray:
@@ -180,15 +196,24 @@ class ImageFit:
 
 
 COVARIANCES = ("robust", "fisher", "hessian")
+FIT_PSF_METHODS = ("auto", "wave", "splat")
+START_NUDGE_UM = 0.005  # added to every fitted coefficient of the first start (see ImageFitter.fit)
+# "auto" fits with wave optics whenever its pupil grid stays this small (else splat, with a warning).
+# Measured (inverse study, 128² at 3.75′, 5 mm, 1% noise): diffraction changes those photos by only
+# 0.08% RMS, yet splat fits of diffraction-true photos were biased by 3–13 σ; wave fits by ≤ 0.7 σ.
+FIT_WAVE_MAX_PUPIL_SAMPLES = 512
 MISFIT_CHI2 = 1.25  # residual variance above 1.25x the noise variance: the model does not explain the photo
 MISFIT_CORRELATION = 0.1  # white noise has lag-1 autocorrelation ~ 1/sqrt(N); model misfit is smooth
 
 
 def white_noise_sigma(image, used=None) -> float:
-    """σ of the white noise in ``image`` (e.g. a fit's residual): the median absolute finest diagonal
-    Haar wavelet coefficient / 0.6745 (Donoho & Johnstone 1994) over the 2×2 blocks wholly inside
-    ``used``, averaged over channels. A smooth model error has almost nothing at that scale, so
-    this sees the noise (and quantisation) only."""
+    """σ of the white noise in ``image`` (e.g. a fit's residual): the RMS of the finest diagonal Haar
+    wavelet coefficients ``d = (a − b − c + e)/2`` of the 2×2 blocks wholly inside ``used``, averaged
+    over channels. ``var d`` is the mean variance of the block's four pixels, so this is right for
+    heteroscedastic (Poisson) noise too, where the median rule (Donoho & Johnstone's MAD/0.6745)
+    sees the dark pixels' smaller noise and flagged half the Poisson photos of the inverse study as
+    misfits. A smooth model error has almost nothing at that scale, so this sees the noise (and
+    quantisation) only."""
     x = np.asarray(image, np.float64)
     x = x[..., None] if x.ndim == 2 else x
     h, w = (x.shape[0] // 2) * 2, (x.shape[1] // 2) * 2
@@ -198,7 +223,7 @@ def white_noise_sigma(image, used=None) -> float:
     if not block.any():
         return float("nan")
     d = 0.5 * (x[0::2, 0::2] - x[0::2, 1::2] - x[1::2, 0::2] + x[1::2, 1::2])[block]
-    return float(np.mean(np.median(np.abs(d), axis=0) / 0.6745))
+    return float(np.mean(np.sqrt(np.mean(d**2, axis=0))))
 
 
 def _goodness(resid, w, rss, dof, noise_sigma, noise_model) -> dict:
@@ -221,6 +246,17 @@ def _goodness(resid, w, rss, dof, noise_sigma, noise_model) -> dict:
                 misfit=misfit)
 
 
+def wave_pupil_samples(defocus_D, pupil_diameter_mm: float, wavelength_nm: float, aberration_mrad: float,
+                       grid_mrad: float) -> int:
+    """Pupil samples for a fit's wave PSFs, fixed before the eye is known: the phase may step < π
+    between samples for ray angles up to the largest defocus slope plus ``aberration_mrad``, and the
+    PSF grid (``grid_mrad`` wide) must fit in the sampled pupil's alias-free period (the rule of
+    :func:`vrr_jax.psf.psf_stack`, with the allowance in place of the eye's own slopes)."""
+    slope_mrad = float(np.max(np.abs(defocus_D))) * pupil_diameter_mm / 2 + aberration_mrad
+    needed = 1.1 * pupil_diameter_mm * max(2.0 * slope_mrad, grid_mrad) * 1e-3 / (wavelength_nm * 1e-6)
+    return int(math.ceil(max(128.0, needed) / 32) * 32)
+
+
 def _psf_size_for(depth_m, focus_m, pupil_diameter_mm, pixel_arcmin, aberration_mrad):
     v = vergence_D(depth_m)
     defocus = np.abs(1.0 / focus_m - np.array([v.min(), v.max()])).max()
@@ -237,7 +273,7 @@ class ImageFitter:
     """
 
     def __init__(self, sharp, depth_m, *, fov_deg: float, focus_m: float, pupil_diameter_mm: float, n_max: int,
-                 key: PRNGKeyArray, psf_method: str = "splat", n_rays: int = 20_000, psf_size: int | None = None,
+                 key: PRNGKeyArray, psf_method: str = "auto", n_rays: int = 20_000, psf_size: int | None = None,
                  noise_sigma: float | None = None, noise_model: str = "gaussian", wavelength_nm: float = 550.0,
                  max_steps: int = 100, rtol: float = 1e-3, atol: float = 1e-3, twin_tolerance: float = 1.0,
                  covariance: str = "robust", aberration_mrad: float = 3.0, observed_shape=None,
@@ -282,8 +318,21 @@ class ImageFitter:
         # (XLA would otherwise constant-fold the layer FFTs at compile time).
         setup = plan_render(depth_np, fov_deg=fov_deg, width_px=sharp.shape[1], pupil_diameter_mm=pupil_diameter_mm,
                             focus_m=focus_m, **{k: render_options.pop(k) for k in ("layer_spacing_D", "max_layers",
-                                                                                  "soft_layers") if k in render_options})
+                                                                                  "soft_layers", "exact_depths") if k in render_options})
         self._scene = (jnp.asarray(sharp, dtype), jnp.asarray(self.vergence, dtype))
+        if psf_method not in FIT_PSF_METHODS:
+            raise ValueError(f"psf_method must be one of {FIT_PSF_METHODS} (differentiable), got {psf_method!r}")
+        samples = render_options.get("pupil_samples") or wave_pupil_samples(
+            setup.defocus_D, pupil_diameter_mm, wavelength_nm, aberration_mrad, size * pixel_arcmin * ARCMIN_IN_MRAD)
+        if psf_method == "auto":
+            psf_method = "wave" if samples <= FIT_WAVE_MAX_PUPIL_SAMPLES else "splat"
+            if psf_method == "splat":
+                warnings.warn(f"fitting with geometric (splat) PSFs: wave optics would need {samples} pupil samples "
+                              f"(> {FIT_WAVE_MAX_PUPIL_SAMPLES}) for this scene's blur; diffraction in the photo is "
+                              f"not modelled and can bias the fit", stacklevel=2)
+        self.psf_method = psf_method
+        if psf_method == "wave":
+            render_options["pupil_samples"] = samples
 
         (m_r, m_c), (h_o, w_o) = margin, obs_hw
 
@@ -450,7 +499,12 @@ class ImageFitter:
             # right when the residuals are not the model's white noise (model misfit is spatially correlated).
             n_tiles = -(-obs.shape[0] // self.tile_px) * -(-obs.shape[1] // self.tile_px)
             factor = n_tiles / max(n_tiles - 1, 1) * (n_used - 1) / dof
-            cov = factor * fisher_cov @ meat @ fisher_cov
+            sandwich = factor * fisher_cov @ meat @ fisher_cov
+            # Only ever widen: the sandwich is itself estimated from a few hundred tiles and scatters
+            # around the Fisher covariance when the model fits (measured: 30% low on a 48×64 photo
+            # with 48 tiles); keep the Fisher covariance plus the positive part of the difference.
+            vals, vecs = np.linalg.eigh(0.5 * (sandwich + sandwich.T) - fisher_cov)
+            cov = fisher_cov + (vecs * np.clip(vals, 0.0, None)) @ vecs.T
             cov = 0.5 * (cov + cov.T)
         else:
             cov = fisher_cov
@@ -465,7 +519,8 @@ class ImageFitter:
                         float(theta[n_fit + 2]), float(theta[n_fit + 3]), sig, nll, int(steps), bool(ok), cov, names,
                         theta=np.asarray(theta, dtype=np.float64), neg_log_likelihood_fn=nll_fn,
                         fisher_covariance=fisher_cov, used_fraction=float((w > 0).mean()),
-                        residual=np.asarray(resid, np.float64) * (w > 0)[..., None], **goodness)
+                        residual=np.asarray(resid, np.float64) * (w > 0)[..., None], psf_method=self.psf_method,
+                        **goodness)
 
     def fit(self, observed, *, start_um=None) -> ImageFit:
         """Fit one observation (same size as the scene), from ``start_um`` and from the twin of that fit
@@ -484,6 +539,9 @@ class ImageFitter:
         obs = jnp.asarray(observed, self.dtype)
         start = np.zeros(self.n_coef) if start_um is None else np.asarray(start_um, dtype=np.float64)
         start = np.pad(start, (0, max(0, self.n_coef - start.size)))[: self.n_coef]
+        # Nudged off the start: at zero aberration every ray of an in-focus layer meets one point and
+        # a geometric PSF is not differentiable there (a kink, |c|-like); the solver could not leave it.
+        start[3:] = start[3:] + START_NUDGE_UM
         theta0 = jnp.asarray(np.concatenate([start[3:], [0.0, 0.0, 1.0, 0.0]]), self.dtype)
         used = self._w[..., None] > 0  # exposure guess from the pixels the fit uses
         gain0 = float(jnp.sum(jnp.where(used, obs, 0.0)) / jnp.maximum(jnp.sum(jnp.where(used, self.predict(theta0), 0.0)),
@@ -523,7 +581,7 @@ def fit_image(sharp: ArrayLike, depth_m: ArrayLike, observed: ArrayLike, *, fov_
     """Fit c_3 … c_{J−1} (plus shift, gain, offset) so that ``render(sharp)`` matches ``observed``.
 
     ``start_um`` (full OSA vector) is the first start, e.g. a population mean; default zeros.
-    Options (see :class:`ImageFitter`): ``psf_method`` ("splat" | "wave"), ``n_rays``, ``psf_size``
+    Options (see :class:`ImageFitter`): ``psf_method`` ("auto" | "wave" | "splat"), ``n_rays``, ``psf_size``
     (default: the scene's largest defocus blur plus ``aberration_mrad``), ``noise_sigma`` (None =
     fitted), ``noise_model`` ("gaussian" | "poisson"), ``max_steps``, ``twin_tolerance``, render options.
     """

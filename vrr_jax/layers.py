@@ -1,15 +1,23 @@
 r"""Depth → dioptric layers: the layer grid, soft (tent) assignment, and hidden-surface fill.
 
-Layers live at constant spacing in *vergence* ``v = 1/depth_m`` (diopters; infinity is 0 D),
-because blur is linear in diopters: ``defocus_D = 1/focus_m − v``. The grid spans the scene's
-actual vergence range ``[v_min, v_max]`` with spacing ``ΔD`` (default θ/p, see
-:mod:`vrr_jax.ospsf`), widened when more than ``max_layers`` would be needed.
+Layers live in *vergence* ``v = 1/depth_m`` (diopters; infinity is 0 D), because blur is linear
+in diopters: ``defocus_D = 1/focus_m − v``. Two grids (:func:`plan_layers`):
 
-Assignment (evaluated inside the renderer, :func:`vrr_jax.render._layer_masks`). Soft layers give each pixel tent weights on the two nearest layers,
-``w_k = max(0, 1 − |v − v_k|/ΔD)`` (they sum to 1), so a surface that crosses a layer boundary
-fades from one layer into the next instead of leaving a seam. The weights depend only on the
-pixel's own depth, so they never blend across a true depth discontinuity. Hard layers are the
-nearest-layer assignment, for comparison.
+* **the scene's own depths** (``exact_depths=True``, the default, when they are few): a scene
+  whose depth map holds no more distinct vergences than the uniform grid would need layers (a
+  stack of planes, a coarsely quantised depth map) gets one layer at each of them — no layering
+  error, and no more layers than the scene has. (Measured in the inverse study: a plane that falls
+  between two uniform layers is blurred by a mix of PSFs ±ΔD/2 away from its own, which biased
+  fitted coefficients by up to 5 σ at 1% noise.)
+* otherwise **constant spacing** ``ΔD`` (default θ/p, see :mod:`vrr_jax.ospsf`) spanning the scene's
+  actual vergence range ``[v_min, v_max]``, widened when more than ``max_layers`` would be needed.
+
+Assignment (evaluated inside the renderer, :func:`vrr_jax.render._layer_masks`). Soft layers give
+each pixel tent weights on the two nearest layers, ``w_k = max(0, 1 − |v − v_k|/g)`` with ``g``
+the gap to the neighbouring layer on the pixel's side (``ΔD`` on a uniform grid; the weights sum
+to 1), so a surface that crosses a layer boundary fades from one layer into the next instead of
+leaving a seam. The weights depend only on the pixel's own depth, so they never blend across a
+true depth discontinuity. Hard layers are the nearest-layer assignment, for comparison.
 
 Fill. :func:`pull_push_fill` (Gortler et al. 1996) extends a partially covered premultiplied
 image into its uncovered pixels from the nearest covered ones, through an image pyramid — the
@@ -44,24 +52,55 @@ def vergence_D(depth_m) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class LayerPlan:
-    """Layer vergences ``vergence_D[k]`` (increasing: far → near) at ``spacing_D``."""
+    """Layer vergences ``vergence_D[k]`` (increasing: far → near).
+
+    ``spacing_D`` is the uniform grid's step; on a grid of the scene's own depths (``exact``) it is
+    the nominal spacing that was asked for, and the layers lie wherever the scene's depths are.
+    """
 
     vergence_D: np.ndarray
     spacing_D: float
+    exact: bool = False
 
     @property
     def n_layers(self) -> int:
         return int(self.vergence_D.size)
+
+    def gaps_D(self) -> tuple[np.ndarray, np.ndarray]:
+        """Gaps from each layer to its farther and nearer neighbour (D; ``inf`` past the ends): the
+        widths of its tent's two sides."""
+        d = np.diff(self.vergence_D)
+        return np.concatenate([[np.inf], d]), np.concatenate([d, [np.inf]])
+
+    def weights(self, vergence: np.ndarray, soft: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For each pixel: the farther of its two layers (index), the nearer one, and the nearer one's
+        weight (NumPy, for planning; the renderer evaluates the same rule in JAX). Hard layers: the
+        nearest layer with weight 1."""
+        v = np.asarray(vergence, np.float64)
+        g = self.vergence_D
+        lo = np.clip(np.searchsorted(g, v, side="right") - 1, 0, g.size - 1)
+        hi = np.minimum(lo + 1, g.size - 1)
+        gap = np.where(hi > lo, g[hi] - g[lo], 1.0)
+        t = np.where(hi > lo, np.clip((v - g[lo]) / gap, 0.0, 1.0), 0.0)
+        if not soft:
+            lo = np.where(t >= 0.5, hi, lo)
+            return lo, lo, np.zeros_like(t)
+        return lo, hi, t
 
     def defocus_D(self, focus_m: float) -> np.ndarray:
         """Dioptric error of each layer for an eye focused at ``focus_m`` (1/focus − v)."""
         return 1.0 / focus_m - self.vergence_D
 
 
-def plan_layers(vergence: np.ndarray, *, spacing_D: float, max_layers: int = 24) -> LayerPlan:
-    """Layers at constant spacing exactly spanning ``[min, max]`` of ``vergence``: the fewest layers
-    whose spacing is at most ``spacing_D`` (so the first and last layer sit on the scene's farthest
-    and nearest vergence, never beyond them), widened past ``max_layers``."""
+def plan_layers(vergence: np.ndarray, *, spacing_D: float, max_layers: int = 24,
+                exact_depths: bool = True) -> LayerPlan:
+    """The layer grid of a scene (see the module docstring).
+
+    With ``exact_depths``, a scene with no more distinct vergences than the uniform grid would use
+    (at most ``max_layers``) gets one layer at each of them. Otherwise: layers at constant spacing
+    exactly spanning ``[min, max]`` of ``vergence``, the fewest whose spacing is at most
+    ``spacing_D`` (so the first and last layer sit on the scene's farthest and nearest vergence,
+    never beyond them), widened past ``max_layers``."""
     if not (spacing_D > 0 and math.isfinite(spacing_D)):
         raise ValueError(f"layer spacing must be a positive number of diopters, got {spacing_D}")
     if int(max_layers) != max_layers or max_layers < 1:
@@ -69,12 +108,16 @@ def plan_layers(vergence: np.ndarray, *, spacing_D: float, max_layers: int = 24)
     lo, hi = float(np.min(vergence)), float(np.max(vergence))
     span = hi - lo
     if span <= 1e-12:
-        return LayerPlan(np.array([lo]), float(spacing_D))
+        return LayerPlan(np.array([lo]), float(spacing_D), exact=True)
     if max_layers == 1:
         raise ValueError(f"max_layers=1 cannot hold this scene's {span:.3f} D of depth (one layer is one plane); "
                          f"use max_layers >= 2")
     wanted = spacing_D
     n = int(math.ceil(span / spacing_D - 1e-9)) + 1
+    if exact_depths:
+        distinct = _distinct(vergence, limit=min(n, max_layers))
+        if distinct is not None:
+            return LayerPlan(distinct, float(spacing_D), exact=True)
     if n > max_layers:
         n = max_layers
         spacing_D = span / (n - 1)
@@ -85,6 +128,16 @@ def plan_layers(vergence: np.ndarray, *, spacing_D: float, max_layers: int = 24)
     else:
         spacing_D = span / (n - 1)  # ≤ the requested spacing; the grid ends on the nearest vergence
     return LayerPlan(lo + spacing_D * np.arange(n), float(spacing_D))
+
+
+def _distinct(vergence, limit: int):
+    """The sorted distinct values of ``vergence`` (values within 1e-9 D merged), or None if there are
+    more than ``limit``."""
+    v = np.sort(np.asarray(vergence, np.float64).ravel())
+    starts = np.concatenate([[True], np.diff(v) > 1e-9])
+    if int(starts.sum()) > limit:
+        return None
+    return v[starts]
 
 
 def _down(x):

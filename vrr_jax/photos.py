@@ -4,9 +4,12 @@ A fit's accuracy or coverage is only worth claiming on data that the fitting mod
 (no "inverse crime"). :func:`simulate_photo` makes such a photo of a
 :class:`~vrr_jax.reference.LayeredScene`:
 
-1. **Exact optics with true hidden surfaces** — :func:`vrr_jax.reference.render_reference`: every
-   pupil ray sees the planes front to back, so the background behind an occluder is the plane's
-   real content, not a guess from an image + depth map.
+1. **Optics with true hidden surfaces** (:func:`render_truth`) — with diffraction
+   (``optics="wave"``, the default): each true plane, the background behind an occluder included,
+   blurred by its wave-optics PSF and composited with its blurred coverage; or geometric with exact
+   occlusion (``optics="rays"``): :func:`vrr_jax.reference.render_reference`, every pupil ray sees
+   the planes front to back. Either way what lies behind an occluder is the plane's real content,
+   not a guess from an image + depth map.
 2. **A scene larger than the frame** — the scene is rendered with ``margin_px`` of extra scene on
    every side and the photo is the centre crop, so light from beyond the frame enters it as in a
    real photo. The sharp image the fit is given is either the same crop (``sharp`` / ``depth_m``)
@@ -21,8 +24,7 @@ A fit's accuracy or coverage is only worth claiming on data that the fitting mod
 
 The fitting model differs from this one in every respect the issue list names: compositing of
 layers (vs exact occlusion), what lies behind occluders, the frame border, the noise law and the
-quantisation. Diffraction is not in this generator (its rays are geometric); use wave-optics PSFs on
-a single plane for diffraction truth.
+quantisation, and (``optics="wave"``) diffraction.
 """
 
 from __future__ import annotations
@@ -38,7 +40,13 @@ from .eye import Eye
 from .io import linear_to_srgb, srgb_to_linear
 from .reference import LayeredScene, render_reference
 
-__all__ = ["TestPhoto", "simulate_photo"]
+__all__ = ["TestPhoto", "simulate_photo", "render_truth", "PHOTO_RAYS"]
+
+# Pupil rays of the truth. The reference's own default (enough that neighbouring rays move a plane
+# by ≤ ½ pixel, ~10³ rays) blurs smoothly but samples the aberrations coarsely; a fit then finds
+# the sampled PSF, not the eye's. Measured (noise-free photo, 128², 5 mm, n_max 4): fit error
+# 0.019 µm RMS with 1024 rays, 0.0019 with 16 384, 0.0018 with 65 536.
+PHOTO_RAYS = 128 * 128
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,14 +65,49 @@ class TestPhoto:
     noise_sigma: float  # RMS of the noise added (linear units), for reference
 
 
+def render_truth(scene: LayeredScene, eye: Eye, *, focus_m: float, key: PRNGKeyArray, optics: str = "wave",
+                 n_rays: int = PHOTO_RAYS) -> np.ndarray:
+    """The noise-free image of the whole ``scene`` (linear, float64), before crop and exposure.
+
+    ``optics="rays"``: :func:`vrr_jax.reference.render_reference` (exact occlusion, geometric).
+    ``optics="wave"`` (default: a real photo has diffraction): diffraction truth — each plane, with its true hidden surface, is blurred by the
+    wave-optics PSF of its own defocus (``psf_stack(method="wave")``, exact pixel integration,
+    monochromatic at ``eye.wavelength_nm``) and the planes are composited front to back with their
+    blurred coverage, ``Σ_k T_k h_k∗(α_k L_k)``, ``T_k = Π_{j nearer} (1 − h_j∗α_j)``: exact on
+    every plane's interior, an approximation within the blur of an occluding edge (which fits leave
+    out).
+    """
+    if optics == "rays":
+        return np.asarray(render_reference(scene, eye, focus_m=focus_m, key=key, n_rays=n_rays), np.float64)
+    if optics != "wave":
+        raise ValueError(f"optics must be 'rays' or 'wave', got {optics!r}")
+    from scipy.signal import fftconvolve
+
+    from .psf import psf_stack
+
+    defocus = 1.0 / focus_m - 1.0 / np.asarray(scene.depth_m, np.float64)
+    psfs = np.asarray(psf_stack(eye, defocus, pixel_arcmin=scene.pixel_arcmin, method="wave", frame="subject",
+                                on_clip="raise").psfs, np.float64)
+    out = np.zeros(scene.shape + (3,))
+    transmit = np.ones(scene.shape)
+    for plane, h in zip(np.asarray(scene.rgba, np.float64), psfs):  # nearest first
+        a = plane[..., 3]
+        blurred = [fftconvolve(a * plane[..., ch], h, mode="same") for ch in range(3)]
+        out += transmit[..., None] * np.stack(blurred, axis=-1)
+        transmit *= np.clip(1.0 - fftconvolve(a, h, mode="same"), 0.0, 1.0)
+    return np.clip(out, 0.0, None)
+
+
 def simulate_photo(scene: LayeredScene, eye: Eye, *, focus_m: float, key: PRNGKeyArray, margin_px: int = 16,
-                   n_rays: int | None = None, shift_px=(0.0, 0.0), gain: float = 1.0, offset: float = 0.0,
-                   noise_sigma: float = 0.01, photons: float | None = None, read_noise: float = 0.0,
-                   bits: int | None = 8) -> TestPhoto:
+                   optics: str = "wave", n_rays: int = PHOTO_RAYS, truth: np.ndarray | None = None,
+                   shift_px=(0.0, 0.0), gain: float = 1.0, offset: float = 0.0, noise_sigma: float = 0.01,
+                   photons: float | None = None, read_noise: float = 0.0, bits: int | None = 8) -> TestPhoto:
     """A photo of ``scene`` as ``eye`` focused at ``focus_m`` sees it (see the module docstring).
 
     ``scene`` is the *whole* scene; its centre crop, ``margin_px`` smaller on every side, is the
-    photo. ``key`` seeds the pupil rays and the noise.
+    photo. ``key`` seeds the pupil rays and the noise; ``optics`` and ``n_rays`` as in
+    :func:`render_truth`. ``truth`` (the whole scene's :func:`render_truth`, computed once) lets many
+    photos of one eye share the expensive optics.
     """
     m = int(margin_px)
     h, w = scene.shape
@@ -75,7 +118,12 @@ def simulate_photo(scene: LayeredScene, eye: Eye, *, focus_m: float, key: PRNGKe
     if photons is not None and not (photons > 0):
         raise ValueError(f"photons must be positive, got {photons}")
     ray_key, noise_key = jax.random.split(key)
-    full = np.asarray(render_reference(scene, eye, focus_m=focus_m, key=ray_key, n_rays=n_rays), np.float64)
+    if truth is None:
+        full = render_truth(scene, eye, focus_m=focus_m, key=ray_key, optics=optics, n_rays=n_rays)
+    else:
+        full = np.asarray(truth, np.float64)
+        if full.shape != scene.shape + (3,):
+            raise ValueError(f"truth {full.shape} is not a render of this {h}x{w} scene")
     crop = (slice(m, h - m), slice(m, w - m))
     image = full
     if any(s != 0 for s in shift_px):

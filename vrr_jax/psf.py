@@ -31,10 +31,10 @@ Methods (``method=``)
   changes), so the eye's gradient is evaluated once per ray. Fast, not differentiable. Knob: ``n_rays``.
 * ``"splat"`` — each ray spreads over its 4 nearest pixels with bilinear weights: a continuous
   function of the ray angles, so the PSF is differentiable in ``eye.zernike_um``. The deposit grid
-  is ``splat_supersample``× finer than the pixels (default :func:`splat_supersample_for`: 4× up to
-  129-pixel grids) and is summed into pixels, so the tent adds only a quarter-pixel blur to the
-  histogram's pixel integral (L1 0.008 against converged rays; a 1× tent: 0.075). Knobs:
-  ``n_rays``, ``splat_supersample``.
+  is ``splat_supersample``× finer than the pixels (default :func:`splat_supersample_for`: 16× for
+  small grids down to 1× for the largest) and is summed into pixels: in expectation the histogram's
+  pixel integral blurred by a box ``1/splat_supersample`` pixels wide (L1 against converged rays
+  ≤ 0.01 at the default, ``tests/test_psf.py``). Knobs: ``n_rays``, ``splat_supersample``.
 * ``"wave"`` — the pupil function ``P = A exp(2πi W_total/λ)`` sampled on ``pupil_samples²``
   points. Its intensity PSF is the trigonometric polynomial ``I(θ) = Σ_d R[d] e^{−2πi θ·d du/λ}``
   over the pupil's autocorrelation ``R`` (the OTF, by FFT), so the *pixel integral* is exact:
@@ -215,7 +215,8 @@ def _ray_psfs(zernike_um, defocus_D, key, *, pupil_radius_mm, pixel_mrad, size, 
     offsets = (jnp.arange(size, dtype=dtype) - centre) * pixel_mrad / ARCMIN_IN_MRAD
     px = psf.sum(axis=1) @ offsets, psf.sum(axis=2) @ offsets
     pxx = psf.sum(axis=1) @ offsets**2 + psf.sum(axis=2) @ offsets**2
-    pixel_var = (2.0 / 12.0 + (2.0 / 6.0 / sub**2 if splat else 0.0)) * (pixel_mrad / ARCMIN_IN_MRAD) ** 2
+    # The pixel's own variance (1/12 px² per axis), plus for the splat its deposit's box of 1/sub px.
+    pixel_var = (2.0 / 12.0) * (1.0 + (1.0 / sub**2 if splat else 0.0)) * (pixel_mrad / ARCMIN_IN_MRAD) ** 2
     rms = jnp.sqrt(jnp.clip(pxx - px[0] ** 2 - px[1] ** 2 - pixel_var, 0.0))
     return psf, lost, rel_noise, rms
 
@@ -361,12 +362,26 @@ def _ray_angles_mrad(eye: Eye, defocus_D: np.ndarray, n: int = 96) -> np.ndarray
     return np.array([float(np.max(np.hypot(gx + d * x, gy + d * y))) for d in np.atleast_1d(defocus_D)])
 
 
+SPLAT_FINE_GRID_MAX = 520  # fine cells per side of the splat's deposit grid (≤ 2.7·10⁵ cells)
+SPLAT_SUPERSAMPLE_MAX = 16
+
+
 def splat_supersample_for(size: int) -> int:
-    """Default sub-pixels per side of the splat's deposit grid: 4 up to 129-pixel PSFs, 2 up to 257,
-    then 1 (≤ 2.7·10⁵ fine cells). The finer grid shrinks the tent's bias (L1 0.075 → 0.008 against
-    converged rays) but makes the loss surface rougher at few rays, so fits start on the 1× model and
-    refine on this one (:class:`vrr_jax.inverse.ImageFitter`)."""
-    return 4 if size <= 129 else 2 if size <= 257 else 1
+    """Default sub-pixels per side of the splat's deposit grid: the largest power of two up to
+    ``SPLAT_SUPERSAMPLE_MAX`` whose fine grid stays within ``SPLAT_FINE_GRID_MAX`` cells per side
+    (16× up to 32-pixel PSFs, 8× up to 65, 4× up to 130, 2× up to 260, then 1×).
+
+    In expectation the splat is the histogram's pixel integral blurred by a box ``1/sub`` pixels
+    wide; near focus, where a PSF has sub-pixel caustics, that moves energy across pixel edges at
+    first order (L1 against 4·10⁶ converged rays, an in-focus aberrated PSF at 1′: 0.18 at 1×,
+    0.020 at 4×, 0.006 at 8×), which biased image fits by up to 2 σ at 4×. The cost is memory per
+    depth, not time per ray (each ray still makes four deposits). The finer grid makes the loss
+    surface rougher at few rays, so fits start on the 1× model and refine on this one
+    (:class:`vrr_jax.inverse.ImageFitter`)."""
+    sub = 1
+    while sub < SPLAT_SUPERSAMPLE_MAX and size * sub * 2 <= SPLAT_FINE_GRID_MAX:
+        sub *= 2
+    return sub
 
 
 def _odd_size(radius_px: float, cap: int = 2049) -> int:

@@ -6,7 +6,7 @@ same rays :mod:`vrr_jax.psf` uses for the same ``key`` and ``n_rays``), every pl
 ``d_k`` is shifted by its ray angle ``∇W_eye(u) + (1/focus_m − 1/d_k) u`` (mrad; in the subject's
 frame, x mirrored — see :mod:`vrr_jax.psf`), rounded to whole pixels; the shifted planes are
 composited *front to back with exact occlusion* (``over``), and the images are averaged over
-``u``. Without occlusion this equals convolving each plane with its histogram PSF; with occlusion
+``u`` (each distinct tuple of whole-pixel shifts is composited once, weighted by its ray count). Without occlusion this equals convolving each plane with its histogram PSF; with occlusion
 it shows what each pupil point really sees past an edge, including background that an
 image + depth map does not contain.
 
@@ -100,28 +100,29 @@ def reference_rays(eye: Eye, key: PRNGKeyArray, n_side: int):
 
 
 @partial(jax.jit, static_argnames=("pad", "batch"))
-def _accumulate(planes, shifts, *, pad, batch):
-    """Average over samples of the front-to-back composite of integer-shifted planes.
+def _accumulate(planes, shifts, weights, *, pad, batch):
+    """Weighted average over samples of the front-to-back composite of integer-shifted planes.
 
-    planes: [P, H, W, 4] premultiplied; shifts: [N, P, 2] (d_row, d_col) integers, |shift| <= pad.
+    planes: [P, H, W, 4] premultiplied; shifts: [N, P, 2] (d_row, d_col) integers, |shift| <= pad;
+    weights: [N] (rays per distinct shift tuple; 0 for padding).
     """
     p, h, w, _ = planes.shape
     padded = jnp.pad(planes, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
 
-    def one(shift):
+    def one(shift, weight):
         out = jnp.zeros((h, w, 4), planes.dtype)
         for k in range(p):  # nearest first: out = out + (1 - a_out) * plane
             # content moves by +shift: output pixel q shows plane pixel q - shift
             tile = jax.lax.dynamic_slice(padded[k], (pad - shift[k, 0], pad - shift[k, 1], 0), (h, w, 4))
             out = out + (1.0 - out[..., 3:4]) * tile
-        return out
+        return weight * out
 
     def body(total, chunk):
-        return total + jnp.sum(jax.vmap(one)(chunk), axis=0), None
+        return total + jnp.sum(jax.vmap(one)(*chunk), axis=0), None
 
-    chunks = shifts.reshape(-1, batch, p, 2)
+    chunks = (shifts.reshape(-1, batch, p, 2), weights.reshape(-1, batch))
     total, _ = jax.lax.scan(body, jnp.zeros((h, w, 4), planes.dtype), chunks)
-    return total / shifts.shape[0]
+    return total / jnp.sum(weights)
 
 
 def render_reference(
@@ -147,10 +148,8 @@ def render_reference(
         # Neighbouring samples are 2R/n apart; the shift changes by at most max|∂angle/∂u| times that.
         slope = max_angle / eye.pupil_radius_mm  # mrad per mm, a bound for defocus-dominated blur
         n_side = max(32, int(math.ceil(2 * eye.pupil_radius_mm * slope / (max_step_px * pixel_mrad))))
-        n_side += (-n_side) % 4  # a multiple of 4: whole batches of 16 samples
     else:
         n_side = max(4, int(round(math.sqrt(n_rays))))
-    batch = 16 if n_side % 4 == 0 else 1
     x, y, gx, gy = (np.asarray(v, dtype=np.float64) for v in reference_rays(eye, key, n_side))
     ax = -(gx[:, None] + defocus[None, :] * x[:, None])  # subject frame: x mirrored; [N, P]
     ay = gy[:, None] + defocus[None, :] * y[:, None]
@@ -158,8 +157,16 @@ def render_reference(
     rows = np.floor(-ay / pixel_mrad + 0.5).astype(np.int32)
     shifts = np.stack([rows, cols], axis=-1)
     pad = int(np.max(np.abs(shifts))) + 1
+    # Rays whose planes all move by the same whole pixels give the same composite: render each
+    # distinct shift tuple once, weighted by its ray count (exact; ~10-100x fewer composites).
+    distinct, counts = np.unique(shifts.reshape(shifts.shape[0], -1), axis=0, return_counts=True)
+    batch = 16
+    n_pad = (-distinct.shape[0]) % batch
+    shifts = np.concatenate([distinct, np.zeros((n_pad, distinct.shape[1]), distinct.dtype)]).reshape(-1, *shifts.shape[1:])
+    weights = np.concatenate([counts, np.zeros(n_pad)])
     rgba = np.asarray(scene.rgba, dtype=np.float64)
     premult = np.concatenate([rgba[..., :3] * rgba[..., 3:4], rgba[..., 3:4]], axis=-1)
     dtype = jnp.result_type(float)
-    out = _accumulate(jnp.asarray(premult, dtype), jnp.asarray(shifts), pad=pad, batch=batch)
+    out = _accumulate(jnp.asarray(premult, dtype), jnp.asarray(shifts), jnp.asarray(weights, dtype), pad=pad,
+                      batch=batch)
     return out[..., :3]

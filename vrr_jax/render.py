@@ -3,8 +3,9 @@ r"""Layered vision-realistic rendering: image + depth + eye → what that eye se
 Pipeline (Barsky et al. 2003/2005, with the occlusion fixes measured in
 ``experiments/render_accuracy.py`` against :mod:`vrr_jax.reference`):
 
-1. **Layers.** Pixels go to layers at constant dioptric spacing ``ΔD`` (default θ/p) over the
-   scene's actual vergence range (:mod:`vrr_jax.layers`); layers no pixel touches are skipped.
+1. **Layers.** Pixels go to layers at the scene's own depths when it has few (a stack of planes),
+   else at constant dioptric spacing ``ΔD`` (default θ/p) over the scene's actual vergence range
+   (:mod:`vrr_jax.layers`, ``exact_depths``); layers no pixel touches are skipped.
    ``soft_layers`` splits each pixel between its two nearest layers (tent weights) — no seams.
 2. **PSFs.** One depth PSF per layer, ``defocus_D = 1/focus_m − v_k``, in the *subject's* frame
    (:mod:`vrr_jax.psf`: the image shows the world as this person sees it).
@@ -98,25 +99,27 @@ class RenderInfo:
     auto: object | None = None  # what auto mode chose (a vrr_jax.auto.AutoSettings), if it was asked for
 
 
-def _layer_masks(vergence, v_k, spacing, soft: bool, first: float, n_layers: int):
-    """Coverage α_k and cumulative coverage S_k (this layer and all farther) of layer centre v_k."""
-    if n_layers == 1:
+def _layer_masks(vergence, v_k, below, above, soft: bool, single: bool):
+    """Coverage α_k and cumulative coverage S_k (this layer and all farther) of the layer at v_k whose
+    farther / nearer neighbours are ``below`` / ``above`` diopters away (inf past the ends)."""
+    if single:
         one = jnp.ones_like(vergence)
         return one, one
     if soft:
-        alpha = jnp.clip(1.0 - jnp.abs(vergence - v_k) / spacing, 0.0, 1.0)
-        cumulative = jnp.clip(1.0 - (vergence - v_k) / spacing, 0.0, 1.0)
+        alpha = jnp.where(vergence <= v_k, jnp.clip(1.0 - (v_k - vergence) / below, 0.0, 1.0),
+                          jnp.clip(1.0 - (vergence - v_k) / above, 0.0, 1.0))
+        cumulative = jnp.clip(1.0 - (vergence - v_k) / above, 0.0, 1.0)
         return alpha, cumulative
-    nearest = jnp.clip(jnp.rint((vergence - first) / spacing), 0, n_layers - 1)
-    k = jnp.rint((v_k - first) / spacing)
-    return (nearest == k).astype(vergence.dtype), (nearest <= k).astype(vergence.dtype)
+    cumulative = (vergence < v_k + 0.5 * above).astype(vergence.dtype)
+    return cumulative * (vergence >= v_k - 0.5 * below).astype(vergence.dtype), cumulative
 
 
-@partial(jax.jit, static_argnames=("spacing", "soft", "first", "n_layers", "normalize", "fill_hidden",
-                                   "fill_downsample", "fill_levels"))
-def _composite(acc, image, vergence, layer_vergence, psfs, *, spacing, soft, first, n_layers, normalize,
-               fill_hidden, fill_downsample, fill_levels):
-    """Blur and composite the given layers (far → near) over ``acc`` = (colour [H,W,C], alpha [H,W])."""
+@partial(jax.jit, static_argnames=("soft", "single", "normalize", "fill_hidden", "fill_downsample", "fill_levels"))
+def _composite(acc, image, vergence, layer_vergence, layer_gaps, psfs, *, soft, single, normalize, fill_hidden,
+               fill_downsample, fill_levels):
+    """Blur and composite the given layers (far → near) over ``acc`` = (colour [H,W,C], alpha [H,W]).
+
+    ``layer_gaps`` [L, 2]: each layer's gaps to its farther and nearer neighbour (D)."""
     h, w, c = image.shape
     size = psfs.shape[-1]
     pad = size // 2
@@ -129,7 +132,8 @@ def _composite(acc, image, vergence, layer_vergence, psfs, *, spacing, soft, fir
     image_c = jnp.moveaxis(image, -1, 0)
 
     # 1. Blur every layer of the run at once (one batched FFT: the blurred layers do not depend on acc).
-    alpha, cumulative = jax.vmap(lambda v: _layer_masks(vergence, v, spacing, soft, first, n_layers))(layer_vergence)
+    alpha, cumulative = jax.vmap(lambda v, g: _layer_masks(vergence, v, g[0], g[1], soft, single))(layer_vergence,
+                                                                                                   layer_gaps)
     channels = [alpha[:, None] * image_c[None], alpha[:, None]]
     if normalize:
         channels.append(cumulative[:, None])
@@ -235,23 +239,21 @@ class LayerSetup:
 
 def plan_render(depth_m: ArrayLike, *, fov_deg: float, width_px: int, pupil_diameter_mm: float,
                 focus_m: float = math.inf, layer_spacing_D: float | None = None, max_layers: int = MAX_LAYERS,
-                soft_layers: bool = True) -> LayerSetup:
-    """Layers at constant dioptric spacing (default θ/p) over the vergences present in ``depth_m``."""
+                soft_layers: bool = True, exact_depths: bool = True) -> LayerSetup:
+    """Layers over the vergences present in ``depth_m`` (:func:`vrr_jax.layers.plan_layers`): at the
+    scene's own depths when it has few (``exact_depths``), else at constant dioptric spacing
+    (default θ/p)."""
     if not (pupil_diameter_mm > 0 and math.isfinite(pupil_diameter_mm)):
         raise ValueError(f"pupil_diameter_mm must be a positive number, got {pupil_diameter_mm}")
     if not (focus_m > 0):  # inf (optical infinity) is allowed; 0, negative and NaN are not distances
         raise ValueError(f"focus_m must be a positive distance in metres (inf for optical infinity), got {focus_m}")
     vergence = vergence_D(depth_m)  # checks NaN / non-positive depth
     spacing = default_spacing_D(pupil_diameter_mm) if layer_spacing_D is None else float(layer_spacing_D)
-    plan = plan_layers(vergence, spacing_D=spacing, max_layers=max_layers)
-    # Which layers does any pixel touch?
-    idx = (vergence - plan.vergence_D[0]) / plan.spacing_D
-    if soft_layers:
-        hits = np.bincount(np.floor(idx).astype(int).ravel(), minlength=plan.n_layers + 1)
-        hits[1:] += np.bincount(np.ceil(idx).astype(int).ravel(), minlength=plan.n_layers + 1)[1:]
-    else:
-        hits = np.bincount(np.rint(idx).astype(int).ravel(), minlength=plan.n_layers)
-    used = np.flatnonzero(hits[: plan.n_layers])
+    plan = plan_layers(vergence, spacing_D=spacing, max_layers=max_layers, exact_depths=exact_depths)
+    # Which layers does any pixel touch (weight above float32 rounding)?
+    lo, hi, t = plan.weights(vergence, soft_layers)
+    hits = np.bincount(lo[t < 1 - 1e-6], minlength=plan.n_layers) + np.bincount(hi[t > 1e-6], minlength=plan.n_layers)
+    used = np.flatnonzero(hits)
     layer_v = plan.vergence_D[used]
     return LayerSetup(plan, used, layer_v, 1.0 / focus_m - layer_v, 60.0 * fov_deg / width_px, bool(soft_layers))
 
@@ -283,11 +285,12 @@ def render_planned(image: Float[Array, "H W C"], vergence_D: Float[Array, "H W"]
 
         runs = tqdm(runs, desc="layers", unit="chunk")
     fill_levels = max(1, int(math.ceil(math.log2(max(2.0, stack.psfs.shape[-1] / fill_downsample)))) + 1)
+    below, above = setup.plan.gaps_D()
+    gaps = np.stack([below, above], axis=-1)[setup.used_layers]
     for a, b in runs:
-        acc = _composite(acc, image_j, vergence_j, jnp.asarray(setup.layer_vergence_D[a:b], dtype), stack.psfs[a:b],
-                         spacing=float(setup.plan.spacing_D), soft=setup.soft_layers,
-                         first=float(setup.plan.vergence_D[0]), n_layers=setup.plan.n_layers,
-                         normalize=bool(normalize), fill_hidden=bool(fill_hidden),
+        acc = _composite(acc, image_j, vergence_j, jnp.asarray(setup.layer_vergence_D[a:b], dtype),
+                         jnp.asarray(gaps[a:b], dtype), stack.psfs[a:b], soft=setup.soft_layers,
+                         single=setup.plan.n_layers == 1, normalize=bool(normalize), fill_hidden=bool(fill_hidden),
                          fill_downsample=int(fill_downsample), fill_levels=fill_levels)
     return acc[0], stack
 
@@ -303,6 +306,7 @@ def render_layers(
     layer_spacing_D: float | None = None,
     max_layers: int = MAX_LAYERS,
     soft_layers: bool = True,
+    exact_depths: bool = True,
     pupil_diameter_mm: float | None = None,
     n_rays: int | str | None = None,
     tolerance: float = 0.005,
@@ -318,10 +322,12 @@ def render_layers(
         auto = choose_settings(eye if pupil == eye.pupil_diameter_mm else eye.with_pupil(pupil), depth_m,
                                fov_deg=fov_deg, width_px=img.shape[1], focus_m=focus_m, tolerance=tolerance,
                                image=img, psf_method=psf_method, n_rays=n_rays,
-                               layer_spacing_D=layer_spacing_D, max_layers=max_layers, key=options.get("key"))
+                               layer_spacing_D=layer_spacing_D, max_layers=max_layers, key=options.get("key"),
+                               exact_depths=exact_depths)
         psf_method, n_rays, layer_spacing_D = auto.psf_method, auto.n_rays, auto.layer_spacing_D
     setup = plan_render(depth_m, fov_deg=fov_deg, width_px=img.shape[1], pupil_diameter_mm=pupil, focus_m=focus_m,
-                        layer_spacing_D=layer_spacing_D, max_layers=max_layers, soft_layers=soft_layers)
+                        layer_spacing_D=layer_spacing_D, max_layers=max_layers, soft_layers=soft_layers,
+                        exact_depths=exact_depths)
     out, stack = render_planned(img, vergence_D(depth_m), eye, setup, psf_method=psf_method, n_rays=n_rays,
                                 pupil_diameter_mm=pupil_diameter_mm, **options)
     return out, RenderInfo(setup.plan, setup.used_layers, setup.defocus_D, setup.pixel_arcmin, stack, auto)
@@ -335,7 +341,8 @@ def render(image: ArrayLike, depth_m: ArrayLike, eye: Eye, *, fov_deg: float, fo
     ``psf_method`` is ``"histogram"`` (fast), ``"splat"`` or ``"wave"`` (differentiable; wave adds
     diffraction) or ``"auto"``; ``psf_method``, ``n_rays`` and ``layer_spacing_D`` may each be
     ``"auto"``: :mod:`vrr_jax.auto` then picks the cheapest value meeting ``tolerance`` (RMS error
-    relative to the image contrast, default 0.005) and ``render_layers`` reports it in ``info.auto``. Options: ``layer_spacing_D`` (default θ/p), ``max_layers``, ``soft_layers``,
+    relative to the image contrast, default 0.005) and ``render_layers`` reports it in ``info.auto``.
+    Options: ``layer_spacing_D`` (default θ/p), ``max_layers``, ``soft_layers``, ``exact_depths``,
     ``fill_hidden``, ``normalize`` (the occlusion switches), ``n_rays``, ``key`` (default
     ``jax.random.key(0)``), ``psf_size``, ``pupil_diameter_mm``, ``layer_chunk`` (layers per
     compiled call; default :func:`default_layer_chunk`, which keeps one call within

@@ -103,7 +103,8 @@ def _versions() -> dict:
 def _render_options(config: RunConfig) -> dict:
     r, o = config.rendering, config.optics
     out = dict(focus_m=r.focus_m, psf_method=o.psf_method, n_rays=o.n_rays, max_layers=r.max_layers,
-               layer_spacing_D=r.layer_spacing_D, soft_layers=r.soft_layers, normalize=r.normalize,
+               layer_spacing_D=r.layer_spacing_D, soft_layers=r.soft_layers, exact_depths=r.exact_depths,
+               normalize=r.normalize,
                fill_hidden=r.fill_hidden, tolerance=o.tolerance, psf_size=o.psf_size,
                pupil_diameter_mm=o.pupil_diameter_mm, layer_chunk=r.layer_chunk)
     if o.wavelengths_nm is not None:
@@ -126,7 +127,7 @@ def _run_cohort(config: RunConfig, folder: Path, image, depth, fov, eyes) -> tup
     if size is None:  # one grid for all: the largest blur among the eyes
         setup = plan_render(depth, fov_deg=fov, width_px=image.shape[1], pupil_diameter_mm=eyes.pupil_diameter_mm,
                             focus_m=opts["focus_m"], layer_spacing_D=opts["layer_spacing_D"],
-                            max_layers=opts["max_layers"])
+                            max_layers=opts["max_layers"], exact_depths=opts["exact_depths"])
         size = max(psf_grid_size(eyes.with_zernike(z), setup.defocus_D, pixel_arcmin=setup.pixel_arcmin,
                                  method=opts["psf_method"]) for z in eyes.zernike_um)
     opts.pop("tolerance")
@@ -202,33 +203,36 @@ def _fit(config: RunConfig, folder: Path, inputs: _Inputs) -> dict:
     import numpy as np
 
     from . import charts, io
-    from .inverse import fit_image
+    from .inverse import ImageFitter
 
     image, depth, fov, eye = inputs.image, inputs.depth, inputs.fov_deg, inputs.eye
     f = config.fitting
     key = jax.random.key(config.seed)
     truth = None
+    t0 = time.perf_counter()
+    shape = image.shape[:2] if inputs.observed is None else inputs.observed.shape[:2]
+    fitter = ImageFitter(image, depth, fov_deg=fov, focus_m=config.rendering.focus_m,
+                         pupil_diameter_mm=eye.pupil_diameter_mm, n_max=f.n_max, key=key, psf_method=f.psf_method,
+                         n_rays=f.n_rays, noise_sigma=f.noise_sigma, border=f.border, depth_edges=f.depth_edges,
+                         weights=None if f.weights is None else io.read_weights(f.weights), observed_shape=shape)
     if inputs.observed is not None:
         observed = inputs.observed
-    else:  # simulate the photo: render with the fitting model, add noise
+    else:  # a self-consistency check: the fitting model's own render of the eye, plus noise
         from .render import render
 
         truth = np.asarray(eye.zernike_um, np.float64)
         clean = np.asarray(render(image, depth, eye, fov_deg=fov, focus_m=config.rendering.focus_m,
-                                  psf_method=f.psf_method, n_rays=f.n_rays, key=key, on_clip="ignore"))
+                                  psf_method=fitter.psf_method, n_rays=f.n_rays, key=key, on_clip="ignore"))
         observed = clean + f.noise_level * np.random.default_rng(config.seed).normal(size=clean.shape)
-    t0 = time.perf_counter()
-    fit = fit_image(image, depth, observed, fov_deg=fov, focus_m=config.rendering.focus_m,
-                    pupil_diameter_mm=eye.pupil_diameter_mm, n_max=f.n_max, key=key, psf_method=f.psf_method,
-                    n_rays=f.n_rays, noise_sigma=f.noise_sigma, border=f.border, depth_edges=f.depth_edges,
-                    weights=None if f.weights is None else io.read_weights(f.weights))
+    fit = fitter.fit(observed)
     seconds = time.perf_counter() - t0
     n = len(fit.zernike_um)
     out = {"zernike_um": fit.zernike_um.tolist(), "standard_error_um": fit.standard_error_um.tolist(),
            "converged": fit.converged, "ambiguous": fit.ambiguous, "iterations": fit.iterations,
            "noise_sigma": fit.noise_sigma, "seconds_with_compilation": seconds, "reduced_chi2": fit.reduced_chi2,
            "residual_correlation": fit.residual_correlation, "used_fraction": fit.used_fraction,
-           "misfit": fit.misfit}
+           "misfit": fit.misfit, "psf_method": fit.psf_method,
+           "observed": "photo" if truth is None else "self-consistency: the fitting model's own render plus noise"}
     if truth is not None:
         t = np.zeros(n)
         t[: min(n, truth.size)] = truth[:n]
