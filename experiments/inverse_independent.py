@@ -26,8 +26,9 @@ covariance, ``psf_method="auto"`` → wave optics), and ``default, wide sharp`` 
 as ``sharp``).
 
     .venv/bin/python experiments/inverse_independent.py [--eyes 30] [--ladder-eyes 4]
+    .venv/bin/python experiments/inverse_independent.py --time-256
 
-Output: experiments/results/inverse_independent.{csv,md,png}.
+Output: experiments/results/inverse_independent.{csv,md,png} and inverse_independent_256.json.
 """
 
 from __future__ import annotations
@@ -130,7 +131,7 @@ FITS = {  # which fits each step gets
     "+ Poisson & read noise": ["default"],
     LAST: ["default", "default, wide sharp"],
 }
-COVERAGE_FITS = {TARGET: ["naive", "default"], LAST: ["default"]}  # for the eyes beyond the ladder
+COVERAGE_FITS = {TARGET: ["default"], LAST: ["default", "default, wide sharp"]}  # the eyes beyond the ladder
 
 
 def main() -> None:
@@ -138,7 +139,11 @@ def main() -> None:
     p.add_argument("--eyes", type=int, default=30, help="eyes per scene for the target and last steps (coverage)")
     p.add_argument("--ladder-eyes", type=int, default=4, help="eyes per scene for every step")
     p.add_argument("--summarize", action="store_true", help="only redo the table and chart from the saved CSV")
+    p.add_argument("--time-256", action="store_true", help="only time a 256x256 fit of an independent photo")
     args = p.parse_args()
+    if args.time_256:
+        time_256()
+        return
     if args.summarize:
         import csv
 
@@ -182,6 +187,39 @@ def main() -> None:
                     print(rows[-1], flush=True)
             write_csv(RESULTS / "inverse_independent.csv", rows)
     summarize(rows)
+
+
+def time_256() -> None:
+    """Wall time of a default fit of a 256×256 independent photo (the target case's mismatches), the
+    first call (with compilation) and a second photo of another eye on the same compiled fitter."""
+    import json
+
+    size, margin = 256, MARGIN
+    full = size + 2 * margin
+    fov = full * PIXEL_ARCMIN / 60
+    scene = LayeredScene(room(shape=(full, full), fov_deg=fov).rgba, DEPTHS, fov, "room")
+    small = LayeredScene(scene.rgba[:, margin:-margin, margin:-margin], DEPTHS, fov * size / full)
+    sharp, depth = small.flatten()
+    eyes = draw_eyes(2, seed=7)
+    out = {"machine": machine(), "shape": [size, size], "n_max": N_MAX}
+    t0 = time.perf_counter()
+    fitter = ImageFitter(sharp, depth, fov_deg=small.fov_deg, focus_m=FOCUS, pupil_diameter_mm=PUPIL, n_max=N_MAX,
+                         key=KEY)
+    for k, c in enumerate(eyes):
+        eye = vrr.Eye(jnp.asarray(c, jnp.float32), pupil_diameter_mm=PUPIL)
+        photo = simulate_photo(scene, eye, focus_m=FOCUS, key=jax.random.key(50 + k), margin_px=margin)
+        t1 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            fit = fitter.fit(photo.observed)
+        t2 = time.perf_counter()
+        err = fit.zernike_um[3:] - c[3:]
+        out[f"fit_{k}"] = {"seconds": t2 - t1, "seconds_with_setup_and_compilation": t2 - t0 if k == 0 else None,
+                           "rms_error_um": float(np.sqrt(np.mean(err**2))),
+                           "max_abs_z": float(np.max(np.abs(err) / fit.standard_error_um)),
+                           "psf_method": fit.psf_method, "iterations": fit.iterations}
+        print(out[f"fit_{k}"], flush=True)
+    (RESULTS / "inverse_independent_256.json").write_text(json.dumps(out, indent=1) + "\n")
 
 
 def summarize(rows) -> None:

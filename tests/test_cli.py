@@ -99,11 +99,11 @@ def test_fit_image_then_sample(tmp_path):
                                       "cov": (0.01 * np.eye(6)).tolist()}))
     assert main(["fit-image", "--sharp", str(tmp_path / "sharp.exr"), "--observed", str(tmp_path / "seen.exr"),
                  "--fov-deg", str(scene.fov_deg), "--focus-m", "1.5", "--eye-pupil-mm", "6", "--n-max", "2",
-                 "--start-population", str(population), "--border", "keep", "--depth-edges", "keep",  # our own render
-                 "-o", str(fit_json)]) == 0
+                 "--start-population", str(population), "--border", "keep", "--depth-edges", "keep",
+                 "--psf-method", "splat", "-o", str(fit_json)]) == 0  # self-consistency: our own splat render
     assert (tmp_path / "fit_residual.png").exists()
     saved = json.loads(fit_json.read_text())
-    assert saved["settings"]["start_um"][4] == 0.2  # started from the population mean
+    assert saved["settings"]["start_um"][4] == 0.2 and saved["psf_method"] == "splat"  # from the population mean
     np.testing.assert_allclose(saved["zernike_um"][3:6], [0.1, 0.3, -0.15], atol=0.02)
     assert main(["sample", str(fit_json), "--walkers", "14", "--steps", "60", "-o", str(tmp_path / "post.h5")]) == 0
     summary = json.loads((tmp_path / "post_summary.json").read_text())

@@ -84,11 +84,13 @@ def test_fitting_and_sampling_sections(tmp_path):
     cfg = load_config({"name": "f", "output_dir": str(tmp_path), "seed": 3, "eye": {"preset": "astigmatism"},
                        "scene": {"name": "room", "downsample": 5}, "optics": {"n_rays": 20000},
                        "rendering": {"focus_m": 1.5},
-                       "fitting": {"enabled": True, "n_max": 2, "border": "keep", "depth_edges": "keep"},  # own render
+                       "fitting": {"enabled": True, "n_max": 2, "border": "keep", "depth_edges": "keep",
+                                   "psf_method": "splat"},  # self-consistency: the model's own render
                        "sampling": {"n_steps": 60, "n_walkers": 16}})
     root = run_config(cfg)
     fit = json.loads((root / "fit.json").read_text())
     assert fit["converged"] and fit["rms_error_um"] < 0.03 and not fit["ambiguous"]
+    assert fit["psf_method"] == "splat" and fit["observed"].startswith("self-consistency")
     assert (root / "fit.png").exists() and (root / "corner.png").exists() and (root / "posterior.npz").exists()
     assert (root / "fit_residual.png").exists() and np.isfinite(fit["reduced_chi2"])
     with pytest.raises(ConfigError, match="fitting.enabled"):

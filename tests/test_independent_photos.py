@@ -48,8 +48,8 @@ def test_recovery_from_an_independent_photo_is_within_its_error_bars(photo):
     truth = np.asarray(truth_eye().zernike_um, np.float64)
     err = fit.zernike_um[3:] - truth[3:]
     assert fit.psf_method == "wave"  # "auto": the photo has diffraction
-    assert np.sqrt(np.mean(err**2)) <= 0.01  # j = 3..14 (measured: RMS_MEASURED)
-    assert np.all(np.abs(err) <= 3 * fit.standard_error_um)  # measured max |z| Z_MEASURED
+    assert np.sqrt(np.mean(err**2)) <= 0.01  # j = 3..14 (measured: 0.0028 µm)
+    assert np.all(np.abs(err) <= 3 * fit.standard_error_um)  # measured max |z| 2.4
     assert not fit.misfit and 0.9 < fit.reduced_chi2 < 1.25
 
 

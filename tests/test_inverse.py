@@ -49,6 +49,22 @@ def test_twin_has_the_same_psf_and_fourier_shift_moves_images():
     assert np.unravel_index(np.argmax(moved[..., 0]), (16, 16)) == (4, 9)
 
 
+def test_fourier_shift_of_a_crop_does_not_ring_in_from_its_edges():
+    """A sub-pixel shift of a crop should match the crop of the shifted wider image; the periodic
+    shift drags the jump between opposite edges into the frame (the mirrored one does not)."""
+    x = np.linspace(0, 1, 96)
+    wide = (0.2 + 0.6 * x[None, :] * x[:, None] ** 2)[..., None]  # smooth, very different edges
+    wide = wide + 0.05 * np.sin(40 * x)[None, :, None]
+    truth = np.asarray(fourier_shift(jnp.asarray(wide), jnp.asarray([0.3, -0.2]), pad_px=48))[24:72, 24:72]
+    crop = jnp.asarray(wide[24:72, 24:72])
+    inner = (slice(8, -8), slice(8, -8))
+    periodic = np.asarray(fourier_shift(crop, jnp.asarray([0.3, -0.2]), pad_px=0))
+    mirrored = np.asarray(fourier_shift(crop, jnp.asarray([0.3, -0.2])))
+    err_p = np.abs(periodic - truth)[inner].max()
+    err_m = np.abs(mirrored - truth)[inner].max()
+    assert err_m < 0.2 * err_p and err_m < 2e-3
+
+
 @pytest.fixture(scope="module")
 def scene():
     s = room(shape=(48, 64), fov_deg=64 * 3.0 / 60)

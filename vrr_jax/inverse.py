@@ -18,9 +18,11 @@ fit is fixed before the eye is known, from the scene's defocus plus ``aberration
 (:func:`wave_pupil_samples`).
 
 Gaussian fits are solved with optimistix's Levenberg–Marquardt on the residuals, Poisson fits with
-BFGS on the negative log-likelihood. The covariance of the fitted parameters is the inverse of
+BFGS on the negative log-likelihood. The model-based covariance of the fitted parameters is the
+inverse of (the default, ``covariance="robust"``, widens it where the residuals say so: see
+"Honest uncertainty" below)
 
-* ``covariance="fisher"`` (default): the Fisher information ``F = Jᵀ J / σ²`` (Gaussian) or
+* ``covariance="fisher"``: the Fisher information ``F = Jᵀ J / σ²`` (Gaussian) or
   ``Jᵀ diag(1/μ) J`` (Poisson), ``J = ∂ prediction / ∂θ`` by forward-mode ``jax.jacfwd`` — the
   expected Hessian of the negative log-likelihood, one compile of a Jacobian the solver already
   needs; or
@@ -151,13 +153,28 @@ def meridian_flip_coefficients(zernike_um, defocus_um: float = 0.0):
     return c
 
 
-def fourier_shift(image, shift_px):
-    """Shift ``image`` [H, W, C] by ``shift_px = (cols, rows)`` pixels (sub-pixel, periodic, differentiable)."""
+SHIFT_PAD_PX = 16
+
+
+def fourier_shift(image, shift_px, pad_px: int = SHIFT_PAD_PX):
+    """Shift ``image`` [H, W, C] by ``shift_px = (cols, rows)`` pixels (sub-pixel, differentiable).
+
+    A Fourier shift is periodic: the jump between opposite edges rings into the frame (~jump ·
+    sin(π s) / (π d) at d pixels from the edge — 1% contrast 10 px inside at s = 0.3 px, enough to
+    bias a fit whose photo was shifted by other means). The image is mirrored by ``pad_px`` on each
+    side first (no jump, only a kink, whose ringing falls as 1/d²), shifted, and cropped back;
+    ``pad_px=0`` is the plain periodic shift.
+    """
     h, w = image.shape[:2]
-    fy = jnp.fft.fftfreq(h)[:, None]
-    fx = jnp.fft.rfftfreq(w)[None, :]
+    pr, pc = min(int(pad_px), h), min(int(pad_px), w)
+    if pr or pc:
+        image = jnp.pad(image, ((pr, pr), (pc, pc)) + ((0, 0),) * (image.ndim - 2), mode="symmetric")
+    hp, wp = image.shape[:2]
+    fy = jnp.fft.fftfreq(hp)[:, None]
+    fx = jnp.fft.rfftfreq(wp)[None, :]
     phase = jnp.exp(-2j * jnp.pi * (fx * shift_px[0] + fy * shift_px[1]))
-    return jnp.fft.irfft2(jnp.fft.rfft2(image, axes=(0, 1)) * phase[..., None], s=(h, w), axes=(0, 1))
+    out = jnp.fft.irfft2(jnp.fft.rfft2(image, axes=(0, 1)) * phase[..., None], s=(hp, wp), axes=(0, 1))
+    return out[pr:pr + h, pc:pc + w]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -129,7 +129,8 @@ def simulate_photo(scene: LayeredScene, eye: Eye, *, focus_m: float, key: PRNGKe
     if any(s != 0 for s in shift_px):
         from .inverse import fourier_shift
 
-        image = np.asarray(fourier_shift(jnp.asarray(full), jnp.asarray(shift_px, full.dtype)), np.float64)
+        dtype = jnp.result_type(float)
+        image = np.asarray(fourier_shift(jnp.asarray(full, dtype), jnp.asarray(shift_px, dtype)), np.float64)
     image = gain * image[crop] + offset
     rng = np.random.default_rng(np.asarray(jax.random.key_data(noise_key), dtype=np.uint32).ravel())
     if photons is not None:
