@@ -366,7 +366,8 @@ class ImageFitter:
             return predict
 
         # Splat PSFs: a smooth (1-pixel tent) model finds the minimum from far away; the refined model
-        # (deposits on a refine_supersample× finer grid: tent bias L1 0.075 → 0.008) polishes it.
+        # (deposits on a refine_supersample× finer grid, default splat_supersample_for: L1 ≤ 0.01 against
+        # converged rays) polishes it. Wave PSFs are smooth in the coefficients: one stage.
         refine_supersample = splat_supersample_for(size) if refine_supersample is None else int(refine_supersample)
         refine = psf_method == "splat" and refine_supersample > 1
         coarse_predict = make_predict(1)
