@@ -149,7 +149,7 @@ def test_layer_weights_on_an_uneven_grid_partition_every_pixel(soft):
     plan = LayerPlan(np.array([0.1, 0.25, 1.0, 1.1, 3.0]), 0.1, exact=True)
     v = jnp.asarray(np.random.default_rng(0).uniform(0.1, 3.0, (40, 40)))
     below, above = plan.gaps_D()
-    masks = [_layer_masks(v, vk, b, a, soft, False) for vk, b, a in zip(plan.vergence_D, below, above)]
+    masks = [_layer_masks(v, vk, b, a, soft) for vk, b, a in zip(plan.vergence_D, below, above)]
     alpha = np.stack([np.asarray(m[0]) for m in masks])
     cumulative = np.stack([np.asarray(m[1]) for m in masks])
     np.testing.assert_allclose(alpha.sum(axis=0), 1.0, atol=1e-6)

@@ -89,7 +89,7 @@ from jaxtyping import ArrayLike, PRNGKeyArray
 
 from .eye import Eye
 from .layers import vergence_D
-from .psf import ARCMIN_IN_MRAD, splat_supersample_for
+from .psf import ARCMIN_IN_MRAD, default_pupil_samples, splat_supersample_for, wave_samples_needed
 from .render import plan_render, render_planned
 from .zernike import n_modes, nm_from_osa
 
@@ -265,13 +265,11 @@ def _goodness(resid, w, rss, dof, noise_sigma, noise_model) -> dict:
 
 def wave_pupil_samples(defocus_D, pupil_diameter_mm: float, wavelength_nm: float, aberration_mrad: float,
                        grid_mrad: float) -> int:
-    """Pupil samples for a fit's wave PSFs, fixed before the eye is known: the phase may step < π
-    between samples for ray angles up to the largest defocus slope plus ``aberration_mrad``, and the
-    PSF grid (``grid_mrad`` wide) must fit in the sampled pupil's alias-free period (the rule of
-    :func:`vrr_jax.psf.psf_stack`, with the allowance in place of the eye's own slopes)."""
+    """Pupil samples for a fit's wave PSFs, fixed before the eye is known: the rule of
+    :func:`vrr_jax.psf.psf_stack` (:func:`~vrr_jax.psf.wave_samples_needed`) with the largest defocus
+    slope plus ``aberration_mrad`` in place of the eye's own ray angles."""
     slope_mrad = float(np.max(np.abs(defocus_D))) * pupil_diameter_mm / 2 + aberration_mrad
-    needed = 1.1 * pupil_diameter_mm * max(2.0 * slope_mrad, grid_mrad) * 1e-3 / (wavelength_nm * 1e-6)
-    return int(math.ceil(max(128.0, needed) / 32) * 32)
+    return default_pupil_samples(wave_samples_needed(pupil_diameter_mm, slope_mrad, grid_mrad, wavelength_nm))
 
 
 def _psf_size_for(depth_m, focus_m, pupil_diameter_mm, pixel_arcmin, aberration_mrad):

@@ -29,7 +29,7 @@ Methods (``method=``)
   comparison), binned to the nearest pixel by an integer scatter-add (one depth at a time, so the
   histogram stays in cache), in chunks of ~2.6·10⁵ rays so memory stays bounded whatever ``n_rays``. The same rays serve every depth (only ``defocus_D·u``
   changes), so the eye's gradient is evaluated once per ray. Fast, not differentiable. Knob: ``n_rays``.
-* ``"splat"`` — each ray spreads over its 4 nearest pixels with bilinear weights: a continuous
+* ``"splat"`` — each ray spreads over its 4 nearest deposit cells with bilinear weights: a continuous
   function of the ray angles, so the PSF is differentiable in ``eye.zernike_um``. The deposit grid
   is ``splat_supersample``× finer than the pixels (default :func:`splat_supersample_for`: 16× for
   small grids down to 1× for the largest) and is summed into pixels: in expectation the histogram's
@@ -337,6 +337,20 @@ def wave_tail_lost_fraction(size: int, pixel_arcmin: float, pupil_diameter_mm: f
 # ---------------------------------------------------------------------------------------------
 # The interface
 # ---------------------------------------------------------------------------------------------
+def wave_samples_needed(pupil_diameter_mm: float, max_angle_mrad: float, grid_mrad: float,
+                        wavelength_nm: float) -> int:
+    """Pupil samples a wave PSF needs: the phase may step < π between samples for ray angles up to
+    ``max_angle_mrad`` (|∇W| du < λ/2), and the PSF grid (``grid_mrad`` wide) must fit inside the
+    sampled pupil's alias-free angular period λ/du; 10% margin."""
+    return int(math.ceil(1.1 * pupil_diameter_mm * max(2.0 * max_angle_mrad, grid_mrad) * 1e-3
+                         / (wavelength_nm * 1e-6)))
+
+
+def default_pupil_samples(needed: int) -> int:
+    """The pupil grid chosen for ``needed`` samples: at least 128, rounded up to a multiple of 32."""
+    return int(math.ceil(max(128, needed) / 32) * 32)
+
+
 def _is_traced(*xs) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in xs)
 
@@ -504,16 +518,15 @@ def psf_stack(
         weights = weights / weights.sum()
         lca = tuple(float(v) for v in np.atleast_1d(chromatic_defocus_D(np.asarray(lams), lam_nm)))
         pixel_rad = pixel_mrad * 1e-3
-        lam_min_mm = min(lams) * 1e-6
         diameter = eye.pupil_diameter_mm
         # Sampling: the phase may step < π between pupil samples (|∇W| du < λ/2), and the PSF grid
         # must fit inside the alias-free angular period λ/du of the sampled pupil (only the far
         # diffraction tails of the periodic copies then reach the grid; counted in lost_fraction).
         if not traced:
             g_max = _max_ray_angle_mrad(eye, np.concatenate([d_np + v for v in lca]))
-            needed = int(math.ceil(1.1 * diameter * max(2.0 * g_max * 1e-3, size * pixel_rad) / lam_min_mm))
+            needed = wave_samples_needed(diameter, g_max, size * pixel_rad * 1e3, min(lams))
             if pupil_samples is None:
-                pupil_samples = int(math.ceil(max(128, needed) / 32) * 32)
+                pupil_samples = default_pupil_samples(needed)
                 if pupil_samples > MAX_PUPIL_SAMPLES:
                     raise ValueError(
                         f"wavefront too steep for wave optics: needs {pupil_samples} pupil samples "

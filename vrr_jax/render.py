@@ -99,12 +99,10 @@ class RenderInfo:
     auto: object | None = None  # what auto mode chose (a vrr_jax.auto.AutoSettings), if it was asked for
 
 
-def _layer_masks(vergence, v_k, below, above, soft: bool, single: bool):
+def _layer_masks(vergence, v_k, below, above, soft: bool):
     """Coverage α_k and cumulative coverage S_k (this layer and all farther) of the layer at v_k whose
-    farther / nearer neighbours are ``below`` / ``above`` diopters away (inf past the ends)."""
-    if single:
-        one = jnp.ones_like(vergence)
-        return one, one
+    farther / nearer neighbours are ``below`` / ``above`` diopters away (inf past the ends, so a lone
+    layer covers everything)."""
     if soft:
         alpha = jnp.where(vergence <= v_k, jnp.clip(1.0 - (v_k - vergence) / below, 0.0, 1.0),
                           jnp.clip(1.0 - (vergence - v_k) / above, 0.0, 1.0))
@@ -114,8 +112,8 @@ def _layer_masks(vergence, v_k, below, above, soft: bool, single: bool):
     return cumulative * (vergence >= v_k - 0.5 * below).astype(vergence.dtype), cumulative
 
 
-@partial(jax.jit, static_argnames=("soft", "single", "normalize", "fill_hidden", "fill_downsample", "fill_levels"))
-def _composite(acc, image, vergence, layer_vergence, layer_gaps, psfs, *, soft, single, normalize, fill_hidden,
+@partial(jax.jit, static_argnames=("soft", "normalize", "fill_hidden", "fill_downsample", "fill_levels"))
+def _composite(acc, image, vergence, layer_vergence, layer_gaps, psfs, *, soft, normalize, fill_hidden,
                fill_downsample, fill_levels):
     """Blur and composite the given layers (far → near) over ``acc`` = (colour [H,W,C], alpha [H,W]).
 
@@ -132,8 +130,7 @@ def _composite(acc, image, vergence, layer_vergence, layer_gaps, psfs, *, soft, 
     image_c = jnp.moveaxis(image, -1, 0)
 
     # 1. Blur every layer of the run at once (one batched FFT: the blurred layers do not depend on acc).
-    alpha, cumulative = jax.vmap(lambda v, g: _layer_masks(vergence, v, g[0], g[1], soft, single))(layer_vergence,
-                                                                                                   layer_gaps)
+    alpha, cumulative = jax.vmap(lambda v, g: _layer_masks(vergence, v, g[0], g[1], soft))(layer_vergence, layer_gaps)
     channels = [alpha[:, None] * image_c[None], alpha[:, None]]
     if normalize:
         channels.append(cumulative[:, None])
@@ -290,7 +287,7 @@ def render_planned(image: Float[Array, "H W C"], vergence_D: Float[Array, "H W"]
     for a, b in runs:
         acc = _composite(acc, image_j, vergence_j, jnp.asarray(setup.layer_vergence_D[a:b], dtype),
                          jnp.asarray(gaps[a:b], dtype), stack.psfs[a:b], soft=setup.soft_layers,
-                         single=setup.plan.n_layers == 1, normalize=bool(normalize), fill_hidden=bool(fill_hidden),
+                         normalize=bool(normalize), fill_hidden=bool(fill_hidden),
                          fill_downsample=int(fill_downsample), fill_levels=fill_levels)
     return acc[0], stack
 

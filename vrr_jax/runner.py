@@ -210,11 +210,10 @@ def _fit(config: RunConfig, folder: Path, inputs: _Inputs) -> dict:
     key = jax.random.key(config.seed)
     truth = None
     t0 = time.perf_counter()
-    shape = image.shape[:2] if inputs.observed is None else inputs.observed.shape[:2]
     fitter = ImageFitter(image, depth, fov_deg=fov, focus_m=config.rendering.focus_m,
                          pupil_diameter_mm=eye.pupil_diameter_mm, n_max=f.n_max, key=key, psf_method=f.psf_method,
                          n_rays=f.n_rays, noise_sigma=f.noise_sigma, border=f.border, depth_edges=f.depth_edges,
-                         weights=None if f.weights is None else io.read_weights(f.weights), observed_shape=shape)
+                         weights=None if f.weights is None else io.read_weights(f.weights))
     if inputs.observed is not None:
         observed = inputs.observed
     else:  # a self-consistency check: the fitting model's own render of the eye, plus noise
