@@ -1,6 +1,8 @@
-"""Rendering speed: 1280×720 RGB, 11 layers — vrr_jax.render against a plain NumPy/SciPy layered
-implementation (``scipy.signal.fftconvolve`` per layer and channel + the same compositing) timed in
-the same run; peak memory; a 4K frame rendered in layer chunks; and a 1920×1080, 33-layer frame,
+"""Rendering speed: 1280×720 RGB, 11 layers — vrr_jax.render against NumPy/SciPy layered
+implementations (``scipy.signal.fftconvolve`` per layer and channel: the same algorithm, and the plain
+hard-layer one) timed in the same run, with and without layer crops (:mod:`vrr_jax.crops`), on two
+scenes: a left-to-right depth ramp over 2 D (each layer a stripe) and the Middlebury motorcycle
+(layers scattered over the frame); peak memory; a 4K frame; and a 1920×1080, 33-layer frame,
 forward and forward + gradient in the Zernike coefficients (splat PSFs, compiled once).
 
 Runs unchanged on whatever device JAX sees (the CPU, or a GPU: ``machine()`` names it; the SciPy
@@ -23,7 +25,8 @@ from scipy.signal import fftconvolve
 from skimage.transform import resize
 
 import vrr_jax as vrr
-from vrr_jax.render import render_layers
+from vrr_jax.render import layer_crops, plan_render, render_layers
+from vrr_jax.settings import RenderSettings
 from vrr_jax.scenes import motorcycle
 
 from common import RESULTS, machine
@@ -35,6 +38,14 @@ FOCUS_M = 0.6
 def scene_720p():
     image, depth, _ = motorcycle(near_m=0.5)
     return resize(image, (720, 1280), order=1), resize(depth, (720, 1280), order=0)
+
+
+def ramp_720p():
+    """The motorcycle's texture on a left-to-right depth ramp from optical infinity to 0.5 m (0 → 2 D):
+    with ``layer_spacing_D=0.2``, 11 layers, each a vertical stripe."""
+    image, _ = scene_720p()
+    depth = np.broadcast_to(1.0 / np.linspace(1e-6, 2.0, 1280)[None, :], (720, 1280)).copy()
+    return image, depth
 
 
 def numpy_pull_push(color, alpha, levels):
@@ -62,16 +73,19 @@ def numpy_pull_push(color, alpha, levels):
     return c / np.where(a > 0, a, 1)[..., None]
 
 
-def scipy_render(image, depth, psfs, layer_vergence, spacing):
-    """The same soft layers + normalized compositing + pull-push fill, with SciPy FFT convolutions."""
+def scipy_render(image, depth, psfs, layer_vergence, gaps):
+    """The same soft layers + normalized compositing + pull-push fill, with SciPy FFT convolutions of
+    the whole frame. Like vrr_jax it fills once, before the second layer (after that fill the
+    accumulated alpha is 1 and further fills add nothing: vrr_jax.render's docstring, tested)."""
     vergence = 1.0 / depth
     levels = max(1, int(np.ceil(np.log2(max(2.0, psfs.shape[-1])))) + 1)
     acc_c = np.zeros_like(image)
     acc_a = np.zeros(depth.shape)
-    for v_k, psf in zip(layer_vergence, psfs):
-        alpha = np.clip(1 - np.abs(vergence - v_k) / spacing, 0, 1)
-        cumulative = np.clip(1 - (vergence - v_k) / spacing, 0, 1)
-        if acc_a.max() > 0:
+    for k, (v_k, psf, (below, above)) in enumerate(zip(layer_vergence, psfs, gaps)):
+        alpha = np.where(vergence <= v_k, np.clip(1 - (v_k - vergence) / below, 0, 1),
+                         np.clip(1 - (vergence - v_k) / above, 0, 1))
+        cumulative = np.clip(1 - (vergence - v_k) / above, 0, 1)
+        if k == 1:
             guess = numpy_pull_push(acc_c, acc_a, levels)
             hole = 1 - acc_a
             acc_c = acc_c + hole[..., None] * guess
@@ -84,6 +98,18 @@ def scipy_render(image, depth, psfs, layer_vergence, spacing):
         acc_c = np.maximum(color, 0) + (1 - a)[..., None] * acc_c
         acc_a = a + (1 - a) * acc_a
     return acc_c
+
+
+def scipy_plain(image, depth, psfs, layer_vergence, gaps):
+    """The plain layered baseline: hard layers, ``fftconvolve`` per layer and channel, over-compositing."""
+    vergence = 1.0 / depth
+    acc = np.zeros_like(image)
+    for v_k, psf, (below, above) in zip(layer_vergence, psfs, gaps):
+        alpha = ((vergence >= v_k - 0.5 * below) & (vergence < v_k + 0.5 * above)).astype(float)
+        a = np.clip(fftconvolve(alpha, psf, mode="same"), 0, 1)
+        color = np.stack([fftconvolve(alpha * image[..., ch], psf, mode="same") for ch in range(3)], axis=-1)
+        acc = np.maximum(color, 0) + (1 - a)[..., None] * acc
+    return acc
 
 
 def _fft_floor(n_layers, shape, psf_size):
@@ -114,8 +140,7 @@ def peak_rss_4k() -> float:
         "from vrr_jax.scenes import motorcycle\n"
         "img, d, _ = motorcycle()\n"
         "img = resize(img, (2160, 3840), order=1); d = resize(d, (2160, 3840), order=0)\n"
-        "out = vrr.render(img, d, vrr.preset('lasik-post'), fov_deg=60.0, focus_m=0.6, max_layers=11, layer_chunk=2,"
-        " on_clip='ignore')\n"
+        "out = vrr.render(img, d, vrr.preset('lasik-post'), fov_deg=60.0, focus_m=0.6, max_layers=11, on_clip='ignore')\n"
         "jax.block_until_ready(out)\n"
         "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n"
     )
@@ -174,40 +199,73 @@ def main():
         print(json.dumps(big, indent=2))
         (RESULTS / f"render_speed_1080p_{jax.devices()[0].platform}.json").write_text(json.dumps(big, indent=2))
         return
-    image, depth = scene_720p()
     eye = vrr.preset("lasik-post")
-    results = {"machine": machine(), "frame": "1280x720 RGB, Middlebury motorcycle, focus 0.6 m, lasik-post eye"}
-    variants = {"all occlusion fixes": {}, "no hidden fill": {"fill_hidden": False},
+    results = {"machine": machine(), "frame": "1280x720 RGB, focus 0.6 m, lasik-post eye, histogram PSFs (1e6 rays)"}
+    scenes = {"ramp": (ramp_720p(), {"layer_spacing_D": 0.2, "exact_depths": False}),
+              "motorcycle": (scene_720p(), {"max_layers": 11})}
+    variants = {"all occlusion fixes": {}, "all fixes, whole-frame layers (no crops)": {"crop_layers": False},
+                "no hidden fill": {"fill_hidden": False},
                 "naive (no fixes)": {"fill_hidden": False, "normalize": False, "soft_layers": False}}
-    for name, options in variants.items():
-        fn = lambda: render_layers(image, depth, eye, fov_deg=FOV_DEG, focus_m=FOCUS_M, max_layers=11,  # noqa: E731
-                                   on_clip="ignore", **options)[0]
-        t = best_of(fn)
-        results[f"vrr_jax {name} s"] = t
-        print(name, t)
-    _, info = render_layers(image, depth, eye, fov_deg=FOV_DEG, focus_m=FOCUS_M, max_layers=11, on_clip="ignore")
-    results["layers"] = int(len(info.used_layers))
-    results["psf_size"] = int(info.psfs.psfs.shape[-1])
-    psfs = np.asarray(info.psfs.psfs, dtype=np.float64)
-    layer_v = info.plan.vergence_D[info.used_layers]
-    t0 = time.perf_counter()
-    scipy_out = scipy_render(image, depth, psfs, layer_v, info.plan.spacing_D)
-    results["scipy s"] = time.perf_counter() - t0
-    exact = np.asarray(render_layers(image, depth, eye, fov_deg=FOV_DEG, focus_m=FOCUS_M, max_layers=11,
-                                     on_clip="ignore", fill_downsample=1)[0])
-    results["max |scipy - vrr_jax (fill at full resolution)| (same-algorithm check)"] = float(
-        np.abs(scipy_out - exact)[40:-40, 40:-40].max())
-    results["speed-up vs scipy (all fixes)"] = results["scipy s"] / results["vrr_jax all occlusion fixes s"]
-    t_fft = best_of(lambda: _fft_floor(len(layer_v), image.shape[:2], psfs.shape[-1]))
+    for scene, ((image, depth), layer_options) in scenes.items():
+        base = RenderSettings(**layer_options).replace_flat(on_clip="ignore")
+        for name, options in variants.items():
+            fn = lambda: render_layers(image, depth, eye, fov_deg=FOV_DEG, focus_m=FOCUS_M,  # noqa: E731
+                                       settings=base.replace(**options))[0]
+            results[f"{scene}: vrr_jax {name} s"] = best_of(fn)
+            print(scene, name, results[f"{scene}: vrr_jax {name} s"])
+        out, info = render_layers(image, depth, eye, fov_deg=FOV_DEG, focus_m=FOCUS_M, settings=base)
+        crops = layer_crops(plan_render(depth, fov_deg=FOV_DEG, width_px=1280, pupil_diameter_mm=eye.pupil_diameter_mm,
+                                        focus_m=FOCUS_M, settings=base), int(info.psfs.psfs.shape[-1]), base)
+        results[f"{scene}: layers"] = int(len(info.used_layers))
+        results[f"{scene}: psf_size"] = int(info.psfs.psfs.shape[-1])
+        results[f"{scene}: layer windows / frame area (FFT work; 11 without crops)"] = crops.area_fraction((720, 1280))
+        psfs = np.asarray(info.psfs.psfs, dtype=np.float64)
+        layer_v = info.plan.vergence_D[info.used_layers]
+        below, above = info.plan.gaps_D()
+        gaps = np.stack([below, above], -1)[info.used_layers]
+        t0 = time.perf_counter()
+        scipy_out = scipy_render(image, depth, psfs, layer_v, gaps)
+        results[f"{scene}: scipy same algorithm s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        scipy_plain(image, depth, psfs, layer_v, gaps)
+        results[f"{scene}: scipy plain hard layers s"] = time.perf_counter() - t0
+        exact = np.asarray(render_layers(image, depth, eye, fov_deg=FOV_DEG, focus_m=FOCUS_M,
+                                         settings=base.replace(fill_downsample=1))[0])
+        results[f"{scene}: max |scipy - vrr_jax (fill at full resolution)| (same-algorithm check)"] = float(
+            np.abs(scipy_out - exact)[40:-40, 40:-40].max())
+        fixes = results[f"{scene}: vrr_jax all occlusion fixes s"]
+        results[f"{scene}: speed-up vs scipy same algorithm"] = results[f"{scene}: scipy same algorithm s"] / fixes
+        results[f"{scene}: speed-up vs scipy plain hard layers"] = results[f"{scene}: scipy plain hard layers s"] / fixes
+    image, depth = scenes["motorcycle"][0]
+    psfs = np.asarray(info.psfs.psfs)
+    t_fft = best_of(lambda: _fft_floor(11, image.shape[:2], psfs.shape[-1]))
     results["FFT floor: 11 layers x 5 channels forward+inverse rfft2 s"] = t_fft
     results["peak RSS this process MB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    results["4K (3840x2160) in 2-layer chunks: peak RSS MB"] = peak_rss_4k()
-    big = case_1080p_33_layers()
-    results.update({f"1080p 33 layers: {k}": big[k] for k in ("forward s", "forward + gradient s", "layers")})
+    results["4K (3840x2160), default layer chunks: peak RSS MB"] = peak_rss_4k()
     print(json.dumps(results, indent=2))
     (RESULTS / "render_speed.json").write_text(json.dumps(results, indent=2))
     rows = "\n".join(f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in results.items())
     (RESULTS / "render_speed.md").write_text(f"| quantity | value |\n|---|---|\n{rows}\n")
+    chart(results, list(scenes), list(variants))
+
+
+def chart(results, scenes, variants):
+    """Wall time per method and scene (log scale), SciPy baselines beside vrr_jax's variants."""
+    from vrr_jax.charts import new_figure, save_figure
+
+    labels = [f"vrr_jax {v}" for v in variants] + ["scipy same algorithm", "scipy plain hard layers"]
+    fig, ax = new_figure(figsize=(8, 4.2), constrained_layout=True)
+    width = 0.8 / len(scenes)
+    for i, scene in enumerate(scenes):
+        times = [results[f"{scene}: {label} s"] for label in labels]
+        ax.barh(np.arange(len(labels)) + i * width, times, height=width, label=f"{scene} "
+                f"({results[f'{scene}: layers']} layers)")
+    ax.set_yticks(np.arange(len(labels)) + 0.4 - width / 2, labels, fontsize=8)
+    ax.set_xscale("log")
+    ax.axvline(0.25, color="k", ls="--", lw=0.8, label="target 0.25 s")
+    ax.set_xlabel("seconds per 1280x720 frame (2 CPU cores)")
+    ax.legend(fontsize=8)
+    save_figure(fig, RESULTS / "render_speed.png")
 
 
 if __name__ == "__main__":

@@ -166,14 +166,21 @@ def main():
     if want("big"):
         # (h) timings: one loss + gradient; a 256 x 256 scene, 12 coefficients (j = 3..14), 1% noise
         big = make_scene((256, 256))
+        truth4 = draw_eyes(1, 4, 9)[0]
+        obs4 = observe(big, truth4, 0.01, 10)
         t0 = time.perf_counter()
         f4 = ImageFitter(*big[:2], fov_deg=big[2], focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=4, key=KEY,  # auto PSF size
                          border="keep", depth_edges="keep")
-        truth4 = draw_eyes(1, 4, 9)[0]
-        obs4 = observe(big, truth4, 0.01, 10)
         fit4 = f4.fit(obs4)
-        out["big_fit"] = {"size": "256x256", "coefficients": 12, "seconds_including_compilation": time.perf_counter() - t0,
-                          "rms_error_um": rms_error(fit4, truth4), "ambiguous": fit4.ambiguous}
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        again = f4.fit(obs4)
+        out["big_fit"] = {"size": "256x256", "coefficients": 12, "psf_method": f4.psf_method,
+                          "seconds_including_compilation": first,
+                          "seconds_compiled (a second photo of the same scene)": time.perf_counter() - t0,
+                          "rms_error_um": rms_error(fit4, truth4), "ambiguous": fit4.ambiguous,
+                          "zernike_um": fit4.zernike_um[3:].tolist(), "standard_error_um": fit4.standard_error_um.tolist()}
+        assert np.allclose(again.zernike_um, fit4.zernike_um)
         loss_grad = jax.jit(jax.value_and_grad(lambda t: fit4.neg_log_likelihood_at(t)))
         theta = jnp.asarray(fit4.theta, jnp.float32)
         jax.block_until_ready(loss_grad(theta))

@@ -43,8 +43,9 @@ def test_tighter_tolerance_costs_more_and_the_prediction_bounds_the_error():
     tight = choose_settings(eye, depth, tolerance=0.004, exact_depths=False, **common)
     exact = choose_settings(eye, depth, tolerance=0.004, **common)
     assert exact.n_layers == 3 and exact.predicted_error["layers"] == 0.0
-    assert tight.n_layers > loose.n_layers and tight.n_rays >= loose.n_rays
-    assert tight.predicted_error["total"] <= 0.004 < loose.predicted_error["total"]
+    # the cheapest settings meeting each tolerance: a tighter one never costs less
+    assert tight.predicted_seconds >= loose.predicted_seconds and tight.n_rays >= loose.n_rays
+    assert tight.predicted_error["total"] <= 0.004 and loose.predicted_error["total"] <= 0.02
     out, info = render_layers(image, depth, eye, psf_method="histogram", n_rays="auto", layer_spacing_D="auto",
                               tolerance=0.004, **kw)
     error = float(np.sqrt(np.mean((np.asarray(out) - reference) ** 2)) / (image.max() - image.min()))
@@ -58,3 +59,23 @@ def test_too_few_layers_warn():
     with pytest.warns(UserWarning, match="max_layers=2 widens the layer spacing"):
         render_layers(image, slanted, vrr.preset("lasik-post"), fov_deg=s.fov_deg, focus_m=6.0, max_layers=2,
                       n_rays=10_000, key=KEY, on_clip="ignore")
+
+
+def test_auto_spends_the_budget_where_it_is_cheapest():
+    """Rays are cheap (10⁴ stratified rays: 1.6e-4 of the contrast, ~0.1 ms a layer) and layers are
+    not, so the cost model gives the rays what they need and the layers the rest of the tolerance —
+    fewer layers than an equal three-way split of the budget — and still meets the tolerance."""
+    h, w = 360, 640
+    ramp = np.broadcast_to(1.0 / np.linspace(0.2, 2.5, w)[None, :], (h, w)).copy()
+    image = np.random.default_rng(0).uniform(0.0, 1.0, (h, w, 3))
+    eye = vrr.preset("lasik-post")
+    for tolerance in (0.005, 0.0005):
+        common = dict(fov_deg=w * 2.0 / 60, width_px=w, focus_m=1.5, image=image, psf_method="histogram",
+                      exact_depths=False, tolerance=tolerance, max_layers=64)
+        split = choose_settings(eye, ramp, **common)
+        thirds = choose_settings(eye, ramp, n_rays=split.n_rays, **common)  # rays given: the equal split of old
+        assert any(r.startswith("split:") for r in split.reasons)
+        assert not any(r.startswith("split:") for r in thirds.reasons)
+        assert split.n_layers < thirds.n_layers
+        assert thirds.predicted_error["total"] < split.predicted_error["total"] <= tolerance
+        assert split.predicted_error["layers"] > tolerance / np.sqrt(3)

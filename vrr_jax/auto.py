@@ -22,6 +22,16 @@ The tolerance is an RMS error of the rendered linear image, relative to the imag
 ``k_rays`` and ``k_layers`` are the largest ratios measured by ``experiments/pareto.py`` (render
 stage: the room's textures on a 0.4–6 m depth ramp, 2′ pixels, lasik-post eye); the chart shows
 where the auto choices land against that stage's Pareto front.
+
+**Cost.** When both rays and layers are ``AUTO`` they share what the diffraction estimate leaves of
+the budget (in quadrature) in the proportion that is cheapest to render: for each candidate
+spacing (geometric steps of 2^(1/4) from θ/4p), the rays that fill the rest of the budget, and the
+predicted time ``T_RAY·n_rays·n_layers`` (the PSF scatter) ``+ T_WINDOW_PX·(C+2)·Σ_k A_k`` (the
+layer FFTs and compositing on each layer's window ``A_k``, :mod:`vrr_jax.crops`, estimated on a 4×
+coarser depth map) ``+ T_LAYER·n_layers``; the cheapest candidate wins. With layer crops a layer
+costs its content, not a frame, so a ramp's extra layers are nearly free while a scattered scene's
+are not — the split follows the scene. The constants are the 2-core CPU's, measured by
+``experiments/bench_render_speed.py`` (BENCHMARKS, issue 13); only their ratios matter.
 """
 
 from __future__ import annotations
@@ -48,6 +58,12 @@ log = logging.getLogger(__name__)
 K_RAYS = 0.16  # RMS render error × n_rays^(3/4) / contrast (stratified histogram PSFs), experiments/pareto.py
 K_LAYERS = 3.0e-4  # RMS render error / contrast per (blur-diameter step in pixels)^(3/2), soft layers
 MIN_RAYS, MAX_RAYS = 10_000, 4_000_000
+# Render cost model (seconds, 2-core CPU; experiments/bench_render_speed.py): the histogram scatter per
+# ray and layer, the FFTs + compositing per window pixel and channel, and a fixed cost per layer.
+T_RAY = 7.7e-9
+T_WINDOW_PX = 1.3e-8
+T_LAYER = 2e-3
+SPACING_STEP = 2 ** 0.25
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +79,7 @@ class AutoChoice:
     predicted_error: dict
     reasons: tuple[str, ...]
     settings: RenderSettings = dataclasses.field(repr=False, default=None)
+    predicted_seconds: float | None = None  # the cost model's render time (2-core CPU), when it chose the split
 
     def as_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "settings"}
@@ -136,27 +153,110 @@ def choose_settings(eye: Eye, depth_m, *, fov_deg: float, width_px: int, focus_m
     stage = _Stage(eye, vergence_D(depth_m), units.pixel_arcmin(fov_deg, width_px), c,
                    c * settings.tolerance / math.sqrt(3.0))
     reasons, predicted = [], {}
-    spacing, n_layers = _choose_layers(stage, settings, reasons, predicted)
     method = _choose_psf_method(stage, settings.psf.method, focus_m, differentiable,
                                 jax.random.key(0) if key is None else key, luminance, reasons, predicted)
-    chosen_rays = _choose_rays(stage, method, settings.psf.n_rays, reasons, predicted)
+    n_channels = int(np.asarray(image).shape[-1]) if image is not None and np.ndim(image) == 3 else 3
+    spacing_wanted, seconds = _cheapest_split(stage, settings, method, focus_m, n_channels, predicted, reasons)
+    spacing, n_layers = _choose_layers(stage, settings, reasons, predicted, spacing_wanted)
+    rays_budget = None
+    if spacing_wanted is not None:  # the rays take what diffraction and the actual layers leave
+        spent = [v for k, v in predicted.items() if k in ("diffraction", "layers") and np.isfinite(v)]
+        rays_budget = math.sqrt(max((c * settings.tolerance) ** 2 - sum(v * v for v in spent), 1e-30))
+    chosen_rays = _choose_rays(stage, method, settings.psf.n_rays, reasons, predicted, rays_budget)
     known = [v for v in predicted.values() if np.isfinite(v)]
     predicted["total"] = float(math.sqrt(sum(v * v for v in known)))
     chosen = settings.replace_flat(psf_method=method, n_rays=chosen_rays, layer_spacing_D=float(spacing))
     choice = AutoChoice(method, chosen_rays, float(spacing), int(n_layers), float(settings.tolerance),
-                        {k: float(v) / c for k, v in predicted.items()}, tuple(reasons), chosen)  # relative, as tolerance
+                        {k: float(v) / c for k, v in predicted.items()}, tuple(reasons), chosen,  # relative, as tolerance
+                        seconds)
     log.info("auto settings: %s; predicted error %.4g", "; ".join(reasons), predicted["total"])
     return choice
 
 
-def _choose_layers(stage: _Stage, settings: RenderSettings, reasons: list, predicted: dict) -> tuple[float, int]:
-    """Layers: the render's own plan (plan_layers) at the spacing whose predicted error fits the budget."""
+def _layer_error(stage: _Stage, spacing_D: float) -> float:
+    """Predicted RMS layering error (absolute) of uniform soft layers at ``spacing_D``."""
+    return stage.contrast * K_LAYERS * (spacing_D * stage.pupil_m / stage.pixel_rad) ** 1.5
+
+
+def _rays_for(stage: _Stage, budget: float) -> int | None:
+    """The fewest rays whose sampling error fits ``budget`` (None: not even MAX_RAYS do)."""
+    if budget <= 0:
+        return None
+    n = int(min(MAX_RAYS, max(MIN_RAYS, math.ceil((stage.contrast * K_RAYS / budget) ** (4 / 3)))))
+    return n if stage.contrast * K_RAYS * n ** -0.75 <= budget * (1 + 1e-9) else None
+
+
+def _window_area_px(stage: _Stage, spacing_D: float, settings: RenderSettings, psf_size: int) -> tuple[int, float]:
+    """(layers, Σ window areas in pixels) of the render's plan at ``spacing_D``, estimated on a 4×
+    coarser vergence map (support boxes scaled back, padded by 2 PSF radii, clipped to the frame)."""
+    from .crops import support_boxes
+
+    f = 4
+    v = stage.vergence[::f, ::f]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plan = plan_layers(v, spacing_D=spacing_D, max_layers=settings.max_layers, exact_depths=settings.exact_depths)
+    lo, hi, t = plan.weights(v, True)
+    boxes = support_boxes(lo, hi, t, plan.n_layers, settings.soft_layers)
+    boxes = boxes[boxes[:, 1] > boxes[:, 0]]
+    h, w = stage.vergence.shape
+    pad = psf_size // 2
+    if not settings.crop_layers:
+        return len(boxes), float(len(boxes) * h * w)
+    rows = np.minimum(boxes[:, 1] * f + 2 * pad, h) - np.maximum(boxes[:, 0] * f - 2 * pad, 0)
+    cols = np.minimum(boxes[:, 3] * f + 2 * pad, w) - np.maximum(boxes[:, 2] * f - 2 * pad, 0)
+    return len(boxes), float(np.sum(rows * cols))
+
+
+def _cheapest_split(stage: _Stage, settings: RenderSettings, method: str, focus_m: float, n_channels: int,
+                    predicted: dict, reasons: list) -> tuple[float | None, float | None]:
+    """With rays and layers both ``AUTO``: the layer spacing of the cheapest (rays, layers) pair whose
+    predicted errors, with the diffraction estimate, fit the tolerance (module docstring: Cost), and
+    its predicted seconds. ``(None, None)`` when the split is not the auto mode's to make (the equal
+    thirds of the budget then apply)."""
+    if settings.layer_spacing_D is not AUTO or (method != "wave" and settings.psf.n_rays is not AUTO):
+        return None, None
+    from .psf import psf_grid_size
+
+    total = stage.contrast * settings.tolerance
+    diffraction = predicted.get("diffraction", 0.0)
+    left = total**2 - (diffraction if np.isfinite(diffraction) else 0.0) ** 2
+    theta_over_p = default_spacing_D(stage.eye.pupil_diameter_mm)
+    v_range = float(np.ptp(stage.vergence))
+    defocus = 1.0 / focus_m - np.array([stage.vergence.min(), stage.vergence.max()])
+    psf_size = psf_grid_size(stage.eye, defocus, pixel_arcmin=stage.pixel_arcmin)
+    best = None
+    spacing = 0.25 * theta_over_p
+    while True:
+        error = _layer_error(stage, spacing)
+        rest = left - error**2
+        rays = 0 if method == "wave" else _rays_for(stage, math.sqrt(rest) if rest > 0 else 0.0)
+        if rest > 0 and rays is not None:
+            n_layers, area = _window_area_px(stage, spacing, settings, psf_size)
+            cost = T_RAY * rays * n_layers + T_WINDOW_PX * (n_channels + 2) * area + T_LAYER * n_layers
+            if best is None or cost < best[0]:
+                best = (cost, spacing, rays, n_layers)
+        if spacing > v_range or spacing > 64 * theta_over_p:
+            break
+        spacing *= SPACING_STEP
+    if best is None:
+        return None, None
+    cost, spacing, rays, n_layers = best
+    reasons.append(f"split: {n_layers} layers at {spacing:.3f} D" + ("" if method == "wave" else f", {rays} rays")
+                   + f" is the cheapest meeting the tolerance (predicted {cost * 1e3:.0f} ms on 2 CPU cores)")
+    return spacing, cost
+
+
+def _choose_layers(stage: _Stage, settings: RenderSettings, reasons: list, predicted: dict,
+                   wanted: float | None = None) -> tuple[float, int]:
+    """Layers: the render's own plan (plan_layers) at the spacing whose predicted error fits the budget
+    (``wanted``: the cost model's spacing, :func:`_cheapest_split`)."""
     c, given = stage.contrast, settings.layer_spacing_D
     theta_over_p = default_spacing_D(stage.eye.pupil_diameter_mm)
-    if given is AUTO:
+    if wanted is None and given is AUTO:
         wanted = stage.pixel_rad / stage.pupil_m * (stage.budget / (c * K_LAYERS)) ** (2 / 3)
         wanted = max(wanted, 0.25 * theta_over_p)  # no finer than a quarter of θ/p
-    else:
+    elif wanted is None:
         wanted = float(given) if given is not None else theta_over_p
     with warnings.catch_warnings():  # the render itself warns about a widened spacing it is given
         warnings.simplefilter("ignore")
@@ -197,14 +297,17 @@ def _choose_psf_method(stage: _Stage, given, focus_m: float, differentiable: boo
     return method
 
 
-def _choose_rays(stage: _Stage, method: str, given, reasons: list, predicted: dict) -> int | None:
-    """Rays: the fewest whose stratified-sampling noise ``C k_rays n^(−3/4)`` fits the budget."""
+def _choose_rays(stage: _Stage, method: str, given, reasons: list, predicted: dict,
+                 budget: float | None = None) -> int | None:
+    """Rays: the fewest whose stratified-sampling noise ``C k_rays n^(−3/4)`` fits ``budget`` (default
+    a third of the tolerance, in quadrature)."""
     c = stage.contrast
     if method == "wave":
         predicted["rays"] = 0.0
         return None
     if given is AUTO:
-        chosen = int(min(MAX_RAYS, max(MIN_RAYS, math.ceil((c * K_RAYS / stage.budget) ** (4 / 3)))))
+        budget = stage.budget if budget is None else budget
+        chosen = int(min(MAX_RAYS, max(MIN_RAYS, math.ceil((c * K_RAYS / budget) ** (4 / 3)))))
         reasons.append(f"rays: {chosen}")
         predicted["rays"] = c * K_RAYS * chosen ** -0.75
         return chosen

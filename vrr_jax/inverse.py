@@ -82,6 +82,7 @@ import warnings
 from pathlib import Path
 
 import jax
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
@@ -100,8 +101,49 @@ from .zernike import n_modes, nm_from_osa
 __all__ = ["ImageFit", "FitData", "ImageFitter", "fit_image", "FIT_FORMAT", "twin_coefficients", "meridian_flip_coefficients", "fourier_shift"]
 
 
+class _FactoredState(eqx.Module):
+    r: jax.Array  # R of J = QR at the last accepted point [P, P]
+    qt_residual: jax.Array  # Qᵀ r there [P]
+
+
+class _FactoredDampedNewton(optx.AbstractDescent):
+    """optimistix's damped Newton (Levenberg–Marquardt) descent with the Jacobian materialised and
+    QR-factored once per accepted point.
+
+    The LM step solves ``min ‖J δ − r‖² + λ‖δ‖²``, i.e. ``[J; √λ I] δ = [r; 0]``. optimistix's
+    :class:`~optimistix.DampedNewtonDescent` re-materialises ``J`` from the linearisation (P
+    Jacobian–vector products through the renderer) for every trial ``λ``, rejected steps included;
+    with ``J = QR`` the same least-squares problem is ``[R; √λ I] δ = [Qᵀr; 0]`` (``‖Jδ − r‖²``
+    differs from ``‖Rδ − Qᵀr‖²`` by a constant), a 2P×P solve. Same iterates to rounding; a
+    rejected step now costs one forward render instead of a Jacobian (measured in BENCHMARKS).
+    Residuals and parameters are 1-D arrays.
+    """
+
+    def init(self, y, f_info_struct):
+        p = y.size
+        return _FactoredState(jnp.zeros((p, p), y.dtype), jnp.zeros(p, y.dtype))
+
+    def query(self, y, f_info, state):
+        del y, state
+        q, r = jnp.linalg.qr(f_info.jac.as_matrix(), mode="reduced")
+        return _FactoredState(r, q.T @ f_info.residual)
+
+    def step(self, step_size, state):
+        p = state.r.shape[0]
+        dtype = state.r.dtype
+        # optimistix's λ = 1/step_size (a vanishing step size: no move), capped so √λ² stays finite in float32.
+        lm_param = jnp.where(step_size > jnp.finfo(dtype).eps, 1.0 / jnp.maximum(step_size, jnp.finfo(dtype).eps), 1e30)
+        lm_param = jnp.minimum(lm_param, 1e30)
+        a = jnp.concatenate([state.r, jnp.sqrt(lm_param) * jnp.eye(p, dtype=dtype)])
+        b = jnp.concatenate([state.qt_residual, jnp.zeros(p, dtype)])
+        q2, r2 = jnp.linalg.qr(a, mode="reduced")
+        delta = jax.scipy.linalg.solve_triangular(r2, q2.T @ b, lower=False)
+        return -delta, optx.RESULTS.successful
+
+
 class _LevenbergMarquardt(optx.LevenbergMarquardt):
-    """Levenberg–Marquardt that also stops when ``stall_steps`` steps in a row are rejected.
+    """Levenberg–Marquardt (optimistix's, with the Jacobian factored once per accepted point:
+    :class:`_FactoredDampedNewton`) that also stops when ``stall_steps`` steps in a row are rejected.
 
     In float32 the loss of a 256² image carries ~1e-5 relative rounding noise (the sum of 10⁵
     squared residuals), about ΔNLL ≈ 0.5 at 1% noise: once the minimum is reached to that precision,
@@ -113,6 +155,11 @@ class _LevenbergMarquardt(optx.LevenbergMarquardt):
     """
 
     stall_steps: int = 4
+
+    def __init__(self, rtol: float, atol: float, norm=optx.max_norm, stall_steps: int = 4):
+        super().__init__(rtol=rtol, atol=atol, norm=norm)
+        self.descent = _FactoredDampedNewton()
+        self.stall_steps = stall_steps
 
     def terminate(self, fn, y, args, options, state, tags):
         done, result = super().terminate(fn, y, args, options, state, tags)

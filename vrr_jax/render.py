@@ -11,13 +11,18 @@ Pipeline (Barsky et al. 2003/2005, with the occlusion fixes measured in
    (:mod:`vrr_jax.psf`: the image shows the world as this person sees it).
 3. **Blur.** Each layer's premultiplied colour ``α_k L_k``, coverage ``α_k`` and cumulative
    coverage ``S_k = Σ_{j farther or equal} α_j`` are convolved with ``h_k`` by ``jnp.fft.rfft2``
-   on a zero-padded grid (no wrap-around).
+   on a zero-padded grid (no wrap-around) — on the layer's own window, its support padded by the
+   PSF's reach, in a few shared size classes (:mod:`vrr_jax.crops`; ``crop_layers=False``: the
+   whole frame, the same numbers to float32 rounding).
 4. **Composite far → near.** With ``normalize`` (Ikoma et al. 2021, after Hasinoff & Kutulakos):
    ``Ĩ_k = h_k*(α_k L_k) / h_k*S_k``, ``ᾱ_k = h_k*α_k / h_k*S_k``; else ``Ĩ_k = h_k*(α_k L_k)``,
-   ``ᾱ_k = h_k*α_k``. Then ``acc ← Ĩ_k + (1 − ᾱ_k) acc``. With ``fill_hidden``, before layer k
-   is laid on, the part of ``acc`` not yet covered — exactly the pixels whose content is nearer,
-   i.e. the background hidden behind layers ``≥ k`` — is filled by pull-push from what is
-   covered, so a blurred near edge reveals a plausible background instead of black.
+   ``ᾱ_k = h_k*α_k``. Then ``acc ← Ĩ_k + (1 − ᾱ_k) acc`` (on the layer's window: outside it
+   ``Ĩ_k = ᾱ_k = 0``). With ``fill_hidden``, before layer k is laid on, the part of ``acc`` not
+   yet covered — exactly the pixels whose content is nearer, i.e. the background hidden behind
+   layers ``≥ k`` — is filled by pull-push from what is covered, so a blurred near edge reveals a
+   plausible background instead of black. After that fill ``acc`` covers every pixel (its alpha
+   is 1) and ``ᾱ + (1 − ᾱ)·1 = 1`` keeps it so, so the fill has work only before the second
+   layer and runs there once.
 
 ``image`` is linear light ``[H, W, C]``; ``depth_m`` is ``[H, W]`` metres (``inf`` allowed); the
 horizontal field of view ``fov_deg`` fixes square pixels of ``pixel_arcmin = 60 fov_deg / W``.
@@ -36,41 +41,19 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
+from .crops import LayerCrops, fast_fft_size, fft_shape, full_frame_crops, plan_crops, support_boxes
 from .eye import Eye
 from .layers import LayerPlan, default_spacing_D, plan_layers, pull_push_fill, vergence_D
 from .psf import PSFStack, psf_stack
 from .settings import AUTO, MAX_LAYERS, RenderSettings
 from .units import pixel_arcmin
 
-__all__ = ["render", "render_layers", "render_planned", "plan_render", "check_scene", "LayerSetup", "RenderInfo", "fast_fft_size",
-           "fft_shape", "layer_bytes", "default_layer_chunk", "MAX_LAYERS", "LAYER_MEMORY_BUDGET_BYTES"]
+__all__ = ["render", "render_layers", "render_planned", "plan_render", "check_scene", "LayerSetup", "RenderInfo",
+           "layer_crops", "fast_fft_size", "fft_shape", "layer_bytes", "default_layer_chunk", "MAX_LAYERS", "LAYER_MEMORY_BUDGET_BYTES"]
 
 _EPS = 1e-6
 # Working memory one compiled layer chunk may use by default (the chunk size is chosen to fit it).
 LAYER_MEMORY_BUDGET_BYTES = 1 << 30
-
-
-def fast_fft_size(n: int) -> int:
-    """Smallest 2·3·5-smooth integer ≥ n (FFT-friendly)."""
-    best = None
-    p2 = 1
-    while p2 < 2 * n:
-        p3 = p2
-        while p3 < 2 * n:
-            p5 = p3
-            while p5 < n:
-                p5 *= 5
-            best = p5 if best is None or p5 < best else best
-            p3 *= 3
-        p2 *= 2
-    return best
-
-
-def fft_shape(h: int, w: int, psf_size: int) -> tuple[int, int]:
-    """The FFT buffer of a layer blur: the frame plus the kernel radius (no wrap-around), and at least
-    the whole kernel (which may be larger than the frame), each 2·3·5-smooth."""
-    pad = psf_size // 2
-    return fast_fft_size(max(h + pad, psf_size)), fast_fft_size(max(w + pad, psf_size))
 
 
 def layer_bytes(h: int, w: int, c: int, psf_size: int, itemsize: int = 4) -> int:
@@ -113,46 +96,81 @@ def _layer_masks(vergence, v_k, below, above, soft: bool):
     return cumulative * (vergence >= v_k - 0.5 * below).astype(vergence.dtype), cumulative
 
 
-@partial(jax.jit, static_argnames=("soft", "normalize", "fill_hidden", "fill_downsample", "fill_levels"))
-def _composite(acc, image, vergence, layer_vergence, layer_gaps, psfs, *, soft, normalize, fill_hidden,
-               fill_downsample, fill_levels):
+def _composite_step(acc_c, acc_a, layer, c: int, normalize: bool):
+    """``acc ← Ĩ + (1 − ᾱ) acc`` for one blurred layer (colour-first ``[C, h, w]`` windows)."""
+    color, a = layer[:c], layer[c]
+    if normalize:
+        s = layer[c + 1]
+        inv = jnp.where(s > _EPS, 1.0 / jnp.where(s > _EPS, s, 1.0), 0.0)
+        color, a = color * inv[None], a * inv
+    a = jnp.clip(a, 0.0, 1.0)
+    return jnp.maximum(color, 0.0) + (1.0 - a)[None] * acc_c, a + (1.0 - a) * acc_a
+
+
+@partial(jax.jit, static_argnames=("classes", "shapes", "soft", "normalize", "fill_before", "fill_downsample",
+                                   "fill_levels"))
+def _composite(acc, image, vergence, layer_vergence, layer_gaps, psfs, starts, valid, *, classes, shapes, soft,
+               normalize, fill_before, fill_downsample, fill_levels):
     """Blur and composite the given layers (far → near) over ``acc`` = (colour [H,W,C], alpha [H,W]).
 
-    ``layer_gaps`` [L, 2]: each layer's gaps to its farther and nearer neighbour (D)."""
-    h, w, c = image.shape
+    ``layer_gaps`` [L, 2]: each layer's gaps to its farther and nearer neighbour (D); ``starts`` [L, 2]
+    and ``valid`` [L, 4]: each layer's window (:class:`vrr_jax.crops.LayerCrops`, whose ``classes``
+    and ``shapes`` are static); ``fill_before``: the index of the layer the hidden-background fill
+    runs before (None: no fill in this call)."""
+    c = image.shape[-1]
     size = psfs.shape[-1]
     pad = size // 2
-    # The image sits at the origin of the FFT buffer; zero padding of at least the kernel radius after
-    # it keeps the circular convolution from wrapping around, and the buffer holds the whole kernel
-    # (which may be larger than the image: a one-row image, a wide blur on a small frame).
-    fh, fw = fft_shape(h, w, size)
-    kernels = jnp.zeros((psfs.shape[0], fh, fw), psfs.dtype).at[:, :size, :size].set(psfs)
-    kernels = jnp.fft.rfft2(jnp.roll(kernels, (-pad, -pad), axis=(1, 2)))
     image_c = jnp.moveaxis(image, -1, 0)
 
-    # 1. Blur every layer of the run at once (one batched FFT: the blurred layers do not depend on acc).
-    alpha, cumulative = jax.vmap(lambda v, g: _layer_masks(vergence, v, g[0], g[1], soft))(layer_vergence, layer_gaps)
-    channels = [alpha[:, None] * image_c[None], alpha[:, None]]
-    if normalize:
-        channels.append(cumulative[:, None])
-    stack = jnp.concatenate(channels, axis=1)  # [L, ch, H, W]
-    blurred = jnp.fft.irfft2(jnp.fft.rfft2(stack, s=(fh, fw)) * kernels[:, None], s=(fh, fw))[..., :h, :w]
-
-    # 2. Composite far → near (with the hidden-background fill before each layer).
-    def step(carry, layer):
-        acc_c, acc_a = carry
-        if fill_hidden:
-            acc_c, acc_a = _fill(acc_c, acc_a, fill_downsample, fill_levels)
-        color, a = layer[:c], layer[c]
+    # 1. Blur each size class's layers at once on their windows (one batched FFT per class; the
+    #    blurred layers do not depend on acc). A window of h × w pixels is read as the corner of its
+    #    FFT buffer, zero past h × w (so the circular convolution cannot wrap around); the frame is
+    #    zero-padded once so every buffer-sized read stays inside it.
+    ffts = {shape: fft_shape(*shape, size) for shape in shapes}
+    extra_h = max((fh - wh for (wh, _), (fh, _) in ffts.items()), default=0)
+    extra_w = max((fw - ww for (_, ww), (_, fw) in ffts.items()), default=0)
+    image_p = jnp.pad(image_c, ((0, 0), (0, extra_h), (0, extra_w)))
+    vergence_p = jnp.pad(vergence, ((0, extra_h), (0, extra_w)))
+    blurred = [None] * psfs.shape[0]
+    for members, (wh, ww) in zip(classes, shapes):
+        idx = np.asarray(members)
+        fh, fw = ffts[(wh, ww)]
+        kernels = jnp.zeros((idx.size, fh, fw), psfs.dtype).at[:, :size, :size].set(psfs[idx])
+        kernels = jnp.fft.rfft2(jnp.roll(kernels, (-pad, -pad), axis=(1, 2)))
+        st = starts[idx]
+        img_w = jax.vmap(lambda o: jax.lax.dynamic_slice(image_p, (jnp.zeros_like(o[0]), o[0], o[1]), (c, fh, fw)))(st)
+        v_w = jax.vmap(lambda o: jax.lax.dynamic_slice(vergence_p, (o[0], o[1]), (fh, fw)))(st)
+        alpha, cumulative = jax.vmap(lambda v, v_k, g: _layer_masks(v, v_k, g[0], g[1], soft))(
+            v_w, layer_vergence[idx], layer_gaps[idx])
+        in_window = ((jnp.arange(fh) < wh)[:, None] & (jnp.arange(fw) < ww)[None, :]).astype(alpha.dtype)
+        alpha, cumulative = alpha * in_window, cumulative * in_window
+        channels = [alpha[:, None] * img_w, alpha[:, None]]
         if normalize:
-            s = layer[c + 1]
-            inv = jnp.where(s > _EPS, 1.0 / jnp.where(s > _EPS, s, 1.0), 0.0)
-            color, a = color * inv[None], a * inv
-        a = jnp.clip(a, 0.0, 1.0)
-        return (jnp.maximum(color, 0.0) + (1.0 - a)[None] * acc_c, a + (1.0 - a) * acc_a), None
+            channels.append(cumulative[:, None])
+        stack = jnp.concatenate(channels, axis=1)  # [n, ch, fh, fw]
+        out = jnp.fft.irfft2(jnp.fft.rfft2(stack) * kernels[:, None], s=(fh, fw))
+        for i, k in enumerate(members):
+            blurred[k] = out[i]
 
-    acc_c, acc_a = acc
-    (acc_c, acc_a), _ = jax.lax.scan(step, (jnp.moveaxis(acc_c, -1, 0), acc_a), blurred)  # colour-first inside
+    # 2. Composite far → near on each layer's window (elsewhere the layer leaves acc unchanged);
+    #    outside its output window a layer's blur is 0 (and its S there is incomplete): masked.
+    acc_c, acc_a = jnp.moveaxis(acc[0], -1, 0), acc[1]
+    shape_of = {k: shape for members, shape in zip(classes, shapes) for k in members}
+    for k in range(psfs.shape[0]):
+        if k == fill_before:
+            acc_c, acc_a = _fill(acc_c, acc_a, fill_downsample, fill_levels)
+        wh, ww = shape_of[k]
+        y0, x0 = starts[k, 0], starts[k, 1]
+        zero = jnp.zeros_like(y0)
+        box = valid[k]
+        rows, cols = jnp.arange(wh)[:, None], jnp.arange(ww)[None, :]
+        inside = (rows >= box[0]) & (rows < box[1]) & (cols >= box[2]) & (cols < box[3])
+        layer = jnp.where(inside[None], blurred[k][:, :wh, :ww], 0.0)
+        win_c = jax.lax.dynamic_slice(acc_c, (zero, y0, x0), (c, wh, ww))
+        win_a = jax.lax.dynamic_slice(acc_a, (y0, x0), (wh, ww))
+        win_c, win_a = _composite_step(win_c, win_a, layer, c, normalize)
+        acc_c = jax.lax.dynamic_update_slice(acc_c, win_c, (zero, y0, x0))
+        acc_a = jax.lax.dynamic_update_slice(acc_a, win_a, (y0, x0))
     return jnp.moveaxis(acc_c, 0, -1), acc_a
 
 
@@ -234,6 +252,17 @@ class LayerSetup:
     defocus_D: np.ndarray
     pixel_arcmin: float
     soft_layers: bool
+    support_px: np.ndarray  # [L, 4] each used layer's support box (row0, row1, col0, col1), vrr_jax.crops
+    frame_hw: tuple[int, int]
+
+
+def layer_crops(setup: LayerSetup, psf_size: int, settings: RenderSettings) -> LayerCrops:
+    """The windows the layers of ``setup`` are blurred on (:mod:`vrr_jax.crops`): each layer's
+    support padded by the PSF's reach in ``settings.size_classes`` shared shapes, or the whole frame
+    for every layer without ``settings.crop_layers``."""
+    if not settings.crop_layers:
+        return full_frame_crops(len(setup.used_layers), setup.frame_hw)
+    return plan_crops(setup.support_px, setup.frame_hw, psf_size, settings.size_classes)
 
 
 def plan_render(depth_m: ArrayLike, *, fov_deg: float, width_px: int, pupil_diameter_mm: float,
@@ -251,12 +280,17 @@ def plan_render(depth_m: ArrayLike, *, fov_deg: float, width_px: int, pupil_diam
     vergence = vergence_D(depth_m)  # checks NaN / non-positive depth
     spacing = default_spacing_D(pupil_diameter_mm) if s.layer_spacing_D is None else s.layer_spacing_D
     plan = plan_layers(vergence, spacing_D=spacing, max_layers=s.max_layers, exact_depths=s.exact_depths)
-    # Which layers does any pixel touch (weight above float32 rounding)?
-    lo, hi, t = plan.weights(vergence, s.soft_layers)
-    hits = np.bincount(lo[t < 1 - 1e-6], minlength=plan.n_layers) + np.bincount(hi[t > 1e-6], minlength=plan.n_layers)
+    # Which layers does any pixel touch (weight above float32 rounding), and where (their boxes)?
+    lo, hi, t = plan.weights(vergence, True)
+    if s.soft_layers:
+        hits = np.bincount(lo[t < 1 - 1e-6], minlength=plan.n_layers) + np.bincount(hi[t > 1e-6], minlength=plan.n_layers)
+    else:  # the nearest layer (LayerPlan.weights' hard rule)
+        hits = np.bincount(np.where(t >= 0.5, hi, lo).ravel(), minlength=plan.n_layers)
     used = np.flatnonzero(hits)
     layer_v = plan.vergence_D[used]
-    return LayerSetup(plan, used, layer_v, 1.0 / focus_m - layer_v, pixel_arcmin(fov_deg, width_px), s.soft_layers)
+    boxes = support_boxes(lo, hi, t, plan.n_layers, s.soft_layers)[used]
+    return LayerSetup(plan, used, layer_v, 1.0 / focus_m - layer_v, pixel_arcmin(fov_deg, width_px), s.soft_layers,
+                      boxes, tuple(int(n) for n in vergence.shape))
 
 
 def render_planned(image: Float[Array, "H W C"], vergence_D: Float[Array, "H W"], eye: Eye, setup: LayerSetup, *,
@@ -274,19 +308,29 @@ def render_planned(image: Float[Array, "H W C"], vergence_D: Float[Array, "H W"]
     vergence_j = jnp.asarray(vergence_D, dtype)
     acc = (jnp.zeros((h, w, c), dtype), jnp.zeros((h, w), dtype))
     n_used = len(setup.used_layers)
-    chunk = default_layer_chunk(h, w, c, int(stack.psfs.shape[-1]), n_used) if s.layer_chunk is None else s.layer_chunk
-    runs = [(a, min(a + chunk, n_used)) for a in range(0, n_used, chunk)]  # layers per compiled call
+    size = int(stack.psfs.shape[-1])
+    crops = layer_crops(setup, size, s)
+    wh, ww = max(crops.shapes, key=lambda hw: hw[0] * hw[1], default=(h, w))
+    chunk = s.layer_chunk or default_layer_chunk(wh, ww, c, size, n_used)  # layers per compiled call
+    runs = [(a, min(a + chunk, n_used)) for a in range(0, n_used, chunk)]
     if progress:
         from tqdm.auto import tqdm
 
         runs = tqdm(runs, desc="layers", unit="chunk")
-    fill_levels = max(1, int(math.ceil(math.log2(max(2.0, stack.psfs.shape[-1] / s.fill_downsample)))) + 1)
+    fill_levels = max(1, int(math.ceil(math.log2(max(2.0, size / s.fill_downsample)))) + 1)
     below, above = setup.plan.gaps_D()
     gaps = np.stack([below, above], axis=-1)[setup.used_layers]
+    # The fill runs once, before the second layer: it covers every pixel the farthest layer left
+    # uncovered (acc's alpha becomes 1), and each layer then keeps alpha at 1 — a fill before any
+    # later layer would add nothing (module docstring).
+    fill_at = 1 if s.fill_hidden and n_used > 1 else None
     for a, b in runs:
+        part = crops.restricted(a, b)
         acc = _composite(acc, image_j, vergence_j, jnp.asarray(setup.layer_vergence_D[a:b], dtype),
-                         jnp.asarray(gaps[a:b], dtype), stack.psfs[a:b], soft=setup.soft_layers,
-                         normalize=s.normalize, fill_hidden=s.fill_hidden,
+                         jnp.asarray(gaps[a:b], dtype), stack.psfs[a:b], jnp.asarray(part.starts, jnp.int32),
+                         jnp.asarray(part.valid, jnp.int32), classes=part.classes, shapes=part.shapes,
+                         soft=setup.soft_layers, normalize=s.normalize,
+                         fill_before=fill_at - a if fill_at is not None and a <= fill_at < b else None,
                          fill_downsample=s.fill_downsample, fill_levels=fill_levels)
     return acc[0], stack
 

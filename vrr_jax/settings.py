@@ -282,9 +282,11 @@ class RenderSettings(_Base):
     spacing (None: θ/p, :func:`vrr_jax.layers.default_spacing_D`; ``AUTO``), at most
     ``max_layers``; ``exact_depths`` gives a scene with few distinct depths one layer at each;
     ``soft_layers`` (tent weights between layers), ``normalize`` and ``fill_hidden`` are the
-    occlusion fixes; ``fill_downsample`` the pull-push fill's working scale; ``layer_chunk``
-    layers per compiled call (None: chosen to bound memory); ``tolerance``: what ``AUTO`` fields
-    must meet (RMS error relative to the image contrast).
+    occlusion fixes; ``fill_downsample`` the pull-push fill's working scale; ``crop_layers``
+    blurs each layer on its support padded by the PSF's reach (:mod:`vrr_jax.crops`; off: the
+    whole frame, same image), in at most ``size_classes`` compiled shapes; ``layer_chunk`` layers
+    per compiled call (None: chosen to bound memory); ``tolerance``: what ``AUTO`` fields must
+    meet (RMS error relative to the image contrast).
     """
 
     psf: PSFSettings = dataclasses.field(default_factory=PSFSettings)
@@ -295,6 +297,8 @@ class RenderSettings(_Base):
     normalize: bool = True
     fill_hidden: bool = True
     fill_downsample: int = 4
+    crop_layers: bool = True
+    size_classes: int = 4
     layer_chunk: int | None = None
     tolerance: float = 0.005
 
@@ -304,9 +308,10 @@ class RenderSettings(_Base):
         if not self._auto("layer_spacing_D", True):
             self._number("layer_spacing_D", optional=True)
         self._int("max_layers", 1, optional=False)
-        for name in ("soft_layers", "exact_depths", "normalize", "fill_hidden"):
+        for name in ("soft_layers", "exact_depths", "normalize", "fill_hidden", "crop_layers"):
             self._flag(name)
         self._int("fill_downsample", 1, optional=False)
+        self._int("size_classes", 1, optional=False)
         self._int("layer_chunk", 1)
         self._number("tolerance")
 

@@ -1,0 +1,187 @@
+r"""Where each layer is blurred: its support's bounding box padded by its PSF's reach, snapped to a
+few shared FFT sizes (layer work proportional to its content, :mod:`vrr_jax.render` step 3).
+
+A layer ``k`` covers the pixels ``B_k`` (bounding box, rows × columns, of the pixels its mask can
+reach: vergence strictly inside its tent, hard layers inside their half gaps). With the PSF radius
+``r = size // 2`` (pixels):
+
+* **output window** ``W_k = B_k ⊕ r``: outside it the blurred colour and coverage of the layer are
+  exactly 0, so compositing leaves the accumulated image unchanged there — the layer is composited
+  on ``W_k`` only.
+* **input window** ``R_k = B_k ⊕ 2r`` (clipped to the frame): the colour and coverage vanish
+  outside ``B_k``, but the cumulative coverage ``S_k`` (this layer and everything farther) does
+  not; its blur on ``W_k`` needs ``S_k`` within ``r`` of ``W_k``. Past the frame edge the crop's
+  zero padding equals the full frame's.
+
+Each window is widened to a **size class** ``(h, w)`` from a ladder of 2·3·5-smooth FFT lengths
+``n ∈ {2^a, 5·2^(a−2), 3·2^(a−1)}`` (window ``n − r``, at most the frame), and the classes are
+merged greedily (the merge that adds the least FFT area first) down to ``max_classes``, so a
+render compiles a handful of batched FFT shapes however many layers it has, and nearby frames of a
+video keep their compiled shapes. The FFT buffer of a class is :func:`vrr_jax.render.fft_shape`
+of its window — the full frame's rule, so a layer that covers the frame costs what it did before.
+The window origin is placed inside the frame (``min(R_k start, frame − h)``), so it always
+contains ``R_k``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+__all__ = ["LayerCrops", "plan_crops", "full_frame_crops", "support_boxes", "fft_lengths", "fast_fft_size", "fft_shape"]
+
+
+def fast_fft_size(n: int) -> int:
+    """Smallest 2·3·5-smooth integer ≥ n (FFT-friendly)."""
+    best = None
+    p2 = 1
+    while p2 < 2 * n:
+        p3 = p2
+        while p3 < 2 * n:
+            p5 = p3
+            while p5 < n:
+                p5 *= 5
+            best = p5 if best is None or p5 < best else best
+            p3 *= 3
+        p2 *= 2
+    return best
+
+
+def fft_shape(h: int, w: int, psf_size: int) -> tuple[int, int]:
+    """The FFT buffer of a layer blur: the frame plus the kernel radius (no wrap-around), and at least
+    the whole kernel (which may be larger than the frame), each 2·3·5-smooth."""
+    pad = psf_size // 2
+    return fast_fft_size(max(h + pad, psf_size)), fast_fft_size(max(w + pad, psf_size))
+
+
+def fft_lengths(limit: int) -> np.ndarray:
+    """The ladder of FFT lengths ≤ ``limit``: 16, 20, 24, 32, 40, 48, 64, … (ratio ≤ 4/3)."""
+    out = []
+    p = 16
+    while p <= limit:
+        out += [v for v in (p, 5 * p // 4, 3 * p // 2) if v <= limit]
+        p *= 2
+    return np.asarray(sorted(set(out)), dtype=np.int64)
+
+
+def support_boxes(lo: np.ndarray, hi: np.ndarray, t: np.ndarray, n_layers: int, soft: bool) -> np.ndarray:
+    """``[n_layers, 4]`` bounding boxes ``(row0, row1, col0, col1)`` (half-open) of the pixels each layer's
+    mask touches, from the *soft* :meth:`vrr_jax.layers.LayerPlan.weights` (``lo``, ``hi``, ``t`` per
+    pixel). Soft layers: ``lo`` where ``t < 1``, ``hi`` where ``t > 0`` (a weight the renderer's
+    float32 could make non-zero instead is ≲ 1e-7). Hard layers (the nearer side from ``t ≥ 1/2``):
+    a pixel within 1e-4 of the midpoint counts for both sides, so float32 rounding cannot move a
+    whole pixel outside its layer's box. A layer no pixel touches gets the empty box ``(0, 0, 0, 0)``."""
+    h, w = t.shape
+    rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
+    cols = np.broadcast_to(np.arange(w)[None, :], (h, w))
+    sides = ((lo, t < 1.0), (hi, t > 0.0)) if soft else ((lo, t < 0.5 + 1e-4), (hi, t >= 0.5 - 1e-4))
+    row_hits = np.zeros((n_layers, h), bool)
+    col_hits = np.zeros((n_layers, w), bool)
+    for layer, touched in sides:
+        k = layer[touched]
+        row_hits |= np.bincount(k * h + rows[touched], minlength=n_layers * h).reshape(n_layers, h) > 0
+        col_hits |= np.bincount(k * w + cols[touched], minlength=n_layers * w).reshape(n_layers, w) > 0
+    boxes = np.zeros((n_layers, 4), np.int64)
+    for k in np.flatnonzero(row_hits.any(axis=1)):
+        r, c = np.flatnonzero(row_hits[k]), np.flatnonzero(col_hits[k])
+        boxes[k] = r[0], r[-1] + 1, c[0], c[-1] + 1
+    return boxes
+
+
+@dataclasses.dataclass(frozen=True)
+class LayerCrops:
+    """The windows of a render's layers (all NumPy / Python: static to the compiled render).
+
+    ``starts`` ``[L, 2]``: each window's origin (row, col) in the frame; ``valid`` ``[L, 4]``: its
+    output window ``W_k`` relative to that origin ``(row0, row1, col0, col1)``; ``classes``: the
+    layer indices of each size class, ``shapes``: each class's window ``(h, w)``.
+    """
+
+    starts: np.ndarray
+    valid: np.ndarray
+    classes: tuple[tuple[int, ...], ...]
+    shapes: tuple[tuple[int, int], ...]
+
+    def shape_of(self, k: int) -> tuple[int, int]:
+        for members, shape in zip(self.classes, self.shapes):
+            if k in members:
+                return shape
+        raise KeyError(k)
+
+    def restricted(self, a: int, b: int) -> "LayerCrops":
+        """The crops of layers ``a … b−1``, re-indexed from 0 (one compiled chunk of the render)."""
+        classes, shapes = [], []
+        for members, shape in zip(self.classes, self.shapes):
+            inside = tuple(k - a for k in members if a <= k < b)
+            if inside:
+                classes.append(inside)
+                shapes.append(shape)
+        return LayerCrops(self.starts[a:b], self.valid[a:b], tuple(classes), tuple(shapes))
+
+    def area_fraction(self, frame_hw: tuple[int, int]) -> float:
+        """Σ window areas / frame area: the FFT work relative to blurring every layer on the frame."""
+        h, w = frame_hw
+        return float(sum(len(m) * sh * sw for m, (sh, sw) in zip(self.classes, self.shapes)) / (h * w))
+
+
+def full_frame_crops(n_layers: int, frame_hw: tuple[int, int]) -> LayerCrops:
+    """Every layer blurred on the whole frame (``crop_layers=False``)."""
+    h, w = frame_hw
+    return LayerCrops(np.zeros((n_layers, 2), np.int64), np.tile(np.array([0, h, 0, w], np.int64), (n_layers, 1)),
+                      (tuple(range(n_layers)),) if n_layers else (), ((h, w),) if n_layers else ())
+
+
+def _class_length(extent: int, frame: int, pad: int, ladder: np.ndarray) -> int:
+    """The smallest ladder window (FFT length − pad) holding ``extent`` pixels, at most the frame."""
+    fits = ladder[ladder - pad >= extent]
+    return int(min(frame, fits[0] - pad)) if fits.size else int(frame)
+
+
+def plan_crops(boxes: np.ndarray, frame_hw: tuple[int, int], psf_size: int, max_classes: int = 4) -> LayerCrops:
+    """The windows of layers with support ``boxes`` (:func:`support_boxes`) for PSFs of ``psf_size``
+    pixels, in at most ``max_classes`` size classes (module docstring)."""
+    h, w = frame_hw
+    pad = psf_size // 2
+    n = len(boxes)
+    if n == 0:
+        return full_frame_crops(0, frame_hw)
+    ladder_h, ladder_w = fft_lengths(2 * (h + pad) + psf_size), fft_lengths(2 * (w + pad) + psf_size)
+    r0 = np.maximum(boxes[:, 0] - 2 * pad, 0)
+    r1 = np.minimum(boxes[:, 1] + 2 * pad, h)
+    c0 = np.maximum(boxes[:, 2] - 2 * pad, 0)
+    c1 = np.minimum(boxes[:, 3] + 2 * pad, w)
+    per_layer = [(_class_length(max(int(b - a), 1), h, pad, ladder_h), _class_length(max(int(d - c), 1), w, pad, ladder_w))
+                 for a, b, c, d in zip(r0, r1, c0, c1)]
+    groups: dict[tuple[int, int], list[int]] = {}
+    for k, shape in enumerate(per_layer):
+        groups.setdefault(shape, []).append(k)
+    classes = [(shape, members) for shape, members in groups.items()]
+
+    def cost(shape, count):
+        fh, fw = fft_shape(shape[0], shape[1], psf_size)
+        return count * fh * fw
+
+    while len(classes) > max_classes:  # merge the pair whose union adds the least FFT area
+        best = None
+        for i in range(len(classes)):
+            for j in range(i + 1, len(classes)):
+                (si, mi), (sj, mj) = classes[i], classes[j]
+                merged = (max(si[0], sj[0]), max(si[1], sj[1]))
+                extra = cost(merged, len(mi) + len(mj)) - cost(si, len(mi)) - cost(sj, len(mj))
+                if best is None or extra < best[0]:
+                    best = (extra, i, j, merged)
+        _, i, j, merged = best
+        members = sorted(classes[i][1] + classes[j][1])
+        classes = [c for t, c in enumerate(classes) if t not in (i, j)] + [(merged, members)]
+    starts = np.zeros((n, 2), np.int64)
+    valid = np.zeros((n, 4), np.int64)
+    for (sh, sw), members in classes:
+        for k in members:
+            y0, x0 = min(int(r0[k]), h - sh), min(int(c0[k]), w - sw)
+            starts[k] = y0, x0
+            empty = boxes[k, 1] <= boxes[k, 0]
+            valid[k] = (0, 0, 0, 0) if empty else (max(boxes[k, 0] - pad, 0) - y0, min(boxes[k, 1] + pad, h) - y0,
+                                                   max(boxes[k, 2] - pad, 0) - x0, min(boxes[k, 3] + pad, w) - x0)
+    classes.sort(key=lambda c: c[1][0])
+    return LayerCrops(starts, valid, tuple(tuple(m) for _, m in classes), tuple(s for s, _ in classes))
