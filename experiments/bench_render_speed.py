@@ -134,6 +134,7 @@ def best_of(fn, repeats=3):
 
 
 def peak_rss_4k() -> float:
+    """Peak resident memory (MB) of a fresh process rendering a 3840×2160 frame with the default chunks."""
     code = (
         "import resource, jax, numpy as np, vrr_jax as vrr\n"
         "from skimage.transform import resize\n"
@@ -142,7 +143,8 @@ def peak_rss_4k() -> float:
         "img = resize(img, (2160, 3840), order=1); d = resize(d, (2160, 3840), order=0)\n"
         "out = vrr.render(img, d, vrr.preset('lasik-post'), fov_deg=60.0, focus_m=0.6, max_layers=11, on_clip='ignore')\n"
         "jax.block_until_ready(out)\n"
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n"
+        # VmHWM: this process's own peak (ru_maxrss would carry the parent's peak across exec on Linux)
+        "print([int(l.split()[1]) for l in open('/proc/self/status') if l.startswith('VmHWM')][0] / 1024)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return float(out.stdout.strip().splitlines()[-1])
@@ -241,7 +243,7 @@ def main():
     t_fft = best_of(lambda: _fft_floor(11, image.shape[:2], psfs.shape[-1]))
     results["FFT floor: 11 layers x 5 channels forward+inverse rfft2 s"] = t_fft
     results["peak RSS this process MB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    results["4K (3840x2160), default layer chunks: peak RSS MB"] = peak_rss_4k()
+    results["4K (3840x2160), default layer chunks: peak RSS MB (own process)"] = peak_rss_4k()
     print(json.dumps(results, indent=2))
     (RESULTS / "render_speed.json").write_text(json.dumps(results, indent=2))
     rows = "\n".join(f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in results.items())

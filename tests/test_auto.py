@@ -64,18 +64,24 @@ def test_too_few_layers_warn():
 def test_auto_spends_the_budget_where_it_is_cheapest():
     """Rays are cheap (10⁴ stratified rays: 1.6e-4 of the contrast, ~0.1 ms a layer) and layers are
     not, so the cost model gives the rays what they need and the layers the rest of the tolerance —
-    fewer layers than an equal three-way split of the budget — and still meets the tolerance."""
+    fewer layers than an equal three-way split of the budget. With layer crops a ramp's layer costs
+    its stripe (without, a frame), so where the cost is flat auto buys finer layers with crops."""
     h, w = 360, 640
     ramp = np.broadcast_to(1.0 / np.linspace(0.2, 2.5, w)[None, :], (h, w)).copy()
     image = np.random.default_rng(0).uniform(0.0, 1.0, (h, w, 3))
     eye = vrr.preset("lasik-post")
-    for tolerance in (0.005, 0.0005):
-        common = dict(fov_deg=w * 2.0 / 60, width_px=w, focus_m=1.5, image=image, psf_method="histogram",
-                      exact_depths=False, tolerance=tolerance, max_layers=64)
-        split = choose_settings(eye, ramp, **common)
-        thirds = choose_settings(eye, ramp, n_rays=split.n_rays, **common)  # rays given: the equal split of old
-        assert any(r.startswith("split:") for r in split.reasons)
-        assert not any(r.startswith("split:") for r in thirds.reasons)
-        assert split.n_layers < thirds.n_layers
-        assert thirds.predicted_error["total"] < split.predicted_error["total"] <= tolerance
-        assert split.predicted_error["layers"] > tolerance / np.sqrt(3)
+
+    def choose(tolerance, **change):
+        return choose_settings(eye, ramp, fov_deg=w * 2.0 / 60, width_px=w, focus_m=1.5, image=image,
+                               psf_method="histogram", exact_depths=False, tolerance=tolerance, max_layers=64,
+                               **change)
+
+    tight = choose(0.0005)
+    thirds = choose(0.0005, n_rays=tight.n_rays)  # rays given: the budget is split in equal thirds
+    assert any(r.startswith("split:") for r in tight.reasons) and not any(r.startswith("split:") for r in thirds.reasons)
+    assert tight.n_layers < thirds.n_layers
+    assert thirds.predicted_error["total"] < tight.predicted_error["total"] <= 0.0005
+    cropped, whole = choose(0.005), choose(0.005, crop_layers=False)
+    assert cropped.n_layers > whole.n_layers
+    assert whole.predicted_seconds > 2 * cropped.predicted_seconds
+    assert max(cropped.predicted_error["total"], whole.predicted_error["total"]) <= 0.005

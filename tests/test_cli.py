@@ -26,6 +26,7 @@ def test_fit_slopes_csv_then_eye(tmp_path, capsys):
     assert main(["eye", str(out)]) == 0
     text = capsys.readouterr().out
     assert "-1.50 DC x 180" in text and "RMS" in text and "defocus" in text
+    assert "Strehl" in text and "c/deg" in text and "encircled-energy" in text
 
 
 def test_fit_slopes_from_spot_images(tmp_path):

@@ -102,6 +102,8 @@ def test_auto_run_records_its_choice_and_charts(tmp_path):
     auto = metrics["auto"]
     assert auto["psf_method"] == metrics["psf_method"] and auto["predicted_error"]["total"] <= 0.01
     assert metrics["layer_spacing_D"] == pytest.approx(auto["layer_spacing_D"], rel=0.2)  # plan may round
+    quality = metrics["image_quality"]  # the eye's optics (lasik-post at 6 mm): far from diffraction-limited
+    assert 0 < quality["strehl"] < 0.1 and quality["psf_method"] == "wave" and len(quality["mtf"]) == 4
     assert (root / "psfs.png").exists()
 
 

@@ -25,10 +25,12 @@ where the auto choices land against that stage's Pareto front.
 
 **Cost.** When both rays and layers are ``AUTO`` they share what the diffraction estimate leaves of
 the budget (in quadrature) in the proportion that is cheapest to render: for each candidate
-spacing (geometric steps of 2^(1/4) from θ/4p), the rays that fill the rest of the budget, and the
+spacing (steps of 2^(1/4) down from the coarsest that leaves the rays room, until the rays need no
+more than the minimum, plus four), the rays that fill the rest of the budget, and the
 predicted time ``T_RAY·n_rays·n_layers`` (the PSF scatter) ``+ T_WINDOW_PX·(C+2)·Σ_k A_k`` (the
-layer FFTs and compositing on each layer's window ``A_k``, :mod:`vrr_jax.crops`, estimated on a 4×
-coarser depth map) ``+ T_LAYER·n_layers``; the cheapest candidate wins. With layer crops a layer
+layer FFTs and compositing on each layer's window ``A_k``, :mod:`vrr_jax.crops`, estimated on a
+depth map up to 8× coarser) ``+ T_LAYER·n_layers``; the cheapest candidate wins, and among those
+within 10% of it (``COST_TIE``: the same cost, to the model's precision) the finest. With layer crops a layer
 costs its content, not a frame, so a ramp's extra layers are nearly free while a scattered scene's
 are not — the split follows the scene. The constants are the 2-core CPU's, measured by
 ``experiments/bench_render_speed.py`` (BENCHMARKS, issue 13); only their ratios matter.
@@ -62,7 +64,8 @@ MIN_RAYS, MAX_RAYS = 10_000, 4_000_000
 # ray and layer, the FFTs + compositing per window pixel and channel, and a fixed cost per layer.
 T_RAY = 7.7e-9
 T_WINDOW_PX = 1.3e-8
-T_LAYER = 2e-3
+T_LAYER = 1e-3
+COST_TIE = 0.1  # candidates within 10% of the cheapest cost the same: the finest of them is taken
 SPACING_STEP = 2 ** 0.25
 
 
@@ -187,11 +190,12 @@ def _rays_for(stage: _Stage, budget: float) -> int | None:
 
 
 def _window_area_px(stage: _Stage, spacing_D: float, settings: RenderSettings, psf_size: int) -> tuple[int, float]:
-    """(layers, Σ window areas in pixels) of the render's plan at ``spacing_D``, estimated on a 4×
-    coarser vergence map (support boxes scaled back, padded by 2 PSF radii, clipped to the frame)."""
+    """(layers, Σ window areas in pixels) of the render's plan at ``spacing_D``, estimated on a vergence
+    map up to 8× coarser (support boxes scaled back, padded by 2 PSF radii, clipped to the frame)."""
     from .crops import support_boxes
 
-    f = 4
+    h, w = stage.vergence.shape
+    f = max(1, min(8, min(h, w) // 32))
     v = stage.vergence[::f, ::f]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -199,7 +203,6 @@ def _window_area_px(stage: _Stage, spacing_D: float, settings: RenderSettings, p
     lo, hi, t = plan.weights(v, True)
     boxes = support_boxes(lo, hi, t, plan.n_layers, settings.soft_layers)
     boxes = boxes[boxes[:, 1] > boxes[:, 0]]
-    h, w = stage.vergence.shape
     pad = psf_size // 2
     if not settings.crop_layers:
         return len(boxes), float(len(boxes) * h * w)
@@ -216,29 +219,34 @@ def _cheapest_split(stage: _Stage, settings: RenderSettings, method: str, focus_
     thirds of the budget then apply)."""
     if settings.layer_spacing_D is not AUTO or (method != "wave" and settings.psf.n_rays is not AUTO):
         return None, None
-    from .psf import psf_grid_size
-
     total = stage.contrast * settings.tolerance
     diffraction = predicted.get("diffraction", 0.0)
     left = total**2 - (diffraction if np.isfinite(diffraction) else 0.0) ** 2
     theta_over_p = default_spacing_D(stage.eye.pupil_diameter_mm)
     v_range = float(np.ptp(stage.vergence))
-    defocus = 1.0 / focus_m - np.array([stage.vergence.min(), stage.vergence.max()])
-    psf_size = psf_grid_size(stage.eye, defocus, pixel_arcmin=stage.pixel_arcmin)
-    best = None
+    # the PSF grid the windows are padded by: the largest defocus blur (radius |D|·p/2 mrad), estimated
+    defocus = np.abs(1.0 / focus_m - np.array([stage.vergence.min(), stage.vergence.max()])).max()
+    psf_size = 2 * int(math.ceil(defocus * stage.eye.pupil_diameter_mm / 2 / (stage.pixel_rad * 1e3))) + 3
+    # Candidates from the coarsest spacing whose layering error leaves room for rays, finer by 2^(1/4)
+    # each, until the rays have reached MIN_RAYS and four more steps (finer layers can still be cheaper
+    # when their windows shrink or land on a stack of planes).
     spacing = 0.25 * theta_over_p
-    while True:
-        error = _layer_error(stage, spacing)
-        rest = left - error**2
+    while spacing * SPACING_STEP <= max(v_range, spacing) and _layer_error(stage, spacing * SPACING_STEP) ** 2 < left:
+        spacing *= SPACING_STEP
+    found, extra = [], 4
+    while spacing >= 0.25 * theta_over_p * (1 - 1e-9) and extra > 0:
+        rest = left - _layer_error(stage, spacing) ** 2
         rays = 0 if method == "wave" else _rays_for(stage, math.sqrt(rest) if rest > 0 else 0.0)
         if rest > 0 and rays is not None:
             n_layers, area = _window_area_px(stage, spacing, settings, psf_size)
             cost = T_RAY * rays * n_layers + T_WINDOW_PX * (n_channels + 2) * area + T_LAYER * n_layers
-            if best is None or cost < best[0]:
-                best = (cost, spacing, rays, n_layers)
-        if spacing > v_range or spacing > 64 * theta_over_p:
-            break
-        spacing *= SPACING_STEP
+            found.append((cost, spacing, rays, n_layers))
+            if method == "wave" or rays <= MIN_RAYS:
+                extra -= 1
+        spacing /= SPACING_STEP
+    cheapest = min((f[0] for f in found), default=None)
+    # what costs the same (within COST_TIE) buys accuracy: the finest such spacing
+    best = None if cheapest is None else min((f for f in found if f[0] <= cheapest * (1 + COST_TIE)), key=lambda f: f[1])
     if best is None:
         return None, None
     cost, spacing, rays, n_layers = best

@@ -79,6 +79,9 @@ def _cmd_eye(args) -> int:
     r = eye.rms()
     print(f"RMS: total {r.total_um:.4f} µm, lower order {r.lower_order_um:.4f} µm, higher order {r.higher_order_um:.4f} µm")
     print(eye.coefficient_table())
+    from .metrics import image_quality
+
+    print(image_quality(eye).summary())
     return 0
 
 
@@ -363,7 +366,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"vrr {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    e = sub.add_parser("eye", help="print an eye's refraction, RMS and coefficients")
+    e = sub.add_parser("eye", help="print an eye's refraction, RMS, coefficients and image quality (Strehl, MTF, "
+                                   "encircled energy)")
     e.add_argument("eye", help="eye JSON file or preset name")
     e.set_defaults(func=_cmd_eye)
 

@@ -297,6 +297,7 @@ def _render_and_fit(config: RunConfig, folder: Path, inputs: _Inputs) -> tuple[d
     import yaml
 
     from . import charts, io
+    from .metrics import image_quality
     from .render import render_layers
 
     folder.mkdir(exist_ok=True)
@@ -338,6 +339,9 @@ def _render_and_fit(config: RunConfig, folder: Path, inputs: _Inputs) -> tuple[d
     }
     if info.auto is not None:
         metrics["auto"] = info.auto.as_dict()
+    pupil = config.optics.pupil_diameter_mm
+    used = eye if pupil is None or pupil == eye.pupil_diameter_mm else eye.with_pupil(pupil)
+    metrics["image_quality"] = image_quality(used).as_dict()  # the eye's optics at optical infinity
     if config.fitting.enabled:
         metrics.update(_fit(config, folder, inputs))
     io.write_json(folder / "metrics.json", metrics)

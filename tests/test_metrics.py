@@ -1,0 +1,110 @@
+"""Image-quality metrics against analytic results (diffraction-limited MTF, Airy encircled energy,
+Maréchal's Strehl) and an independent wave-optics library (HCIPy)."""
+
+import math
+
+import numpy as np
+import pytest
+
+import vrr_jax as vrr
+from vrr_jax import metrics
+from vrr_jax.psf import psf_stack
+from vrr_jax.units import ARCMIN_IN_MRAD
+from vrr_jax.zernike import nm_from_osa, osa_from_nm
+
+LAM_NM = 550.0
+
+
+def lambda_over_d_arcmin(pupil_mm):
+    return LAM_NM * 1e-9 / (pupil_mm * 1e-3) * 1e3 / ARCMIN_IN_MRAD
+
+
+def wave_psf(eye, pixel_arcmin, size):
+    return np.asarray(psf_stack(eye, [0.0], method="wave", pixel_arcmin=pixel_arcmin, size=size,
+                                on_clip="ignore").psfs[0], np.float64)
+
+
+@pytest.fixture(scope="module")
+def airy():
+    """A 3 mm aberration-free eye at λ/4D pixels on a 161-pixel grid (±20 λ/D)."""
+    pixel = lambda_over_d_arcmin(3.0) / 4
+    return wave_psf(vrr.Eye(np.zeros(15), 3.0, LAM_NM), pixel, 161), pixel
+
+
+def test_diffraction_limited_mtf(airy):
+    psf, pixel = airy
+    f, mtf = metrics.radial_mtf(psf, pixel)
+    cutoff = metrics.cutoff_cpd(3.0, LAM_NM)
+    assert cutoff == pytest.approx(95.2, abs=0.1)  # D/λ = 5455 cycles/rad
+    inside = (f > 0) & (f < 0.95 * cutoff)
+    np.testing.assert_allclose(mtf[inside], metrics.diffraction_limited_mtf(f[inside], 3.0, LAM_NM), atol=0.02)
+    assert mtf[0] == pytest.approx(1.0) and np.all(mtf[f > 1.05 * cutoff] < 0.01)
+
+
+def test_airy_encircled_energy(airy):
+    psf, pixel = airy
+    r = np.array([0.5, 1.0, 1.22, 2.0, 3.0]) * lambda_over_d_arcmin(3.0)
+    ee = metrics.encircled_energy(psf, pixel, r)
+    np.testing.assert_allclose(ee, metrics.airy_encircled_energy(r, 3.0, LAM_NM), atol=0.015)
+    assert metrics.airy_encircled_energy(1.22 * lambda_over_d_arcmin(3.0), 3.0, LAM_NM) == pytest.approx(0.838, abs=0.002)
+    assert metrics.encircled_energy(psf, pixel, [0.0, 1e3]).tolist() == pytest.approx([0.0, 1.0])
+
+
+def test_strehl_follows_marechal_for_small_aberrations():
+    """σ = 0.025 µm of coma and astigmatism at 550 nm: S ≈ exp(−(2πσ/λ)²) = 0.920."""
+    z = np.zeros(15)
+    z[osa_from_nm(3, 1)], z[osa_from_nm(2, 2)] = 0.02, 0.015
+    eye = vrr.Eye(z, 5.0, LAM_NM)
+    q = metrics.image_quality(eye)
+    sigma = math.hypot(0.02, 0.015)
+    assert q.rms_um == pytest.approx(sigma, rel=1e-6)
+    assert q.psf_method == "wave"
+    assert q.strehl == pytest.approx(math.exp(-(2 * math.pi * sigma / (LAM_NM * 1e-3)) ** 2), abs=0.015)
+    free = metrics.image_quality(vrr.preset("aberration-free").with_pupil(5.0))
+    assert free.strehl == pytest.approx(1.0) and free.mtf_area_ratio == pytest.approx(1.0)
+    assert q.mtf_area_ratio < 1.0 and all(a < b + 1e-6 for a, b in zip(q.mtf, free.mtf))
+
+
+def test_strehl_peak_not_centre_pixel():
+    """Tilt moves the PSF off the centre pixel; the Strehl ratio is the peak, so tilt does not lower it."""
+    z = np.zeros(15)
+    z[1] = 0.3  # 0.3 µm of tilt over 5 mm: the PSF shifts by ~2 arcmin
+    pixel = lambda_over_d_arcmin(5.0) / 4
+    tilted, free = wave_psf(vrr.Eye(z, 5.0, LAM_NM), pixel, 161), wave_psf(vrr.Eye(np.zeros(15), 5.0, LAM_NM), pixel, 161)
+    assert tilted[80, 80] < 0.05 * tilted.max()
+    assert metrics.strehl_ratio(tilted, free) == pytest.approx(1.0, abs=0.02)
+
+
+def test_strehl_agrees_with_hcipy():
+    """An independent Fraunhofer propagation (HCIPy, 8× sampled focal plane) of the same wavefront:
+    spherical aberration, astigmatism and coma (cosine terms: HCIPy's axes may be mirrored, which
+    leaves every Strehl ratio unchanged)."""
+    hcipy = pytest.importorskip("hcipy")
+    d_m, lam_m = 6e-3, LAM_NM * 1e-9
+    coefficients = {(4, 0): 0.04, (2, 2): 0.05, (3, 1): 0.04}  # µm, σ = 0.075 µm: S ≈ 0.5, beyond Maréchal
+    z = np.zeros(15)
+    for nm, c in coefficients.items():
+        z[osa_from_nm(*nm)] = c
+    pixel = lambda_over_d_arcmin(6.0) / 8
+    ours = metrics.strehl_ratio(wave_psf(vrr.Eye(z, 6.0, LAM_NM), pixel, 161),
+                                wave_psf(vrr.Eye(np.zeros(15), 6.0, LAM_NM), pixel, 161))
+
+    grid = hcipy.make_pupil_grid(384, d_m)
+    aperture = hcipy.evaluate_supersampled(hcipy.circular_aperture(d_m), grid, 4)
+    inside = aperture > 0.5
+    w_m = np.zeros(grid.size)
+    for (n, m), c in coefficients.items():
+        mode = np.asarray(hcipy.zernike(n, m, D=d_m, grid=grid))
+        mode = mode / np.sqrt(np.mean(mode[inside] ** 2))  # unit RMS over the pupil, as OSA
+        w_m += c * 1e-6 * mode
+    focal = hcipy.make_focal_grid(q=8, num_airy=8, spatial_resolution=lam_m / d_m)
+    propagate = hcipy.FraunhoferPropagator(grid, focal)
+
+    def peak(wavefront_m):
+        field = hcipy.Field(aperture * np.exp(2j * np.pi * wavefront_m / lam_m), grid)
+        return float(np.max(propagate(hcipy.Wavefront(field, lam_m)).power))
+
+    theirs = peak(w_m) / peak(np.zeros(grid.size))
+    assert 0.3 < theirs < 0.7
+    assert ours == pytest.approx(theirs, rel=0.01)  # measured: 0.512 vs 0.510
+    assert nm_from_osa(osa_from_nm(3, 1)) == (3, 1)

@@ -1,0 +1,206 @@
+r"""Image-quality metrics of an eye: Strehl ratio, OTF / MTF, encircled energy, wavefront PV.
+
+Conventions. A PSF is an ``[n, n]`` array summing to 1 on square pixels of ``pixel_arcmin`` with
+its reference centre at pixel ``n // 2`` (what :func:`vrr_jax.psf.psf_stack` returns; rows grow
+downward). Spatial frequency is in cycles/degree: DFT bin ``k`` of an ``n``-pixel grid is
+``f_k = k / (n · pixel_deg)``.
+
+* **Strehl ratio** (peak): ``S = max(PSF) / max(PSF_dl)``, ``PSF_dl`` the diffraction-limited PSF
+  of the same pupil and wavelength on the same grid (same pixel integration) — the peak wherever
+  it lies, not the centre pixel (an aberrated PSF peaks off centre). For a small RMS wavefront
+  error σ, ``S ≈ exp(−(2πσ/λ)²)`` (Maréchal–Mahajan; tested).
+* **OTF** ``(f) = Σ_x PSF(x) e^{−2πi f·x}``, 1 at ``f = 0``; with ``remove_pixel`` the pixel's own
+  transfer ``sinc(f_x p) sinc(f_y p)`` is divided out (wave PSFs here are pixel-integrated), giving
+  the eye's optical OTF. **MTF** = ``|OTF|``; :func:`radial_mtf` averages it over annuli one
+  frequency bin wide. The diffraction-limited MTF of a circular pupil (tested against it):
+  ``(2/π)(acos ν − ν √(1 − ν²))``, ``ν = f / f_c``, ``f_c = D/λ`` cycles per radian.
+* **Encircled energy** ``EE(r)``: the fraction of the PSF within radius ``r`` (arcmin) of its
+  centroid, each pixel split into 8 × 8 sub-pixels. Airy pattern (tested):
+  ``EE = 1 − J0(v)² − J1(v)²``, ``v = π D r / λ``.
+
+:func:`image_quality` evaluates them for an eye from wave-optics PSFs sampled finely enough for
+its MTF (at most λ/4D per pixel, coarser only when the blur needs a wider field), and falls back to
+geometric PSFs — reported as such — when the wavefront is too steep for wave optics. Not here
+(yet): the neural-weighted metrics of Thibos et al. 2004 (VSX, VSOTF) and a predicted acuity — they
+need the paper's neural contrast-sensitivity weighting, which is not in this package's references.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+from jaxtyping import ArrayLike
+
+from .eye import Eye
+from .units import ARCMIN_IN_MRAD
+
+__all__ = ["strehl_ratio", "otf", "radial_mtf", "encircled_energy", "diffraction_limited_mtf",
+           "airy_encircled_energy", "cutoff_cpd", "wavefront_peak_to_valley_um", "ImageQuality", "image_quality"]
+
+_DEG_PER_ARCMIN = 1.0 / 60.0
+
+
+def _psf(psf: ArrayLike) -> np.ndarray:
+    p = np.asarray(psf, np.float64)
+    if p.ndim != 2 or p.shape[0] != p.shape[1]:
+        raise ValueError(f"a PSF must be a square 2-D array, got shape {p.shape}")
+    total = p.sum()
+    if not (np.all(np.isfinite(p)) and total > 0):
+        raise ValueError("a PSF must be finite with a positive sum")
+    return p / total
+
+
+def strehl_ratio(psf: ArrayLike, diffraction_limited_psf: ArrayLike) -> float:
+    """Peak of ``psf`` over the peak of the diffraction-limited PSF on the same grid (both normalised)."""
+    p, ref = _psf(psf), _psf(diffraction_limited_psf)
+    if p.shape != ref.shape:
+        raise ValueError(f"the PSF {p.shape} and the diffraction-limited PSF {ref.shape} must share a grid")
+    return float(p.max() / ref.max())
+
+
+def otf(psf: ArrayLike, pixel_arcmin: float, *, remove_pixel: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(f_x, f_y, OTF)``: frequencies in cycles/degree (columns → x, rows → y, zero at the centre)
+    and the complex 2-D OTF (``fftshift``-ed, 1 at zero frequency), relative to the grid centre."""
+    p = _psf(psf)
+    n = p.shape[0]
+    pixel_deg = pixel_arcmin * _DEG_PER_ARCMIN
+    spectrum = np.fft.fft2(np.fft.ifftshift(p))  # the centre pixel n//2 → index 0
+    f = np.fft.fftfreq(n, d=pixel_deg)
+    if remove_pixel:
+        box = np.sinc(f * pixel_deg)  # the pixel's transfer along one axis (numpy's sinc is sin(πx)/(πx))
+        spectrum = spectrum / (box[:, None] * box[None, :])
+    return np.fft.fftshift(f), -np.fft.fftshift(f), np.fft.fftshift(spectrum)
+
+
+def radial_mtf(psf: ArrayLike, pixel_arcmin: float, *, remove_pixel: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """``(f, MTF(f))``: the MTF averaged over annuli one frequency bin wide, up to the grid's Nyquist
+    frequency (cycles/degree)."""
+    fx, _, o = otf(psf, pixel_arcmin, remove_pixel=remove_pixel)
+    n = o.shape[0]
+    df = abs(fx[1] - fx[0])
+    radius = np.hypot(fx[None, :], fx[:, None]) / df
+    bins = np.rint(radius).astype(int)
+    n_bins = n // 2 + 1
+    mag = np.abs(o)
+    keep = bins < n_bins
+    sums = np.bincount(bins[keep], weights=mag[keep], minlength=n_bins)
+    counts = np.bincount(bins[keep], minlength=n_bins)
+    return np.arange(n_bins) * df, sums / np.maximum(counts, 1)
+
+
+def encircled_energy(psf: ArrayLike, pixel_arcmin: float, radii_arcmin: ArrayLike, *, supersample: int = 8) -> np.ndarray:
+    """Fraction of the PSF inside each radius (arcmin) around its centroid (module docstring)."""
+    p = _psf(psf)
+    n = p.shape[0]
+    coords = (np.arange(n) - n // 2) * pixel_arcmin
+    cy, cx = float(p.sum(axis=1) @ coords), float(p.sum(axis=0) @ coords)
+    sub = ((np.arange(supersample) + 0.5) / supersample - 0.5) * pixel_arcmin
+    fine = (coords[:, None] + sub[None, :]).ravel()
+    dist = np.hypot((fine - cy)[:, None], (fine - cx)[None, :]).ravel()
+    weight = (np.repeat(np.repeat(p, supersample, axis=0), supersample, axis=1) / supersample**2).ravel()
+    order = np.argsort(dist)
+    cumulative = np.concatenate([[0.0], np.cumsum(weight[order])])
+    return cumulative[np.searchsorted(dist[order], np.asarray(radii_arcmin, np.float64), side="right")]
+
+
+def cutoff_cpd(pupil_diameter_mm: float, wavelength_nm: float) -> float:
+    """The incoherent cutoff frequency D/λ of a circular pupil, cycles/degree."""
+    return (pupil_diameter_mm * 1e-3) / (wavelength_nm * 1e-9) * math.pi / 180.0
+
+
+def diffraction_limited_mtf(f_cpd: ArrayLike, pupil_diameter_mm: float, wavelength_nm: float) -> np.ndarray:
+    """``(2/π)(acos ν − ν√(1 − ν²))`` at ``ν = f / f_c`` (0 beyond the cutoff)."""
+    nu = np.clip(np.abs(np.asarray(f_cpd, np.float64)) / cutoff_cpd(pupil_diameter_mm, wavelength_nm), 0.0, 1.0)
+    return 2.0 / math.pi * (np.arccos(nu) - nu * np.sqrt(1.0 - nu**2))
+
+
+def airy_encircled_energy(r_arcmin: ArrayLike, pupil_diameter_mm: float, wavelength_nm: float) -> np.ndarray:
+    """Rayleigh's ``1 − J0(v)² − J1(v)²``, ``v = π D r / λ``."""
+    from scipy.special import j0, j1
+
+    v = math.pi * (pupil_diameter_mm * 1e-3) * (np.asarray(r_arcmin, np.float64) * ARCMIN_IN_MRAD * 1e-3) / (
+        wavelength_nm * 1e-9)
+    return 1.0 - j0(v) ** 2 - j1(v) ** 2
+
+
+def wavefront_peak_to_valley_um(eye: Eye, samples: int = 256) -> float:
+    """Peak-to-valley of the eye's wavefront over its pupil (µm), on a ``samples``² grid."""
+    from . import zernike as zk
+
+    r = eye.pupil_radius_mm
+    u = (np.arange(samples) + 0.5) / samples * 2 - 1
+    x, y = np.meshgrid(u * r, u * r)
+    inside = x**2 + y**2 <= r * r
+    w = np.asarray(zk.wavefront_um(eye.zernike_um, x[inside], y[inside], r))
+    return float(w.max() - w.min())
+
+
+@dataclasses.dataclass(frozen=True)
+class ImageQuality:
+    """:func:`image_quality`'s result (every value at the eye's pupil and wavelength)."""
+
+    strehl: float
+    mtf_cpd: tuple[float, ...]  # the frequencies mtf is reported at (cycles/degree)
+    mtf: tuple[float, ...]  # radial MTF there (the eye's optics, the pixel removed)
+    mtf_area_ratio: float  # area under the radial MTF / the diffraction-limited one, up to min(cutoff, 60 cpd)
+    ee50_radius_arcmin: float  # radius around the centroid holding half the light
+    rms_um: float
+    peak_to_valley_um: float
+    defocus_D: float
+    pixel_arcmin: float
+    psf_method: str  # "wave", or "histogram" when the wavefront is too steep for wave optics
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def summary(self) -> str:
+        mtf = ", ".join(f"{m:.3f} at {f:g}" for f, m in zip(self.mtf_cpd, self.mtf))
+        geometric = "" if self.psf_method == "wave" else " (geometric PSFs: the wavefront is too steep for wave optics)"
+        return (f"image quality at {self.defocus_D:+g} D{geometric}: Strehl {self.strehl:.4f}; MTF {mtf} c/deg; "
+                f"MTF area / diffraction-limited {self.mtf_area_ratio:.3f}; 50% encircled-energy radius "
+                f"{self.ee50_radius_arcmin:.3f} arcmin; wavefront RMS {self.rms_um:.4f} µm, PV {self.peak_to_valley_um:.4f} µm")
+
+
+def image_quality(eye: Eye, *, defocus_D: float = 0.0, mtf_cpd=(5.0, 10.0, 20.0, 30.0), key=None) -> ImageQuality:
+    """The metrics of the module docstring for ``eye`` viewing a point ``defocus_D`` from its focus
+    (0: its far point is not modelled; the eye as measured, at optical infinity)."""
+    import jax
+
+    from .psf import _max_ray_angle_mrad, psf_stack
+
+    lam, d = float(eye.wavelength_nm), float(eye.pupil_diameter_mm)
+    quarter = lam * 1e-9 / (d * 1e-3) / 4 * 1e3 / ARCMIN_IN_MRAD  # λ/4D in arcmin
+    # the geometric blur plus 16 λ/D of diffraction rings (≈1% of an Airy pattern's light lies beyond)
+    reach = float(_max_ray_angle_mrad(eye, np.array([defocus_D]))) / ARCMIN_IN_MRAD + 16 * 4 * quarter
+    pixel = max(quarter, reach / 64.0)  # a field of at most 129 pixels
+    size = 2 * int(math.ceil(reach / pixel)) + 1
+    common = dict(pixel_arcmin=pixel, size=size, on_clip="ignore")
+    free = Eye(np.zeros_like(np.asarray(eye.zernike_um)), d, lam)
+    try:
+        stack = psf_stack(eye, [defocus_D], method="wave", **common)
+        method = "wave"
+        reference = psf_stack(free, [0.0], method="wave", **common)
+    except ValueError:  # too steep to sample the pupil: geometric PSFs, as the renderer would
+        method = "histogram"
+        k = jax.random.key(0) if key is None else key
+        stack = psf_stack(eye, [defocus_D], method="histogram", n_rays=4_000_000, key=k, noise_tolerance=1.0, **common)
+        reference = psf_stack(free, [0.0], method="wave", **common)
+    psf, ref = np.asarray(stack.psfs[0], np.float64), np.asarray(reference.psfs[0], np.float64)
+    f, m = radial_mtf(psf, pixel)
+    f_dl, m_dl = radial_mtf(ref, pixel)
+    top = min(cutoff_cpd(d, lam), 60.0, f[-1])
+    inside = f <= top
+    area_ratio = float(np.trapezoid(m[inside], f[inside]) / np.trapezoid(m_dl[inside], f_dl[inside]))
+    at = tuple(float(v) for v in mtf_cpd if v <= f[-1])
+    radii = np.linspace(0.0, psf.shape[0] // 2 * pixel, 400)
+    ee = encircled_energy(psf, pixel, radii)
+    ee50 = float(np.interp(0.5, ee, radii))
+    from .clinical import rms
+
+    return ImageQuality(strehl=strehl_ratio(psf, ref), mtf_cpd=at, mtf=tuple(float(np.interp(v, f, m)) for v in at),
+                        mtf_area_ratio=area_ratio, ee50_radius_arcmin=ee50,
+                        rms_um=float(rms(np.asarray(eye.zernike_um)).total_um),
+                        peak_to_valley_um=wavefront_peak_to_valley_um(eye), defocus_D=float(defocus_D),
+                        pixel_arcmin=float(pixel), psf_method=method)
