@@ -27,6 +27,7 @@ def test_fit_slopes_csv_then_eye(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "-1.50 DC x 180" in text and "RMS" in text and "defocus" in text
     assert "Strehl" in text and "c/deg" in text and "encircled-energy" in text
+    assert "(paraxial: curvature at the pupil centre)" in text and "(sphere maximising the MTF area)" in text
 
 
 def test_fit_slopes_from_spot_images(tmp_path):
@@ -59,11 +60,15 @@ def test_render_command_reads_exr_and_writes_png(tmp_path, capsys):
                  "--focus-m", "1.5", "--n-rays", "20000", "-o", str(out)]) == 0
     seen = io.read_image(out)
     assert seen.shape == (48, 64, 3) and 0 < seen.mean() < 1
-    assert "layers" in capsys.readouterr().out
-    assert main(["render", "--image", str(exr), "--eye", "lasik-post", "--fov-deg", str(scene.fov_deg),
-                 "--focus-m", "1.5", "--psf-method", "auto", "--n-rays", "auto", "--layer-spacing-d", "auto",
-                 "-o", str(out)]) == 0
-    assert "auto: layers" in capsys.readouterr().out
+    printed = capsys.readouterr()
+    assert "layers" in printed.out and "layers: 100%" in printed.err  # the result, and a progress bar
+    auto = ["render", "--image", str(exr), "--eye", "lasik-post", "--fov-deg", str(scene.fov_deg), "--focus-m", "1.5",
+            "--psf-method", "auto", "--n-rays", "auto", "--layer-spacing-d", "auto", "-o", str(out)]
+    assert main(auto) == 0
+    assert "vrr: auto settings: " in capsys.readouterr().err  # vrr_jax.auto's log, through the CLI's handler
+    assert main(["--quiet", *auto]) == 0
+    quiet = capsys.readouterr()
+    assert "auto settings" not in quiet.err and "%" not in quiet.err and "wrote" in quiet.out
     record = json.loads((tmp_path / "seen.render.json").read_text())  # the concrete settings auto chose
     assert record["settings"]["psf"]["method"] in ("histogram", "wave") and record["auto"]["reasons"]
     assert record["eye"]["id"] == "lasik-post" and record["focus_m"] == 1.5
@@ -122,6 +127,7 @@ def test_fit_image_then_sample(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "untrustworthy" in err and "vrr: UserWarning: the model does not fit this photo" in err
     assert "return fitter.fit(" not in err  # warnings are one line each, without the source line
+    assert "fit: starts: 100%" in err  # a progress bar over the solves
     assert (tmp_path / "fit_residual.png").exists()
     saved = json.loads(fit_json.read_text())
     assert saved["start_um"][4] == 0.2 and saved["psf"]["method"] == "splat"  # from the population mean

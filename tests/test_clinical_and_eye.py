@@ -122,3 +122,30 @@ def test_eye_is_a_pytree_with_only_the_coefficients_as_leaves():
     np.testing.assert_allclose(g.zernike_um, 2 * eye.zernike_um)
     batched = jax.vmap(lambda c: eye.with_zernike(c).zernike_um.sum())(jnp.stack([eye.zernike_um] * 3))
     assert batched.shape == (3,)
+
+
+def test_paraxial_refraction_is_the_wavefront_curvature_at_the_centre(x64):
+    """Against finite differences of the wavefront itself: W ≈ a ρ² + b ρ² cos 2θ + c ρ² sin 2θ near the
+    centre, M = −2a/r², J0 = −2b/r², J45 = −2c/r² (the second-order formulas when only n = 2 is present)."""
+    from vrr_jax import zernike as zk
+    from vrr_jax.clinical import paraxial_refraction, refraction
+
+    rng = np.random.default_rng(4)
+    z = rng.normal(0, 0.1, 28)  # up to n = 6
+    r = 2.5
+    h = 1e-2  # mm (float64: the ρ⁴ terms add ~(h/r)² ≈ 2e-5 relative)
+    w = lambda x, y: float(np.asarray(zk.wavefront_um(z, np.array([x]), np.array([y]), r))[0])  # noqa: E731
+    wxx = (w(h, 0) - 2 * w(0, 0) + w(-h, 0)) / h**2
+    wyy = (w(0, h) - 2 * w(0, 0) + w(0, -h)) / h**2
+    wxy = (w(h, h) - w(h, -h) - w(-h, h) + w(-h, -h)) / (4 * h**2)
+    # ρ² = (x² + y²)/r²: a = r² (wxx + wyy)/4, b = r² (wxx − wyy)/4, c = r² wxy/2
+    a, b, c = r * r * (wxx + wyy) / 4, r * r * (wxx - wyy) / 4, r * r * wxy / 2
+    got = paraxial_refraction(z, 2 * r)
+    assert got.M == pytest.approx(-2 * a / r**2, abs=1e-4)
+    assert got.J0 == pytest.approx(-2 * b / r**2, abs=1e-4) and got.J45 == pytest.approx(-2 * c / r**2, abs=1e-4)
+    second_order_only = np.zeros(28)
+    second_order_only[3:6] = z[3:6]
+    assert paraxial_refraction(second_order_only, 5.0) == pytest.approx(refraction(second_order_only, 5.0))
+    sa = np.zeros(15)
+    sa[12] = 0.4  # Z(4,0): M = 12√5 c/r² = +1.19 D more than the second-order terms at 6 mm
+    assert paraxial_refraction(sa, 6.0).M == pytest.approx(12 * np.sqrt(5) * 0.4 / 9, rel=1e-9)

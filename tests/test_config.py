@@ -57,6 +57,7 @@ def test_vrr_run_command(tmp_path, capsys):
     path.write_text(f"name: one\noutput_dir: {tmp_path}\nscene: {{name: eye-chart}}\noptics: {{n_rays: 20000}}\n")
     assert main(["run", str(path)]) == 0
     assert (tmp_path / "one" / "image.exr").exists()
+    assert "vrr run one: 100%" in capsys.readouterr().err  # the progress bar (--quiet: none)
     from vrr_jax.eye import Eye
 
     assert Eye.load(tmp_path / "one" / "eye.json").id == "lasik-post"  # the eye used, as an eye file

@@ -108,3 +108,19 @@ def test_strehl_agrees_with_hcipy():
     assert 0.3 < theirs < 0.7
     assert ours == pytest.approx(theirs, rel=0.01)  # measured: 0.512 vs 0.510
     assert nm_from_osa(osa_from_nm(3, 1)) == (3, 1)
+
+
+def test_metric_refraction_finds_the_best_sphere():
+    """A pure sphero-cylinder is refracted as its second-order terms say; with 0.40 µm of spherical
+    aberration (lasik-post) the best sphere for the MTF area lies between the second-order (+0.25)
+    and the paraxial (+1.44 D) values, and it beats the second-order sphere on that metric."""
+    astig = metrics.metric_refraction(vrr.preset("astigmatism"))
+    assert astig.M == pytest.approx(-0.75, abs=0.03) and astig.cylinder == pytest.approx(-1.5, abs=1e-6)
+    eye = vrr.preset("lasik-post")
+    best = metrics.metric_refraction(eye)
+    second, paraxial = eye.refraction(), vrr.clinical.paraxial_refraction(eye.zernike_um, eye.pupil_diameter_mm)
+    assert second.M + 0.3 < best.M < paraxial.M - 0.2
+    at_best, at_second = (metrics.image_quality(eye, defocus_D=m).mtf_area_ratio for m in (best.M, second.M))
+    assert at_best > 1.2 * at_second
+    with pytest.raises(ValueError, match="metric"):
+        metrics.metric_refraction(eye, metric="vsotf")

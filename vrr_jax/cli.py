@@ -75,7 +75,13 @@ def _load_eye(spec: str):
 def _cmd_eye(args) -> int:
     eye = _load_eye(args.eye)
     print(f"eye {eye.id or args.eye} {eye.eye}  pupil {eye.pupil_diameter_mm:g} mm  λ {eye.wavelength_nm:g} nm")
-    print(f"refraction: {eye.refraction()}")
+    from .clinical import paraxial_refraction
+    from .metrics import metric_refraction
+
+    print(f"refraction: {eye.refraction()}  (second-order terms)")
+    print(f"refraction: {paraxial_refraction(eye.zernike_um, eye.pupil_diameter_mm)}  (paraxial: curvature at the "
+          f"pupil centre)")
+    print(f"refraction: {metric_refraction(eye)}  (sphere maximising the MTF area)")
     r = eye.rms()
     print(f"RMS: total {r.total_um:.4f} µm, lower order {r.lower_order_um:.4f} µm, higher order {r.higher_order_um:.4f} µm")
     print(eye.coefficient_table())
@@ -227,9 +233,8 @@ def _cmd_render(args) -> int:
     eye = _load_eye(args.eye)
     image, depth = io.read_rgbd(args.image, args.depth, depth_scale_m=args.depth_scale_m)
     out, info = render_layers(image, depth, eye, fov_deg=args.fov_deg, focus_m=args.focus_m, settings=settings,
-                              pupil_diameter_mm=args.pupil_diameter_mm, progress=True)
-    if info.auto is not None:
-        print("auto: " + "; ".join(info.auto.reasons) + f"; predicted error {info.auto.predicted_error['total']:.4f}")
+                              pupil_diameter_mm=args.pupil_diameter_mm, progress=not args.quiet)
+    # auto's choices: logged by vrr_jax.auto (shown unless --quiet)
     out = np.asarray(out)
     if args.output.lower().endswith(".exr"):
         io.write_exr(args.output, out, depth)
@@ -271,7 +276,7 @@ def _cmd_fit_image(args) -> int:
                                                               pupil_diameter_mm=args.pupil_diameter_mm).mean_um])
     fit = fit_image(sharp, depth, observed, fov_deg=args.fov_deg, focus_m=args.focus_m,
                     pupil_diameter_mm=args.pupil_diameter_mm, key=jax.random.key(args.seed), settings=settings,
-                    weights=weights, start_um=start)
+                    weights=weights, start_um=start, progress=not args.quiet)
     from .charts import residual_chart
 
     residual_png = Path(args.output).with_name(Path(args.output).stem + "_residual.png")
@@ -317,7 +322,8 @@ def _cmd_sample(args) -> int:
     prior = population_prior(args.prior, pupil_diameter_mm=pupil) if args.prior else None
     key = jax.random.wrap_key_data(np.asarray(fit.geometry["key_data"], np.uint32))
     result = sample_posterior(fit, n_walkers=args.walkers, n_steps=args.steps, prior=prior, key=key,
-                              backend_path=args.output, resume=args.resume, overwrite=args.overwrite)
+                              backend_path=args.output, resume=args.resume, overwrite=args.overwrite,
+                              progress=not args.quiet)
     stem = out_path.with_suffix("")
     corner_plot(result, f"{stem}_corner.png")
     summary = {"parameter_names": list(result.parameter_names), "mean": result.mean.tolist(),
@@ -334,7 +340,7 @@ def _cmd_run(args) -> int:
     from .config import load_config
     from .runner import run_config
 
-    folder = run_config(load_config(args.config, args.overrides), overwrite=args.overwrite)
+    folder = run_config(load_config(args.config, args.overrides), overwrite=args.overwrite, progress=not args.quiet)
     print(f"wrote {folder}")
     return 0
 
@@ -360,7 +366,9 @@ def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="vrr", description="vision-realistic rendering from measured eye optics",
                                 epilog="exit codes: 0 ok, 2 usage or input error (nothing written), 1 internal "
                                        "failure, 3 result flagged untrustworthy")
-    p.add_argument("--debug", action="store_true", help="show the traceback of an error")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an error (and debug log messages)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars and no info messages (warnings and "
+                   "errors still go to stderr)")
     from . import __version__
 
     p.add_argument("--version", action="version", version=f"vrr {__version__}")
@@ -495,19 +503,33 @@ USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, IsADirectoryError
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):
-    """Warnings as one line each (``vrr: UserWarning: …``), without the source line that raised them."""
-    print(f"vrr: {category.__name__}: {message}", file=sys.stderr if file is None else file)
+    """Warnings go to the ``vrr_jax`` logger, one line each (``vrr: UserWarning: …``), without the source
+    line that raised them."""
+    import logging
+
+    logging.getLogger("vrr_jax").warning("%s: %s", category.__name__, message)
 
 
 def main(argv: list[str] | None = None) -> int:
+    import logging
     import warnings
 
     args = _parser().parse_args(argv)
-    with warnings.catch_warnings():  # restored on return: only the command's own warnings are reformatted
-        warnings.showwarning = _show_warning
-        if not args.debug:  # a dependency's deprecation notices are not the user's business
-            warnings.simplefilter("ignore", DeprecationWarning)
-        return _dispatch(args)
+    log = logging.getLogger("vrr_jax")  # the package's messages: info (auto's choices …), warnings
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("vrr: %(message)s"))
+    level = log.level
+    log.addHandler(handler)
+    log.setLevel(logging.DEBUG if args.debug else logging.WARNING if args.quiet else logging.INFO)
+    try:
+        with warnings.catch_warnings():  # restored on return: only the command's own warnings are logged
+            warnings.showwarning = _show_warning
+            if not args.debug:  # a dependency's deprecation notices are not the user's business
+                warnings.simplefilter("ignore", DeprecationWarning)
+            return _dispatch(args)
+    finally:
+        log.removeHandler(handler)
+        log.setLevel(level)
 
 
 def _dispatch(args) -> int:

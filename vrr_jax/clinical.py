@@ -14,6 +14,13 @@ Positive c(2, 0) is myopic (M < 0). Sphero-cylinder in minus-cylinder form:
 
 with the axis angle measured like θ in :mod:`vrr_jax.zernike` (from +x toward +y in the ANSI pupil
 frame). The inverse, used by the presets, is :func:`zernike_from_sphero_cylinder`.
+
+The formulas above read only the second-order terms. :func:`paraxial_refraction` matches the
+wavefront's curvature at the pupil centre instead — the ρ² coefficients of every rotationally
+symmetric (m = 0) and m = ±2 term, e.g. ``M = (−4√3 c(2,0) + 12√5 c(4,0) − 24√7 c(6,0) …)/r²``,
+``J0 = (−2√6 c(2,2) + 6√10 c(4,2) …)/r²`` — so spherical aberration moves it (the refraction of the
+pupil's centre, where a small pupil sees). :func:`vrr_jax.metrics.metric_refraction` chooses the
+sphere that optimises an image-quality metric instead.
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ __all__ = [
     "Refraction",
     "WavefrontRMS",
     "refraction",
+    "paraxial_refraction",
     "rms",
     "zernike_from_sphero_cylinder",
     "defocus_um_from_diopters",
@@ -72,12 +80,45 @@ def refraction(zernike_um: ArrayLike, pupil_diameter_mm: float) -> Refraction:
     """Power vector and minus-cylinder sphero-cylinder from second-order Zernike terms."""
     c = np.asarray(zernike_um, dtype=np.float64)
     r2 = (0.5 * pupil_diameter_mm) ** 2
-    M = -4.0 * _SQRT3 * _coefficient(c, 4) / r2
-    J0 = -2.0 * _SQRT6 * _coefficient(c, 5) / r2
-    J45 = -2.0 * _SQRT6 * _coefficient(c, 3) / r2
+    # M = −4√3 c(2,0)/r², J0 = −2√6 c(2,2)/r², J45 = −2√6 c(2,−2)/r²: the curvature of the n = 2 terms
+    return _from_curvature(2.0 * _SQRT3 * _coefficient(c, 4), _SQRT6 * _coefficient(c, 5),
+                           _SQRT6 * _coefficient(c, 3), r2)
+
+
+def _rho2_coefficient(n: int, m: int) -> float:
+    """The ρ² coefficient of the OSA-normalised radial polynomial N_n^m R_n^|m| (0 when it has none)."""
+    m = abs(m)
+    if n < 2 or (n - m) % 2 or m > 2:
+        return 0.0
+    k = (n - 2) // 2  # the term ρ^(n − 2k) = ρ²
+    radial = (-1) ** k * math.factorial(n - k) / (
+        math.factorial(k) * math.factorial((n + m) // 2 - k) * math.factorial((n - m) // 2 - k))
+    norm = math.sqrt(2 * (n + 1) / (2 if m == 0 else 1))
+    return norm * radial
+
+
+def _from_curvature(a: float, b: float, c: float, r2: float) -> Refraction:
+    """The refraction of ``W ≈ a ρ² + b ρ² cos 2θ + c ρ² sin 2θ`` near the centre (µm, r² in mm²)."""
+    M, J0, J45 = -2.0 * a / r2, -2.0 * b / r2, -2.0 * c / r2
     half_cyl = math.hypot(J0, J45)
     axis = 0.5 * math.degrees(math.atan2(J45, J0)) % 180.0 if half_cyl > 0 else 0.0
     return Refraction(M + 0.0, J0 + 0.0, J45 + 0.0, M + half_cyl + 0.0, -2.0 * half_cyl + 0.0, axis)  # no -0.00
+
+
+def paraxial_refraction(zernike_um: ArrayLike, pupil_diameter_mm: float) -> Refraction:
+    """The refraction matching the wavefront's curvature at the pupil centre (module docstring)."""
+    c = np.asarray(zernike_um, dtype=np.float64)
+    a = b = s = 0.0
+    for j, value in enumerate(c):
+        n, m = nm_from_osa(j)
+        k = _rho2_coefficient(n, m) * float(value)
+        if m == 0:
+            a += k
+        elif m == 2:
+            b += k
+        elif m == -2:
+            s += k
+    return _from_curvature(a, b, s, (0.5 * pupil_diameter_mm) ** 2)
 
 
 def rms(zernike_um: ArrayLike) -> WavefrontRMS:

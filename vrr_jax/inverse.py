@@ -744,9 +744,12 @@ class ImageFitter:
                         data=FitData(self.sharp, self.depth_m, np.asarray(obs, np.float64), self.user_weights),
                         fitter=self, **goodness)
 
-    def fit(self, observed, *, start_um=None) -> ImageFit:
+    def fit(self, observed, *, start_um=None, progress: bool = False) -> ImageFit:
         """Fit one observation (same size as the scene), from ``start_um`` and from the twin of that fit
-        (single depth: also from its meridian flip and the flip's twin)."""
+        (single depth: also from its meridian flip and the flip's twin); ``progress`` shows a bar over
+        these solves on stderr (the first includes the compilation)."""
+        from tqdm.auto import tqdm
+
         observed = _as_image(observed)
         if observed.shape != self.shape:
             raise ValueError(f"observed {observed.shape} and sharp {self.shape} images differ in size")
@@ -767,7 +770,10 @@ class ImageFitter:
         gain0 = float(jnp.sum(jnp.where(used, obs, 0.0)) / jnp.maximum(jnp.sum(jnp.where(used, self.predict(theta0), 0.0)),
                                                                          1e-12))
         theta0 = theta0.at[self.n_fit + 2].set(gain0)
+        bar = tqdm(total=4 if self.single_depth and self.n_coef >= 6 else 2, desc="fit: starts", unit="solve",
+                   disable=not progress)
         first = self._finish(*self._solve(theta0, obs, self._scene, self._w), obs)
+        bar.update(1)
         # The twin about the scene's median dioptric error (exact for a single depth).
         median_defocus_D = 1.0 / self.focus_m - float(np.median(self.vergence))
         c20 = defocus_um_from_diopters(median_defocus_D, self.pupil_diameter_mm)
@@ -779,6 +785,8 @@ class ImageFitter:
         for start in starts:
             theta = np.concatenate([start[3:], first.shift_px, [first.gain, first.offset]])
             fits.append(self._finish(*self._solve(jnp.asarray(theta, self.dtype), obs, self._scene, self._w), obs))
+            bar.update(1)
+        bar.close()
         fits.sort(key=lambda f: f.neg_log_likelihood)
         best = fits[0]
         scale = 0.25 * max(np.linalg.norm(best.zernike_um), 1e-3)
@@ -798,7 +806,7 @@ class ImageFitter:
 
 def fit_image(sharp: ArrayLike, depth_m: ArrayLike, observed: ArrayLike, *, fov_deg: float, focus_m: float,
               pupil_diameter_mm: float, key: PRNGKeyArray, start_um: ArrayLike | None = None,
-              settings: FitSettings | None = None, weights=None, **changes) -> ImageFit:
+              settings: FitSettings | None = None, weights=None, progress: bool = False, **changes) -> ImageFit:
     """Fit c_3 … c_{J−1} (plus shift, gain, offset) so that ``render(sharp)`` matches ``observed``.
 
     ``start_um`` (full OSA vector) is the first start, e.g. a population mean; default zeros.
@@ -806,10 +814,10 @@ def fit_image(sharp: ArrayLike, depth_m: ArrayLike, observed: ArrayLike, *, fov_
     ``psf_method`` (``AUTO`` | "wave" | "splat"), ``n_rays``, ``psf_size`` (default: the scene's largest
     defocus blur plus ``aberration_mrad``), ``noise_sigma`` (None = fitted), ``noise_model``
     ("gaussian" | "poisson"), ``max_steps``, ``twin_tolerance``, ``border``, ``depth_edges``, layer
-    settings … ``weights``: per-pixel weights of the photo [H, W].
+    settings … ``weights``: per-pixel weights of the photo [H, W]. ``progress``: a bar over the solves.
     """
     observed = np.asarray(observed)
     fitter = ImageFitter(sharp, depth_m, fov_deg=fov_deg, focus_m=focus_m, pupil_diameter_mm=pupil_diameter_mm,
                          key=key, settings=settings, weights=weights,
                          observed_shape=observed.shape[:2] if observed.ndim >= 2 else None, **changes)
-    return fitter.fit(observed, start_um=start_um)
+    return fitter.fit(observed, start_um=start_um, progress=progress)

@@ -23,6 +23,11 @@ its MTF (at most λ/4D per pixel, coarser only when the blur needs a wider field
 geometric PSFs — reported as such — when the wavefront is too steep for wave optics. Not here
 (yet): the neural-weighted metrics of Thibos et al. 2004 (VSX, VSOTF) and a predicted acuity — they
 need the paper's neural contrast-sensitivity weighting, which is not in this package's references.
+
+:func:`metric_refraction` is the sphere that maximises one of these metrics (the MTF area by
+default) for a distant object, J0 / J45 kept from the second-order terms: a refraction that
+accounts for spherical and other higher-order aberration (beside
+:func:`vrr_jax.clinical.refraction` and :func:`vrr_jax.clinical.paraxial_refraction`).
 """
 
 from __future__ import annotations
@@ -37,7 +42,8 @@ from .eye import Eye
 from .units import ARCMIN_IN_MRAD
 
 __all__ = ["strehl_ratio", "otf", "radial_mtf", "encircled_energy", "diffraction_limited_mtf",
-           "airy_encircled_energy", "cutoff_cpd", "wavefront_peak_to_valley_um", "ImageQuality", "image_quality"]
+           "airy_encircled_energy", "cutoff_cpd", "wavefront_peak_to_valley_um", "ImageQuality", "image_quality",
+           "metric_refraction"]
 
 _DEG_PER_ARCMIN = 1.0 / 60.0
 
@@ -168,14 +174,11 @@ def image_quality(eye: Eye, *, defocus_D: float = 0.0, mtf_cpd=(5.0, 10.0, 20.0,
     (0: its far point is not modelled; the eye as measured, at optical infinity)."""
     import jax
 
-    from .psf import _max_ray_angle_mrad, psf_stack
+    from .psf import psf_stack
 
     lam, d = float(eye.wavelength_nm), float(eye.pupil_diameter_mm)
-    quarter = lam * 1e-9 / (d * 1e-3) / 4 * 1e3 / ARCMIN_IN_MRAD  # λ/4D in arcmin
-    # the geometric blur plus 16 λ/D of diffraction rings (≈1% of an Airy pattern's light lies beyond)
-    reach = float(_max_ray_angle_mrad(eye, np.array([defocus_D]))) / ARCMIN_IN_MRAD + 16 * 4 * quarter
-    pixel = max(quarter, reach / 64.0)  # a field of at most 129 pixels
-    size = 2 * int(math.ceil(reach / pixel)) + 1
+    # λ/4D pixels; the blur plus 16 λ/D of diffraction rings (≈1% of an Airy pattern's light beyond)
+    pixel, size = _sampling(eye, np.array([defocus_D]))
     common = dict(pixel_arcmin=pixel, size=size, on_clip="ignore")
     free = Eye(np.zeros_like(np.asarray(eye.zernike_um)), d, lam)
     try:
@@ -189,10 +192,7 @@ def image_quality(eye: Eye, *, defocus_D: float = 0.0, mtf_cpd=(5.0, 10.0, 20.0,
         reference = psf_stack(free, [0.0], method="wave", **common)
     psf, ref = np.asarray(stack.psfs[0], np.float64), np.asarray(reference.psfs[0], np.float64)
     f, m = radial_mtf(psf, pixel)
-    f_dl, m_dl = radial_mtf(ref, pixel)
-    top = min(cutoff_cpd(d, lam), 60.0, f[-1])
-    inside = f <= top
-    area_ratio = float(np.trapezoid(m[inside], f[inside]) / np.trapezoid(m_dl[inside], f_dl[inside]))
+    area_ratio = _mtf_area_ratio(psf, ref, pixel, eye)
     at = tuple(float(v) for v in mtf_cpd if v <= f[-1])
     radii = np.linspace(0.0, psf.shape[0] // 2 * pixel, 400)
     ee = encircled_energy(psf, pixel, radii)
@@ -204,3 +204,59 @@ def image_quality(eye: Eye, *, defocus_D: float = 0.0, mtf_cpd=(5.0, 10.0, 20.0,
                         rms_um=float(rms(np.asarray(eye.zernike_um)).total_um),
                         peak_to_valley_um=wavefront_peak_to_valley_um(eye), defocus_D=float(defocus_D),
                         pixel_arcmin=float(pixel), psf_method=method)
+
+
+def _sampling(eye: Eye, defocus_D: np.ndarray) -> tuple[float, int]:
+    """(pixel_arcmin, size) for wave PSFs of ``eye`` at ``defocus_D``: λ/4D pixels unless the blur plus
+    16 λ/D of diffraction rings needs more than 129 of them."""
+    from .psf import _max_ray_angle_mrad
+
+    lam, d = float(eye.wavelength_nm), float(eye.pupil_diameter_mm)
+    quarter = lam * 1e-9 / (d * 1e-3) / 4 * 1e3 / ARCMIN_IN_MRAD  # λ/4D in arcmin
+    reach = float(_max_ray_angle_mrad(eye, np.atleast_1d(defocus_D))) / ARCMIN_IN_MRAD + 16 * 4 * quarter
+    pixel = max(quarter, reach / 64.0)
+    return pixel, 2 * int(math.ceil(reach / pixel)) + 1
+
+
+def _mtf_area_ratio(psf: np.ndarray, reference: np.ndarray, pixel: float, eye: Eye) -> float:
+    f, m = radial_mtf(psf, pixel)
+    f_dl, m_dl = radial_mtf(reference, pixel)
+    inside = f <= min(cutoff_cpd(eye.pupil_diameter_mm, eye.wavelength_nm), 60.0, f[-1])
+    return float(np.trapezoid(m[inside], f[inside]) / np.trapezoid(m_dl[inside], f_dl[inside]))
+
+
+def metric_refraction(eye: Eye, *, metric: str = "mtf_area", search_D: float = 1.5, step_D: float = 0.05):
+    """The refraction whose sphere maximises ``metric`` (``"mtf_area"`` or ``"strehl"``) for a distant
+    object with the eye's second-order cylinder corrected, searched over ``M ± search_D`` of the
+    second-order and paraxial refractions in ``step_D`` steps (one batch of wave PSFs) and refined by
+    a parabola through the best three; J0 and J45 from the second-order terms (higher-order m = ±2
+    terms are left where they are). Returns a :class:`vrr_jax.clinical.Refraction`."""
+    from .clinical import _from_curvature, paraxial_refraction, refraction
+    from .psf import psf_stack
+
+    if metric not in ("mtf_area", "strehl"):
+        raise ValueError(f"metric must be 'mtf_area' or 'strehl', got {metric!r}")
+    second = refraction(eye.zernike_um, eye.pupil_diameter_mm)
+    centre = paraxial_refraction(eye.zernike_um, eye.pupil_diameter_mm)
+    lo, hi = min(second.M, centre.M) - search_D, max(second.M, centre.M) + search_D
+    # The PSF at defocus d adds d diopters of myopic error; the correction that best cancels the eye's
+    # own is d = M (a −2 D myope sees a 0.5 m object, d = −2, sharply).
+    # The sphere is chosen with the cylinder corrected (its second-order value): uncorrected, the
+    # metric could prefer a focal line to the circle of least confusion.
+    z = np.array(eye.zernike_um, dtype=np.float64)
+    z[[3, 5][: max(0, min(2, z.size - 3))]] = 0.0
+    corrected = eye.with_zernike(z)
+    trial = np.arange(lo, hi + 1e-9, step_D)
+    pixel, size = _sampling(corrected, trial)
+    common = dict(pixel_arcmin=pixel, size=size, method="wave", on_clip="ignore")
+    psfs = np.asarray(psf_stack(corrected, trial, **common).psfs, np.float64)
+    free = np.asarray(psf_stack(Eye(np.zeros_like(np.asarray(eye.zernike_um)), eye.pupil_diameter_mm,
+                                    eye.wavelength_nm), [0.0], **common).psfs[0], np.float64)
+    score = np.array([strehl_ratio(p, free) if metric == "strehl" else _mtf_area_ratio(p, free, pixel, eye)
+                      for p in psfs])
+    i = int(np.clip(np.argmax(score), 1, len(trial) - 2))
+    y0, y1, y2 = score[i - 1:i + 2]
+    curvature = y0 - 2 * y1 + y2
+    best = trial[i] + (0.5 * step_D * (y0 - y2) / curvature if curvature < 0 else 0.0)
+    r2 = (0.5 * eye.pupil_diameter_mm) ** 2
+    return _from_curvature(-0.5 * best * r2, -0.5 * second.J0 * r2, -0.5 * second.J45 * r2, r2)

@@ -275,23 +275,25 @@ def _fit(config: RunConfig, folder: Path, inputs: _Inputs) -> dict:
     return metrics
 
 
-def _run_one(config: RunConfig, folder: Path, inputs: _Inputs) -> tuple[dict, list]:
-    """:func:`_render_and_fit` with every warning it raised kept in ``run.log`` (and still shown)."""
+def _run_one(config: RunConfig, folder: Path, inputs: _Inputs, bar) -> tuple[dict, list]:
+    """:func:`_render_and_fit` with every warning it raised kept in ``run.log`` (and still shown);
+    ``bar`` (a tqdm bar, possibly disabled) shows the stage and counts the finished run."""
     import warnings
 
     from . import io
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        result = _render_and_fit(config, folder, inputs)
+        result = _render_and_fit(config, folder, inputs, bar)
     lines = [f"{w.category.__name__}: {w.message}" for w in caught]
     io.write_text(folder / "run.log", "".join(line + "\n" for line in lines) or "no warnings\n")
     for w in caught:  # the user still sees them, once each
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    bar.update(1)
     return result
 
 
-def _render_and_fit(config: RunConfig, folder: Path, inputs: _Inputs) -> tuple[dict, list]:
+def _render_and_fit(config: RunConfig, folder: Path, inputs: _Inputs, bar) -> tuple[dict, list]:
     import jax
     import numpy as np
     import yaml
@@ -312,6 +314,7 @@ def _render_and_fit(config: RunConfig, folder: Path, inputs: _Inputs) -> tuple[d
                                                       for e in eye]})
     else:
         io.write_json(folder / "eye.json", eye.to_dict())
+    bar.set_postfix_str("render")
     if isinstance(eye, Cohort):
         metrics, images = _run_cohort(config, folder, image, depth, fov, eye)
         io.write_json(folder / "metrics.json", metrics)
@@ -343,6 +346,7 @@ def _render_and_fit(config: RunConfig, folder: Path, inputs: _Inputs) -> tuple[d
     used = eye if pupil is None or pupil == eye.pupil_diameter_mm else eye.with_pupil(pupil)
     metrics["image_quality"] = image_quality(used).as_dict()  # the eye's optics at optical infinity
     if config.fitting.enabled:
+        bar.set_postfix_str("fit" + (" + sample" if config.sampling.n_steps > 0 else ""))
         metrics.update(_fit(config, folder, inputs))
     io.write_json(folder / "metrics.json", metrics)
     return metrics, [out]
@@ -422,7 +426,7 @@ def _commit(partial: Path, root: Path) -> None:
         os.rename(partial, root)
 
 
-def _run_sweep(config: RunConfig, singles: list[RunConfig], inputs: list[_Inputs], root: Path) -> None:
+def _run_sweep(config: RunConfig, singles: list[RunConfig], inputs: list[_Inputs], root: Path, bar) -> None:
     import numpy as np
 
     from . import io
@@ -431,7 +435,7 @@ def _run_sweep(config: RunConfig, singles: list[RunConfig], inputs: list[_Inputs
     rows, sheet, labels = [], [], []
     for i, (single, inp) in enumerate(zip(singles, inputs)):
         values = [_lookup(single, k) for k in keys]
-        metrics, images = _run_one(single, root / f"{i:03d}", inp)
+        metrics, images = _run_one(single, root / f"{i:03d}", inp, bar)
         flat = {k: v for k, v in metrics.items() if not isinstance(v, (dict, list))}
         rows.append({**dict(zip(keys, values)), **flat, "folder": f"{i:03d}"})
         sheet.append(images[0])
@@ -447,11 +451,14 @@ def _run_sweep(config: RunConfig, singles: list[RunConfig], inputs: list[_Inputs
     io.write_text(root / "sweep.csv", text.getvalue())  # last: a sweep with its table is complete
 
 
-def run_config(config: RunConfig, *, overwrite: bool = False) -> Path:
-    """Run ``config`` (and its sweep) into ``output_dir/name``; return that folder.
+def run_config(config: RunConfig, *, overwrite: bool = False, progress: bool = False) -> Path:
+    """Run ``config`` (and its sweep) into ``output_dir/name``; return that folder. ``progress``
+    shows a bar over the runs (the stage of the current one beside it) on stderr.
 
     See the module docstring for what is validated first and how the folder is written.
     """
+    from tqdm.auto import tqdm
+
     validate_config(config)
     singles = _expand_sweep(config)
     cache: dict = {}
@@ -462,10 +469,11 @@ def run_config(config: RunConfig, *, overwrite: bool = False) -> Path:
     _remove_stale_partials(output_dir, config.name)
     partial = _new_partial(output_dir, config.name)
     try:
-        if config.sweep:
-            _run_sweep(config, singles, inputs, partial)
-        else:
-            _run_one(config, partial, inputs[0])
+        with tqdm(total=len(singles), desc=f"vrr run {config.name}", unit="run", disable=not progress) as bar:
+            if config.sweep:
+                _run_sweep(config, singles, inputs, partial, bar)
+            else:
+                _run_one(config, partial, inputs[0], bar)
         _commit(partial, root)
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
