@@ -218,7 +218,20 @@ def _settings_from_flags(cls, args, names: dict[str, str]):
 
 RENDER_FLAGS = {"psf_method": "psf_method", "n_rays": "n_rays", "max_layers": "max_layers",
                 "layer_spacing_d": "layer_spacing_D", "tolerance": "tolerance", "layer_chunk": "layer_chunk",
-                "psf_size": "psf_size"}
+                "psf_size": "psf_size", "channel_wavelengths_nm": "channel_wavelengths_nm",
+                "wavelengths_nm": "wavelengths_nm", "spectral_weights": "spectral_weights",
+                "stiles_crawford": "stiles_crawford"}
+
+
+def _numbers(text: str) -> tuple[float, ...]:
+    """An argparse type: comma-separated numbers (``610,550,465``)."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    if not values or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"expected finite numbers, got {text!r}")
+    return values
 FIT_FLAGS = {"n_max": "n_max", "psf_method": "psf_method", "n_rays": "n_rays", "noise_sigma": "noise_sigma",
              "border": "border", "depth_edges": "depth_edges"}
 
@@ -444,6 +457,14 @@ def _parser() -> argparse.ArgumentParser:
                    f"{rd['tolerance']})")
     r.add_argument("--layer-chunk", type=_count(1), help="layers blurred per compiled call (default: chosen from "
                    "the frame size to bound memory)")
+    r.add_argument("--channel-wavelengths-nm", type=_numbers, help="one wavelength per image channel, e.g. "
+                   "610,550,465: each channel rendered with its own PSFs and the eye's chromatic aberration "
+                   "(default: one PSF for all channels)")
+    r.add_argument("--wavelengths-nm", type=_numbers, help="wave optics: one broadband PSF summed over these "
+                   "wavelengths (default: the eye's)")
+    r.add_argument("--spectral-weights", type=_numbers, help="weights of --wavelengths-nm (default: equal)")
+    r.add_argument("--stiles-crawford", action="store_const", const=True, help="apodise the pupil by the "
+                   "Stiles-Crawford effect (default: off)")
     r.add_argument("-o", "--output", required=True, help=".png (sRGB) or .exr (linear, with Z); the settings used "
                    "go to <output stem>.render.json beside it")
     r.set_defaults(func=_cmd_render)

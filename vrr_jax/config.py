@@ -17,9 +17,11 @@ sub-folder and collects one ``sweep.csv`` table.
     eye: {preset: lasik-post}          # or {file: eye.json}, or {population: stats.json, population_size: 8}
     scene: {name: room, downsample: 1} # room | eye-chart | motorcycle | {file: in.exr} (+ depth, fov_deg)
     optics: {psf_method: histogram, n_rays: 1000000, tolerance: 0.005}   # "auto" for psf_method / n_rays;
-                                       # pupil_diameter_mm, wavelengths_nm + spectral_weights (wave)
+                                       # pupil_diameter_mm, wavelengths_nm + spectral_weights (wave),
+                                       # stiles_crawford: true
     rendering: {focus_m: 1.5, max_layers: 24, layer_spacing_D: null, soft_layers: true}  # spacing "auto";
-                                       # layer_chunk / cohort_batch_size: memory (default: from the frame size)
+                                       # layer_chunk / cohort_batch_size: memory (default: from the frame size);
+                                       # channel_wavelengths_nm: [610, 550, 465] — each channel its own PSFs
     fitting: {enabled: false, n_max: 2, noise_level: 0.01}   # fit the eye back from a simulated photo
     sampling: {n_steps: 0, n_walkers: 32, prior: null}       # emcee posterior of that fit
     sweep: {rendering.focus_m: [0.5, 1.5, 4.0]}

@@ -45,6 +45,7 @@ from .crops import LayerCrops, fast_fft_size, fft_shape, full_frame_crops, plan_
 from .eye import Eye
 from .layers import LayerPlan, default_spacing_D, plan_layers, pull_push_fill, vergence_D
 from .psf import PSFStack, psf_stack
+from .pupil import chromatic_defocus_D
 from .settings import AUTO, MAX_LAYERS, RenderSettings
 from .units import pixel_arcmin
 
@@ -297,18 +298,46 @@ def render_planned(image: Float[Array, "H W C"], vergence_D: Float[Array, "H W"]
                    settings: RenderSettings | None = None, key: PRNGKeyArray | None = None,
                    pupil_diameter_mm: float | None = None, progress: bool = False,
                    **changes) -> tuple[Float[Array, "H W C"], PSFStack]:
-    """Steps 2–4 of the pipeline for a planned scene; traceable (give ``psf_size`` under jit)."""
+    """Steps 2–4 of the pipeline for a planned scene; traceable (give ``psf_size`` under jit).
+
+    With ``settings.channel_wavelengths_nm`` each channel is rendered on its own with its own PSFs
+    (the eye's longitudinal chromatic aberration added to every layer's defocus; wave optics also
+    diffracts at the channel's wavelength); the PSF stack returned is then the channel nearest the
+    eye's measurement wavelength."""
     s = RenderSettings.of(settings, **changes)
-    h, w, c = image.shape
     key = jax.random.key(0) if key is None else key
-    stack = psf_stack(eye, setup.defocus_D, pixel_arcmin=setup.pixel_arcmin, key=key,
-                      pupil_diameter_mm=pupil_diameter_mm, frame="subject", settings=s.psf)
     dtype = jnp.result_type(float)
     image_j = jnp.asarray(image, dtype)
     vergence_j = jnp.asarray(vergence_D, dtype)
+    psf_args = dict(pixel_arcmin=setup.pixel_arcmin, key=key, pupil_diameter_mm=pupil_diameter_mm, frame="subject")
+    lams = s.channel_wavelengths_nm
+    if lams is None:
+        stack = psf_stack(eye, setup.defocus_D, settings=s.psf, **psf_args)
+        return _composite_layers(image_j, vergence_j, stack.psfs, setup, s, progress), stack
+    if len(lams) != image.shape[-1]:
+        raise ValueError(f"channel_wavelengths_nm has {len(lams)} wavelengths for an image of {image.shape[-1]} "
+                         f"channels: give one per channel")
+    channels, stacks = [], []
+    for ch, lam in enumerate(lams):
+        if s.psf.method == "wave":  # diffraction at λ, and its chromatic defocus (psf_stack adds it)
+            stack = psf_stack(eye, setup.defocus_D, settings=s.psf.replace(wavelengths_nm=(lam,)), **psf_args)
+        else:
+            lca = float(chromatic_defocus_D(lam, float(eye.wavelength_nm)))
+            stack = psf_stack(eye, np.asarray(setup.defocus_D) + lca, settings=s.psf, **psf_args)
+        channels.append(_composite_layers(image_j[..., ch:ch + 1], vergence_j, stack.psfs, setup, s, progress))
+        stacks.append(stack)
+    nearest = int(np.argmin([abs(lam - float(eye.wavelength_nm)) for lam in lams]))
+    return jnp.concatenate(channels, axis=-1), stacks[nearest]
+
+
+def _composite_layers(image_j, vergence_j, psfs, setup: LayerSetup, s: RenderSettings, progress: bool):
+    """Steps 3–4 for every layer of ``setup`` with ``psfs`` [L, size, size]: blur on the layers' windows,
+    composite far → near in compiled chunks; returns the colour [H, W, C]."""
+    h, w, c = image_j.shape
+    dtype = image_j.dtype
     acc = (jnp.zeros((h, w, c), dtype), jnp.zeros((h, w), dtype))
     n_used = len(setup.used_layers)
-    size = int(stack.psfs.shape[-1])
+    size = int(psfs.shape[-1])
     crops = layer_crops(setup, size, s)
     wh, ww = max(crops.shapes, key=lambda hw: hw[0] * hw[1], default=(h, w))
     chunk = s.layer_chunk or default_layer_chunk(wh, ww, c, size, n_used)  # layers per compiled call
@@ -327,12 +356,12 @@ def render_planned(image: Float[Array, "H W C"], vergence_D: Float[Array, "H W"]
     for a, b in runs:
         part = crops.restricted(a, b)
         acc = _composite(acc, image_j, vergence_j, jnp.asarray(setup.layer_vergence_D[a:b], dtype),
-                         jnp.asarray(gaps[a:b], dtype), stack.psfs[a:b], jnp.asarray(part.starts, jnp.int32),
+                         jnp.asarray(gaps[a:b], dtype), psfs[a:b], jnp.asarray(part.starts, jnp.int32),
                          jnp.asarray(part.valid, jnp.int32), classes=part.classes, shapes=part.shapes,
                          soft=setup.soft_layers, normalize=s.normalize,
                          fill_before=fill_at - a if fill_at is not None and a <= fill_at < b else None,
                          fill_downsample=s.fill_downsample, fill_levels=fill_levels)
-    return acc[0], stack
+    return acc[0]
 
 
 def render_layers(image: ArrayLike, depth_m: ArrayLike, eye: Eye, *, fov_deg: float, focus_m: float = math.inf,

@@ -286,7 +286,10 @@ class RenderSettings(_Base):
     blurs each layer on its support padded by the PSF's reach (:mod:`vrr_jax.crops`; off: the
     whole frame, same image), in at most ``size_classes`` compiled shapes; ``layer_chunk`` layers
     per compiled call (None: chosen to bound memory); ``tolerance``: what ``AUTO`` fields must
-    meet (RMS error relative to the image contrast).
+    meet (RMS error relative to the image contrast). ``channel_wavelengths_nm``: one wavelength per
+    image channel (e.g. ``(610, 550, 465)`` for R, G, B): each channel is rendered with its own PSFs,
+    shifted by the eye's longitudinal chromatic aberration from the measurement wavelength (and
+    diffracting at its own wavelength with ``psf_method="wave"``); None: one PSF for every channel.
     """
 
     psf: PSFSettings = dataclasses.field(default_factory=PSFSettings)
@@ -301,6 +304,7 @@ class RenderSettings(_Base):
     size_classes: int = 4
     layer_chunk: int | None = None
     tolerance: float = 0.005
+    channel_wavelengths_nm: tuple[float, ...] | None = None
 
     def __post_init__(self):
         if not isinstance(self.psf, PSFSettings):
@@ -314,6 +318,18 @@ class RenderSettings(_Base):
         self._int("size_classes", 1, optional=False)
         self._int("layer_chunk", 1)
         self._number("tolerance")
+        lams = self.channel_wavelengths_nm
+        if lams is not None:
+            try:
+                lams = tuple(float(v) for v in lams)
+            except (TypeError, ValueError):
+                self._fail("channel_wavelengths_nm", "a list of wavelengths in nm, one per image channel")
+            if not lams or not all(math.isfinite(v) and 380 <= v <= 780 for v in lams):
+                self._fail("channel_wavelengths_nm", "finite visible wavelengths in [380, 780] nm")
+            if self.psf.wavelengths_nm is not None:
+                raise SettingsError("channel_wavelengths_nm gives each channel its wavelength; it excludes the "
+                                    "broadband wavelengths_nm", "channel_wavelengths_nm")
+            self._set("channel_wavelengths_nm", lams)
 
     @property
     def uses_auto(self) -> bool:
