@@ -166,3 +166,17 @@ def test_optics_pupil_and_wavelengths(tmp_path):
     with pytest.raises(ValueError, match="wavelengths_nm"):  # polychromatic needs wave optics: a clear error
         run_config(load_config({"name": "h", "output_dir": str(tmp_path), "scene": {"name": "room", "downsample": 8},
                                 "optics": {"wavelengths_nm": [480, 630]}}))
+
+
+def test_an_aged_eye_focuses_where_it_can(tmp_path):
+    """eye.age_years makes rendering.focus_m a target: a −3 D myope asked for 0.4 m (beyond its far
+    point at 0.33 m) stays relaxed; the run records the choice and warns about the limit."""
+    cfg = load_config({"name": "aged", "output_dir": str(tmp_path), "eye": {"preset": "myopia-3D", "age_years": 60},
+                       "scene": {"name": "eye-chart", "downsample": 4}, "optics": {"n_rays": 20000},
+                       "rendering": {"focus_m": 0.4}})
+    root = run_config(cfg)
+    focus = json.loads((root / "metrics.json").read_text())["focus"]
+    assert focus["limited_by"] == "far point" and focus["accommodation_D"] == 0.0 and focus["focus_m"] == "inf"
+    assert "accommodation: target 0.4 m" in (root / "run.log").read_text()
+    with pytest.raises(ConfigError, match="eye.age_years"):
+        load_config({"eye": {"age_years": 200}})

@@ -244,8 +244,19 @@ def _cmd_render(args) -> int:
     _check_output(args.output, (".png", ".tif", ".tiff", ".exr"))
     settings = _settings_from_flags(RenderSettings, args, RENDER_FLAGS)
     eye = _load_eye(args.eye)
+    if args.spectacles:
+        from .accommodation import corrected
+
+        eye = corrected(eye)
+    focus_m, focus = args.focus_m, None
+    if args.age_years is not None:  # --focus-m is the target; the eye's far point and amplitude decide
+        from .accommodation import focus_for
+
+        focus = focus_for(eye, args.focus_m, age_years=args.age_years, lag_per_D=args.lag_per_d)
+        focus_m = focus.focus_m
+        print(f"accommodation: {focus}")
     image, depth = io.read_rgbd(args.image, args.depth, depth_scale_m=args.depth_scale_m)
-    out, info = render_layers(image, depth, eye, fov_deg=args.fov_deg, focus_m=args.focus_m, settings=settings,
+    out, info = render_layers(image, depth, eye, fov_deg=args.fov_deg, focus_m=focus_m, settings=settings,
                               pupil_diameter_mm=args.pupil_diameter_mm, progress=not args.quiet)
     # auto's choices: logged by vrr_jax.auto (shown unless --quiet)
     out = np.asarray(out)
@@ -256,7 +267,8 @@ def _cmd_render(args) -> int:
     record = Path(args.output).with_suffix(".render.json")  # what made the image: settings, eye, geometry
     io.write_json(record, {"image": Path(args.output).name, "settings": info.settings.to_dict(),
                            "eye": eye.to_dict(), "fov_deg": args.fov_deg,
-                           "focus_m": "inf" if math.isinf(args.focus_m) else args.focus_m,
+                           "focus_m": "inf" if math.isinf(focus_m) else focus_m,
+                           "focus": None if focus is None else focus.as_dict(),
                            "pupil_diameter_mm": args.pupil_diameter_mm or eye.pupil_diameter_mm,
                            "auto": None if info.auto is None else info.auto.as_dict()})
     print(f"wrote {args.output} (+ {record.name}): {len(info.used_layers)} layers of {info.plan.n_layers} at "
@@ -441,7 +453,15 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--depth-scale-m", type=_POSITIVE, help="metres per count of an integer depth image")
     r.add_argument("--eye", required=True, help="eye JSON file or preset name")
     r.add_argument("--fov-deg", type=_POSITIVE, required=True, help="horizontal field of view of the image")
-    r.add_argument("--focus-m", type=_DISTANCE, default=float("inf"), help="where the eye is focused (default: infinity)")
+    r.add_argument("--focus-m", type=_DISTANCE, default=float("inf"), help="where the eye is focused (its "
+                   "accommodation 1/focus-m on top of its refraction; with --age-years: the target it tries to "
+                   "focus) (default: infinity)")
+    r.add_argument("--age-years", type=_number(float, minimum=0, exclusive=False), help="the eye's age: --focus-m "
+                   "becomes a target, reached within the far point and Hofstetter's amplitude (default: off)")
+    r.add_argument("--lag-per-d", type=_number(float, minimum=0, exclusive=False), default=0.0,
+                   help="accommodative lag per diopter of demand, with --age-years (default: 0)")
+    r.add_argument("--spectacles", action="store_true", help="render behind a full correction of the eye's "
+                   "second-order refraction (default: off)")
     r.add_argument("--pupil-diameter-mm", type=_POSITIVE, help="smaller than measured is fine; larger is refused "
                    "(default: the eye's)")
     rd = RenderSettings().flat()  # the defaults shown are the settings' own (vrr_jax.settings)

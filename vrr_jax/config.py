@@ -14,7 +14,8 @@ sub-folder and collects one ``sweep.csv`` table.
     name: room-lasik
     seed: 0
     output_dir: runs
-    eye: {preset: lasik-post}          # or {file: eye.json}, or {population: stats.json, population_size: 8}
+    eye: {preset: lasik-post}          # or {file: eye.json}, or {population: stats.json, population_size: 8};
+                                       # + age_years: 45 (focus_m is then a target), spectacles: true
     scene: {name: room, downsample: 1} # room | eye-chart | motorcycle | {file: in.exr} (+ depth, fov_deg)
     optics: {psf_method: histogram, n_rays: 1000000, tolerance: 0.005}   # "auto" for psf_method / n_rays;
                                        # pupil_diameter_mm, wavelengths_nm + spectral_weights (wave),
@@ -57,6 +58,11 @@ class EyeConfig:
     population_size: int = 1
     n_max: int | None = None  # truncate drawn eyes to this radial order
     pupil_diameter_mm: float | None = None
+    # Accommodation (vrr_jax.accommodation): with age_years, rendering.focus_m is the *target* the
+    # eye tries to focus (its far point, Hofstetter amplitude and lag decide what it reaches)
+    age_years: float | None = None
+    accommodation_lag_per_D: float = 0.0
+    spectacles: bool = False  # behind a full correction of the eye's second-order refraction
 
 
 @dataclasses.dataclass
@@ -346,6 +352,9 @@ def validate_config(config: RunConfig) -> RunConfig:
     _require(e.population_size >= 1, "eye.population_size", "an integer >= 1", e.population_size)
     _require(e.n_max is None or e.n_max >= 1, "eye.n_max", "an integer >= 1", e.n_max)
     _positive("eye.pupil_diameter_mm", e.pupil_diameter_mm)
+    _require(e.age_years is None or 0 <= e.age_years <= 120, "eye.age_years", "an age between 0 and 120", e.age_years)
+    _require(0 <= e.accommodation_lag_per_D < 1, "eye.accommodation_lag_per_D", "a fraction in [0, 1)",
+             e.accommodation_lag_per_D)
     if sc.file is None:
         _require(sc.name in SCENES, "scene.name", f"one of {list(SCENES)} (or scene.file)", sc.name)
     else:

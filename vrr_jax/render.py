@@ -392,7 +392,9 @@ def render(image: ArrayLike, depth_m: ArrayLike, eye: Eye, *, fov_deg: float, fo
            pupil_diameter_mm: float | None = None, progress: bool = False, **changes) -> Float[Array, "H W C"]:
     """Render ``image`` (linear, H×W×C) with depth ``depth_m`` (H×W, m) as seen by ``eye``.
 
-    ``focus_m`` is where the eye is focused (accommodation 1/focus_m on top of its refraction);
+    ``focus_m`` is where the eye is focused (accommodation 1/focus_m on top of its refraction;
+    :func:`vrr_jax.accommodation.focus_for` gives it for a target distance, within the eye's far
+    point, amplitude and lag);
     ``pupil_diameter_mm`` (default the eye's) may be smaller than measured. How: ``settings``, a
     :class:`~vrr_jax.settings.RenderSettings` (every knob and its default, documented there), or its
     flat names as keywords — ``psf_method`` (``"histogram"`` fast, ``"splat"`` / ``"wave"``

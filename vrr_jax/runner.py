@@ -89,7 +89,12 @@ def _resolve_eyes(cfg: EyeConfig, seed: int):
     if cfg.population_size != 1:
         raise ConfigError("eye.population_size needs eye.population (a statistics file)")
     eye = Eye.load(cfg.file) if cfg.file else preset(cfg.preset or "aberration-free")
-    return eye.with_pupil(cfg.pupil_diameter_mm) if cfg.pupil_diameter_mm else eye
+    eye = eye.with_pupil(cfg.pupil_diameter_mm) if cfg.pupil_diameter_mm else eye
+    if cfg.spectacles:
+        from .accommodation import corrected
+
+        eye = corrected(eye)
+    return eye
 
 
 def _provenance() -> dict:
@@ -174,6 +179,8 @@ class _Inputs:
     eye: object
     observed: object = None
     prior: object = None
+    focus_m: float = float("inf")  # the accommodation rendered with (rendering.focus_m, or what the eye reaches)
+    focus: object = None  # the vrr_jax.accommodation.Focus, when eye.age_years asked for the model
 
 
 def _prepare(config: RunConfig, cache: dict) -> _Inputs:
@@ -212,7 +219,18 @@ def _prepare(config: RunConfig, cache: dict) -> _Inputs:
         from .posterior import population_prior
 
         prior = population_prior(config.sampling.prior, pupil_diameter_mm=eye.pupil_diameter_mm)
-    return _Inputs(image, depth, fov, eye, observed, prior)
+    focus_m, focus = config.rendering.focus_m, None
+    if config.eye.age_years is not None:
+        if isinstance(eye, Cohort):
+            raise ConfigError("eye.age_years: each eye of a population has its own far point; render one eye at a time")
+        from .accommodation import focus_for
+
+        try:
+            focus = focus_for(eye, focus_m, age_years=config.eye.age_years, lag_per_D=config.eye.accommodation_lag_per_D)
+        except ValueError as err:
+            raise ConfigError(f"eye: {err}") from None
+        focus_m = focus.focus_m
+    return _Inputs(image, depth, fov, eye, observed, prior, focus_m, focus)
 
 
 def _fit(config: RunConfig, folder: Path, inputs: _Inputs) -> dict:
@@ -227,7 +245,7 @@ def _fit(config: RunConfig, folder: Path, inputs: _Inputs) -> dict:
     key = jax.random.key(config.seed)
     truth = None
     t0 = time.perf_counter()
-    fitter = ImageFitter(image, depth, fov_deg=fov, focus_m=config.rendering.focus_m,
+    fitter = ImageFitter(image, depth, fov_deg=fov, focus_m=inputs.focus_m,
                          pupil_diameter_mm=eye.pupil_diameter_mm, key=key, settings=fit_settings(config),
                          weights=None if f.weights is None else io.read_weights(f.weights))
     if inputs.observed is not None:
@@ -238,7 +256,7 @@ def _fit(config: RunConfig, folder: Path, inputs: _Inputs) -> dict:
 
         truth = np.asarray(eye.zernike_um, np.float64)
         model = fitter.settings.render.replace_flat(psf_size=None, pupil_samples=None, on_clip="ignore")
-        clean = np.asarray(render(image, depth, eye, fov_deg=fov, focus_m=config.rendering.focus_m, settings=model,
+        clean = np.asarray(render(image, depth, eye, fov_deg=fov, focus_m=inputs.focus_m, settings=model,
                                   key=key))
         observed = add_gaussian_noise(clean, f.noise_level, seed=config.seed)
     fit = fitter.fit(observed)
@@ -320,7 +338,11 @@ def _render_and_fit(config: RunConfig, folder: Path, inputs: _Inputs, bar) -> tu
         io.write_json(folder / "metrics.json", metrics)
         return metrics, images
     t0 = time.perf_counter()
-    out, info = render_layers(image, depth, eye, fov_deg=fov, focus_m=config.rendering.focus_m,
+    if inputs.focus is not None and inputs.focus.limited_by:
+        import warnings
+
+        warnings.warn(f"accommodation: {inputs.focus}", stacklevel=2)
+    out, info = render_layers(image, depth, eye, fov_deg=fov, focus_m=inputs.focus_m,
                               settings=render_settings(config), key=jax.random.key(config.seed),
                               pupil_diameter_mm=config.optics.pupil_diameter_mm)
     out = np.asarray(jax.block_until_ready(out))
@@ -342,6 +364,8 @@ def _render_and_fit(config: RunConfig, folder: Path, inputs: _Inputs, bar) -> tu
     }
     if info.auto is not None:
         metrics["auto"] = info.auto.as_dict()
+    if inputs.focus is not None:
+        metrics["focus"] = inputs.focus.as_dict()  # the target, the accommodation reached and why
     pupil = config.optics.pupil_diameter_mm
     used = eye if pupil is None or pupil == eye.pupil_diameter_mm else eye.with_pupil(pupil)
     metrics["image_quality"] = image_quality(used).as_dict()  # the eye's optics at optical infinity
