@@ -118,12 +118,112 @@ FIT = [
 ]
 
 
+SPOTS = [
+    new_markdown_cell("# From a Shack–Hartmann image to what the patient sees\n\n"
+                      "The whole chain on simulated data: a spot image of a known eye (photon and read noise) → "
+                      "sub-pixel centroids → slopes → a Zernike fit (optimistix least squares) → the fitted eye's "
+                      "refraction and image quality → the eye chart through the fitted and the true eye."),
+    new_code_cell("SMALL = False  # the test suite sets True"),
+    new_code_cell("import math\n\nimport jax\nimport matplotlib.pyplot as plt\nimport numpy as np\n\n"
+                  "import vrr_jax as vrr\nfrom vrr_jax import metrics\nfrom vrr_jax.scenes import eye_chart\n"
+                  "from vrr_jax.shack_hartmann import LensletArray, flat_reference, simulate_spots, slopes_from_spots\n\n"
+                  "key = jax.random.key(0)\ntruth = vrr.preset('lasik-post')"),
+    new_markdown_cell("## The spot image\nA 0.4 mm-pitch, 24 mm lenslet array on 10 µm pixels (the defaults), "
+                      "5000 photons per spot, 3 e⁻ read noise; the flat-wavefront reference is simulated the same way."),
+    new_code_cell("lenslets = LensletArray()\n"
+                  "spots = np.asarray(simulate_spots(truth, lenslets, key=key, photons_per_spot=5000.0, read_noise_e=3.0))\n"
+                  "reference = flat_reference(lenslets)\n"
+                  "fig, ax = plt.subplots(figsize=(5, 5))\n"
+                  "ax.imshow(np.sqrt(spots), cmap='gray'); ax.set_title('spots (square-root stretch)'); ax.axis('off')"),
+    new_markdown_cell("## Slopes and the Zernike fit\n`slopes_from_spots` finds each spot's windowed centroid, "
+                      "checks the measurement (missing spots, saturation, spot sorting) and reports it."),
+    new_code_cell("meas = slopes_from_spots(spots, reference, pixel_size_um=lenslets.pixel_size_um,\n"
+                  "                         lenslet_pitch_mm=lenslets.pitch_mm, focal_length_mm=lenslets.focal_length_mm,\n"
+                  "                         pupil_diameter_mm=truth.pupil_diameter_mm)\n"
+                  "print(meas.report())\n"
+                  "fitted = meas.fit(n_max=4 if SMALL else 6, id='fitted').eye\n"
+                  "n = min(15, np.asarray(fitted.zernike_um).size, np.asarray(truth.zernike_um).size)\n"
+                  "error = np.asarray(fitted.zernike_um)[3:n] - np.asarray(truth.zernike_um)[3:n]\n"
+                  "fig, ax = plt.subplots(figsize=(8, 3))\n"
+                  "ax.bar(np.arange(3, n) - 0.2, np.asarray(truth.zernike_um)[3:n], 0.4, label='true')\n"
+                  "ax.bar(np.arange(3, n) + 0.2, np.asarray(fitted.zernike_um)[3:n], 0.4, label='fitted')\n"
+                  "ax.set_xlabel('OSA index j'); ax.set_ylabel('µm'); ax.legend()\n"
+                  "print('RMS coefficient error (j = 3…14):', float(np.sqrt(np.mean(error ** 2))), 'µm')"),
+    new_markdown_cell("## Refraction and image quality\nThe second-order refraction, the paraxial one (curvature at "
+                      "the pupil centre: spherical aberration counts) and the sphere that maximises the MTF area."),
+    new_code_cell("print('second-order:', fitted.refraction())\n"
+                  "print('paraxial:    ', vrr.clinical.paraxial_refraction(fitted.zernike_um, fitted.pupil_diameter_mm))\n"
+                  "if not SMALL:\n"
+                  "    print('MTF-optimal: ', metrics.metric_refraction(fitted))\n"
+                  "quality = metrics.image_quality(fitted)\nprint(quality.summary())"),
+    new_markdown_cell("## What the patient sees\nA 20/40 chart row at 6 m through the fitted and the true eye."),
+    new_code_cell("chart = eye_chart(pixel_arcmin=1.0, distance_m=6.0)\nimage, depth = chart.flatten()\n"
+                  "if SMALL:\n    image, depth = image[:64, :96], depth[:64, :96]\n"
+                  "kw = dict(fov_deg=image.shape[1] / 60, focus_m=math.inf, key=key, n_rays=50_000 if SMALL else 1_000_000,\n"
+                  "          on_clip='ignore')\n"
+                  "seen_fit, seen_true = (np.asarray(vrr.render(image, depth, e, **kw)) for e in (fitted, truth))\n"
+                  "fig, axes = plt.subplots(1, 2, figsize=(11, 4))\n"
+                  "for ax, im, title in zip(axes, (seen_fit, seen_true), ('fitted eye', 'true eye')):\n"
+                  "    ax.imshow(vrr.io.linear_to_srgb(np.clip(im, 0, 1))); ax.set_title(title); ax.axis('off')"),
+    new_code_cell("assert np.sqrt(np.mean(error ** 2)) < 0.01\n"
+                  "assert np.abs(seen_fit - seen_true).mean() < 0.01"),
+]
+
+RGBD = [
+    new_markdown_cell("# Bring your own RGB-D image\n\n"
+                      "Any photo with a depth map: an sRGB PNG/TIFF and a depth file (EXR Z, `.npy` in metres, or a "
+                      "16-bit PNG with a scale), or one EXR with R, G, B and Z. Here the Middlebury motorcycle that "
+                      "ships with scikit-image (depth from its disparity) stands in for yours: written to disk the "
+                      "way a camera pipeline would, read back, checked, rendered."),
+    new_code_cell("SMALL = False  # the test suite sets True"),
+    new_code_cell("import jax\nimport matplotlib.pyplot as plt\nimport numpy as np\nimport skimage.io\n"
+                  "from skimage.transform import resize\n\nimport vrr_jax as vrr\nfrom vrr_jax import io\n"
+                  "from vrr_jax.scenes import motorcycle\n\nkey = jax.random.key(0)"),
+    new_markdown_cell("## Your files\nAn 8-bit sRGB PNG and a 16-bit depth PNG in millimetres (scale 0.001 m per "
+                      "count) — what a depth camera typically writes."),
+    new_code_cell("image, depth_m, fov_deg = motorcycle(near_m=0.5)\n"
+                  "if SMALL:\n    image, depth_m = resize(image, (100, 148), order=1), resize(depth_m, (100, 148), order=0)\n"
+                  "io.write_png('photo.png', image)\n"
+                  "skimage.io.imsave('depth_mm.png', np.round(depth_m * 1000).astype(np.uint16), check_contrast=False)\n"
+                  "print(image.shape, 'depth', depth_m.min().round(2), '…', depth_m.max().round(2), 'm')"),
+    new_markdown_cell("## Read and check\n`read_rgbd` decodes sRGB to linear light and checks the depth: NaN, zero "
+                      "or negative depth, a size mismatch, a PNG without a scale — each is a clear error, never a "
+                      "silent wrong image."),
+    new_code_cell("photo, depth = io.read_rgbd('photo.png', 'depth_mm.png', depth_scale_m=0.001)\n"
+                  "try:\n    io.read_rgbd('photo.png', 'depth_mm.png')\nexcept ValueError as err:\n"
+                  "    print('refused:', err)\n"
+                  "fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))\n"
+                  "axes[0].imshow(io.linear_to_srgb(photo)); axes[0].set_title('photo (linear → sRGB)')\n"
+                  "im = axes[1].imshow(depth, cmap='viridis'); axes[1].set_title('depth')\n"
+                  "fig.colorbar(im, ax=axes[1], label='m')\nfor ax in axes: ax.axis('off')"),
+    new_markdown_cell("## Render it\n`auto` picks the PSF method, rays and layers for a 0.5% tolerance; "
+                      "`channel_wavelengths_nm` gives R, G and B their own PSFs with the eye's chromatic aberration. "
+                      "The EXR keeps linear light and Z."),
+    new_code_cell("eye = vrr.preset('keratoconus')\n"
+                  "seen, info = vrr.render_layers(photo, depth, eye, fov_deg=fov_deg, focus_m=1.0, key=key,\n"
+                  "                               psf_method='histogram', n_rays='auto', layer_spacing_D='auto',\n"
+                  "                               channel_wavelengths_nm=(610, 550, 465))\n"
+                  "print('; '.join(info.auto.reasons))\n"
+                  "io.write_exr('seen.exr', np.asarray(seen), depth)\n"
+                  "fig, ax = plt.subplots(figsize=(7, 5))\n"
+                  "ax.imshow(io.linear_to_srgb(np.clip(np.asarray(seen), 0, 1))); ax.set_title('as this eye sees it, "
+                  "focused at 1 m'); ax.axis('off')"),
+    new_code_cell("back, z = io.read_rgbd('seen.exr')\n"
+                  "assert np.allclose(back, np.asarray(seen), atol=1e-3) and np.allclose(z, depth)\n"
+                  "assert info.auto.predicted_error['total'] <= 0.005"),
+]
+
+
 def main():
     for name, cells in (("01_quickstart", QUICKSTART), ("02_lasik_before_after", LASIK),
-                        ("03_fit_aberrations_from_a_photo", FIT)):
+                        ("03_fit_aberrations_from_a_photo", FIT), ("04_spots_to_fit_to_render", SPOTS),
+                        ("05_bring_your_own_rgbd", RGBD)):
         nb = new_notebook(cells=cells, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3",
                                                                 "language": "python"}})
-        nbformat.write(nb, HERE / f"{name}.ipynb")
+        path = HERE / f"{name}.ipynb"
+        if path.exists() and [c.source for c in nbformat.read(path, as_version=4).cells] == [c.source for c in cells]:
+            continue  # unchanged: keep the file (and its cell ids) as it is
+        nbformat.write(nb, path)
 
 
 if __name__ == "__main__":
