@@ -1,6 +1,7 @@
 """The ``vrr`` command line: fit-slopes (CSV and spot images), eye, clear errors."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -166,3 +167,33 @@ def test_every_option_of_every_command_has_help():
     missing = [f"{name} {a.option_strings or a.dest}" for name, p in sub.choices.items() for a in p._actions
                if not a.help and not isinstance(a, argparse._HelpAction)]
     assert not missing, missing
+
+
+def test_every_readme_command_is_accepted_as_written():
+    """Each command of README's command table, with and without its [optional] parts, parses with the
+    CLI as written (flags, choices, value types), and the repository files it names exist — so a
+    renamed flag or a moved config cannot leave the README behind. (The chain scene → render and
+    simulate-slopes → fit-slopes is run for real by test_the_readme_chain_from_built_in_data.)"""
+    import re
+    import shlex
+
+    from vrr_jax.cli import _parser
+
+    root = Path(__file__).resolve().parents[1]
+    rows = [line for line in (root / "README.md").read_text().splitlines() if line.startswith("| `")]
+    commands = [re.match(r"\| `([^`]+)`", row).group(1).replace("\\|", "|") for row in rows]
+    vrr = [c for c in commands if c.startswith("vrr ")]
+    assert len(vrr) >= 10 and {c.split()[1] for c in vrr} >= {"demo", "render", "fit-image", "sample", "run", "eye"}
+    for command in vrr:
+        bare = re.sub(r"\s*\[[^\]]*\]", "", command)
+        full = re.sub(r"\[([^\]|]*)(\|[^\]]*)?\]", r"\1", command).replace(" ...", "")
+        for variant in {bare, full}:
+            try:
+                _parser().parse_args(shlex.split(variant)[1:])
+            except SystemExit as exited:
+                raise AssertionError(f"README command does not parse: {variant!r}") from exited
+        for token in shlex.split(full):
+            if token.startswith(("configs/", "experiments/")):
+                assert (root / token).exists(), f"README names {token}, which is not in the repository"
+    for script in (c.split()[1] for c in commands if c.startswith(".venv/bin/python ")):
+        assert (root / script).is_file(), f"README runs {script}, which is not in the repository"

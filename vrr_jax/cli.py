@@ -379,7 +379,12 @@ def _cmd_demo(args) -> int:
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (``vrr render: error: argument --focus-m: …``), exit code 2."""
+    """argparse with one-line errors (``vrr render: error: argument --focus-m: …``), exit code 2, and no
+    abbreviated flags (``--fov`` is not silently ``--fov-deg``: a script means what it spells)."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
 
     def error(self, message):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
