@@ -62,7 +62,7 @@ def test_overwrite_replaces_our_own_run_only_when_the_new_one_is_complete(tmp_pa
     # A replacement run that fails half-way leaves the old run as it was.
     real = runner._run_one
 
-    def fails_half_way(config, folder, inputs):
+    def fails_half_way(config, folder, inputs, bar):
         io.write_text(folder / "config.yaml", "half")
         raise RuntimeError("power cut")
 

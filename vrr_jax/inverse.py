@@ -17,8 +17,9 @@ blur would need too fine a pupil grid. ``"splat"`` / ``"wave"`` force one. The p
 fit is fixed before the eye is known, from the scene's defocus plus ``aberration_mrad``
 (:func:`wave_pupil_samples`).
 
-Gaussian fits are solved with optimistix's Levenberg–Marquardt on the residuals, Poisson fits with
-BFGS on the negative log-likelihood. The model-based covariance of the fitted parameters is the
+Gaussian fits are solved with optimistix's Levenberg–Marquardt on the residuals (its damped-Newton
+step with the Jacobian QR-factored once per accepted point, :class:`_FactoredDampedNewton`),
+Poisson fits with BFGS on the negative log-likelihood. The model-based covariance of the fitted parameters is the
 inverse of (the default, ``covariance="robust"``, widens it where the residuals say so: see
 "Honest uncertainty" below)
 

@@ -170,6 +170,20 @@ class _Base:
         flat = self._flat(name)
         raise SettingsError(f"{flat}: expected {expected}, got {getattr(self, name)!r}", flat)
 
+    def _wavelengths(self, name: str, lo: float, hi: float, what: str) -> bool:
+        """An optional list of wavelengths (nm) in [lo, hi], stored as a tuple; True when given."""
+        v = getattr(self, name)
+        if v is None:
+            return False
+        try:
+            lams = tuple(float(x) for x in v)
+        except (TypeError, ValueError):
+            self._fail(name, f"a list of wavelengths in nm{what}")
+        if not lams or not all(math.isfinite(x) and lo <= x <= hi for x in lams):
+            self._fail(name, f"finite wavelengths in [{lo:g}, {hi:g}] nm{what}")
+        self._set(name, lams)
+        return True
+
     def _int(self, name: str, minimum: int, *, optional: bool = True) -> None:
         v = getattr(self, name)
         if v is None and optional:
@@ -245,18 +259,11 @@ class PSFSettings(_Base):
         self._choice("on_clip", ("warn", "raise", "ignore"))
         self._number("clip_tolerance", allow_zero=True)
         self._number("noise_tolerance")
-        lams, weights = self.wavelengths_nm, self.spectral_weights
-        if lams is not None:
-            try:
-                lams = tuple(float(v) for v in lams)
-            except (TypeError, ValueError):
-                self._fail("wavelengths_nm", "a list of wavelengths in nm")
-            if not lams or not all(math.isfinite(v) and 300 <= v <= 1100 for v in lams):
-                self._fail("wavelengths_nm", "finite wavelengths in [300, 1100] nm")
-            self._set("wavelengths_nm", lams)
+        if self._wavelengths("wavelengths_nm", 300, 1100, ""):
             if self.method not in ("wave", AUTO):
                 raise SettingsError(f"wavelengths_nm (polychromatic PSFs) needs psf_method='wave', got "
                                     f"{self.method!r}", "wavelengths_nm")
+        lams, weights = self.wavelengths_nm, self.spectral_weights
         if weights is not None:
             try:
                 weights = tuple(float(w) for w in weights)
@@ -318,18 +325,10 @@ class RenderSettings(_Base):
         self._int("size_classes", 1, optional=False)
         self._int("layer_chunk", 1)
         self._number("tolerance")
-        lams = self.channel_wavelengths_nm
-        if lams is not None:
-            try:
-                lams = tuple(float(v) for v in lams)
-            except (TypeError, ValueError):
-                self._fail("channel_wavelengths_nm", "a list of wavelengths in nm, one per image channel")
-            if not lams or not all(math.isfinite(v) and 380 <= v <= 780 for v in lams):
-                self._fail("channel_wavelengths_nm", "finite visible wavelengths in [380, 780] nm")
+        if self._wavelengths("channel_wavelengths_nm", 380, 780, ", one visible wavelength per image channel"):
             if self.psf.wavelengths_nm is not None:
                 raise SettingsError("channel_wavelengths_nm gives each channel its wavelength; it excludes the "
                                     "broadband wavelengths_nm", "channel_wavelengths_nm")
-            self._set("channel_wavelengths_nm", lams)
 
     @property
     def uses_auto(self) -> bool:
