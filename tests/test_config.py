@@ -105,6 +105,7 @@ def test_auto_run_records_its_choice_and_charts(tmp_path):
     assert metrics["layer_spacing_D"] == pytest.approx(auto["layer_spacing_D"], rel=0.2)  # plan may round
     quality = metrics["image_quality"]  # the eye's optics (lasik-post at 6 mm): far from diffraction-limited
     assert 0 < quality["strehl"] < 0.1 and quality["psf_method"] == "wave" and len(quality["mtf"]) == 4
+    assert (root / "image_quality.png").exists()  # MTF in cycles/degree, encircled energy in arcmin
     assert (root / "psfs.png").exists()
 
 
@@ -114,8 +115,8 @@ def test_fitting_and_sampling_sections(tmp_path):
                        "rendering": {"focus_m": 1.5},
                        "fitting": {"enabled": True, "n_max": 2, "border": "keep", "depth_edges": "keep",
                                    "psf_method": "splat"},  # self-consistency: the model's own render
-                       "sampling": {"n_steps": 60, "n_walkers": 16}})
-    with pytest.warns(UserWarning, match="shorter than 50"):  # 60 steps: the chain warns, and the run logs it
+                       "sampling": {"n_steps": 30, "n_walkers": 16}})
+    with pytest.warns(UserWarning, match="shorter than 50"):  # 30 steps: the chain warns, and the run logs it
         root = run_config(cfg)
     assert "shorter than 50" in (root / "run.log").read_text()
     fit = json.loads((root / "fit.json").read_text())
@@ -128,7 +129,7 @@ def test_fitting_and_sampling_sections(tmp_path):
     from vrr_jax.posterior import read_chain
 
     chain = read_chain(root / "posterior.h5")
-    assert chain.n_steps == 60 and chain.parameter_names[0] == "c3"
+    assert chain.n_steps == 30 and chain.parameter_names[0] == "c3"
     from vrr_jax.inverse import ImageFit
 
     saved = ImageFit.load(root / "fit.json")  # what `vrr sample runs/f/fit.json` reads (sampling it: test_posterior)

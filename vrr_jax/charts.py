@@ -96,3 +96,25 @@ def residual_chart(path: str | Path, residual, noise_sigma: float) -> Path:
     ax.set_title("residual (prediction − photo) / σ", fontsize=8)
     fig.colorbar(im, ax=ax, shrink=0.8)
     return save_figure(fig, path)
+
+
+def quality_chart(path: str | Path, quality) -> Path:
+    """An eye's radial MTF against the diffraction-limited one (cycles/degree) and its encircled energy
+    (arcmin), from :func:`vrr_jax.metrics.image_quality`."""
+    c = quality.curves
+    fig, (left, right) = new_figure(1, 2, figsize=(8.4, 3.2), constrained_layout=True)
+    left.plot(c["mtf_cpd"], c["mtf_dl"], "k--", lw=1, label="diffraction-limited")
+    left.plot(c["mtf_cpd"], c["mtf"], lw=1.5, label=f"eye (Strehl {quality.strehl:.3f})")
+    left.set_xlim(0, min(60.0, max(c["mtf_cpd"])))
+    left.set_ylim(0, 1.02)
+    left.set_xlabel("spatial frequency (cycles/degree)")
+    left.set_ylabel("MTF (radial average)")
+    left.legend(fontsize=8)
+    right.plot(c["ee_arcmin"], c["ee"], lw=1.5)
+    right.axhline(0.5, color="0.6", lw=0.8)
+    right.axvline(quality.ee50_radius_arcmin, color="0.6", lw=0.8)
+    right.set_xlabel("radius (arcmin)")
+    right.set_ylabel("encircled energy")
+    right.set_ylim(0, 1.02)
+    fig.suptitle(f"image quality at {quality.defocus_D:+g} D ({quality.psf_method} PSFs)", fontsize=9)
+    return save_figure(fig, path)

@@ -157,9 +157,14 @@ class ImageQuality:
     defocus_D: float
     pixel_arcmin: float
     psf_method: str  # "wave", or "histogram" when the wavefront is too steep for wave optics
+    curves: dict = dataclasses.field(default_factory=dict, repr=False)  # mtf_cpd, mtf, mtf_dl; ee_arcmin, ee
 
-    def as_dict(self) -> dict:
-        return dataclasses.asdict(self)
+    def as_dict(self, curves: bool = False) -> dict:
+        """The metrics (and, with ``curves``, the radial MTF and encircled-energy curves) as JSON-ready values."""
+        out = dataclasses.asdict(self)
+        if not curves:
+            out.pop("curves")
+        return out
 
     def summary(self) -> str:
         mtf = ", ".join(f"{m:.3f} at {f:g}" for f, m in zip(self.mtf_cpd, self.mtf))
@@ -192,6 +197,7 @@ def image_quality(eye: Eye, *, defocus_D: float = 0.0, mtf_cpd=(5.0, 10.0, 20.0,
         reference = psf_stack(free, [0.0], method="wave", **common)
     psf, ref = np.asarray(stack.psfs[0], np.float64), np.asarray(reference.psfs[0], np.float64)
     f, m = radial_mtf(psf, pixel)
+    _, m_dl = radial_mtf(ref, pixel)
     area_ratio = _mtf_area_ratio(psf, ref, pixel, eye)
     at = tuple(float(v) for v in mtf_cpd if v <= f[-1])
     radii = np.linspace(0.0, psf.shape[0] // 2 * pixel, 400)
@@ -203,7 +209,9 @@ def image_quality(eye: Eye, *, defocus_D: float = 0.0, mtf_cpd=(5.0, 10.0, 20.0,
                         mtf_area_ratio=area_ratio, ee50_radius_arcmin=ee50,
                         rms_um=float(rms(np.asarray(eye.zernike_um)).total_um),
                         peak_to_valley_um=wavefront_peak_to_valley_um(eye), defocus_D=float(defocus_D),
-                        pixel_arcmin=float(pixel), psf_method=method)
+                        pixel_arcmin=float(pixel), psf_method=method,
+                        curves={"mtf_cpd": f.tolist(), "mtf": m.tolist(), "mtf_dl": m_dl.tolist(),
+                                "ee_arcmin": radii[::4].tolist(), "ee": ee[::4].tolist()})
 
 
 def _sampling(eye: Eye, defocus_D: np.ndarray) -> tuple[float, int]:

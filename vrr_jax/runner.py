@@ -368,7 +368,9 @@ def _render_and_fit(config: RunConfig, folder: Path, inputs: _Inputs, bar) -> tu
         metrics["focus"] = inputs.focus.as_dict()  # the target, the accommodation reached and why
     pupil = config.optics.pupil_diameter_mm
     used = eye if pupil is None or pupil == eye.pupil_diameter_mm else eye.with_pupil(pupil)
-    metrics["image_quality"] = image_quality(used).as_dict()  # the eye's optics at optical infinity
+    quality = image_quality(used)  # the eye's optics for a distant object
+    metrics["image_quality"] = quality.as_dict()
+    charts.quality_chart(folder / "image_quality.png", quality)
     if config.fitting.enabled:
         bar.set_postfix_str("fit" + (" + sample" if config.sampling.n_steps > 0 else ""))
         metrics.update(_fit(config, folder, inputs))
