@@ -245,6 +245,8 @@ class LayerSetup:
     Built once per scene by :func:`plan_render`; :func:`render_planned` then runs with the image
     and vergence as (possibly traced) arrays — inside ``jax.jit``, ``jax.grad`` or ``jax.vmap``
     over eyes, with nothing recompiled between calls of the same shapes (prepare once, apply many).
+    The layers used and their support boxes (``support_px``, where each layer is blurred) come from
+    the planning depth map: pass :func:`render_planned` that scene's vergence, not another's.
     """
 
     plan: LayerPlan
