@@ -140,8 +140,14 @@ def plan_layers(vergence: np.ndarray, *, spacing_D: float, max_layers: int = 24,
 
 def _distinct(vergence, limit: int):
     """The sorted distinct values of ``vergence`` (values within 1e-9 D merged), or None if there are
-    more than ``limit``."""
-    v = np.sort(np.asarray(vergence, np.float64).ravel())
+    more than ``limit``. A strided sample is checked first: if it already holds more than ``limit``
+    distinct values, so does the map (a photo's or a ramp's depth answers without sorting it all)."""
+    flat = np.asarray(vergence, np.float64).ravel()
+    if flat.size > 8192:
+        sample = np.sort(flat[:: flat.size // 4096])
+        if int(np.count_nonzero(np.diff(sample) > 1e-9)) + 1 > limit:
+            return None
+    v = np.sort(flat)
     starts = np.concatenate([[True], np.diff(v) > 1e-9])
     if int(starts.sum()) > limit:
         return None
