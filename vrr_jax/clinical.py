@@ -57,6 +57,13 @@ class Refraction(NamedTuple):
     cylinder: float
     axis_deg: float
 
+    @classmethod
+    def from_power_vector(cls, M: float, J0: float, J45: float) -> "Refraction":
+        """The sphero-cylinder (minus-cylinder form) of a power vector (module docstring)."""
+        half_cyl = math.hypot(J0, J45)
+        axis = 0.5 * math.degrees(math.atan2(J45, J0)) % 180.0 if half_cyl > 0 else 0.0
+        return cls(M + 0.0, J0 + 0.0, J45 + 0.0, M + half_cyl + 0.0, -2.0 * half_cyl + 0.0, axis)  # no -0.00
+
     def __str__(self) -> str:  # e.g. "-2.00 DS / -1.00 DC x 90°  (M -2.50, J0 -0.50, J45 +0.00)"
         return (
             f"{self.sphere:+.2f} DS / {self.cylinder:+.2f} DC x {self.axis_deg:.0f}°  "
@@ -99,10 +106,7 @@ def _rho2_coefficient(n: int, m: int) -> float:
 
 def _from_curvature(a: float, b: float, c: float, r2: float) -> Refraction:
     """The refraction of ``W ≈ a ρ² + b ρ² cos 2θ + c ρ² sin 2θ`` near the centre (µm, r² in mm²)."""
-    M, J0, J45 = -2.0 * a / r2, -2.0 * b / r2, -2.0 * c / r2
-    half_cyl = math.hypot(J0, J45)
-    axis = 0.5 * math.degrees(math.atan2(J45, J0)) % 180.0 if half_cyl > 0 else 0.0
-    return Refraction(M + 0.0, J0 + 0.0, J45 + 0.0, M + half_cyl + 0.0, -2.0 * half_cyl + 0.0, axis)  # no -0.00
+    return Refraction.from_power_vector(-2.0 * a / r2, -2.0 * b / r2, -2.0 * c / r2)
 
 
 def paraxial_refraction(zernike_um: ArrayLike, pupil_diameter_mm: float) -> Refraction:

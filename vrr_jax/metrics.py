@@ -35,10 +35,13 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax
 import numpy as np
 from jaxtyping import ArrayLike
 
+from .clinical import Refraction, paraxial_refraction, refraction, rms
 from .eye import Eye
+from .psf import max_ray_angle_mrad, psf_stack
 from .units import ARCMIN_IN_MRAD
 
 __all__ = ["strehl_ratio", "otf", "radial_mtf", "encircled_energy", "diffraction_limited_mtf",
@@ -177,10 +180,6 @@ class ImageQuality:
 def image_quality(eye: Eye, *, defocus_D: float = 0.0, mtf_cpd=(5.0, 10.0, 20.0, 30.0), key=None) -> ImageQuality:
     """The metrics of the module docstring for ``eye`` viewing a point ``defocus_D`` from its focus
     (0: its far point is not modelled; the eye as measured, at optical infinity)."""
-    import jax
-
-    from .psf import psf_stack
-
     lam, d = float(eye.wavelength_nm), float(eye.pupil_diameter_mm)
     # λ/4D pixels; the blur plus 16 λ/D of diffraction rings (≈1% of an Airy pattern's light beyond)
     pixel, size = _sampling(eye, np.array([defocus_D]))
@@ -198,13 +197,11 @@ def image_quality(eye: Eye, *, defocus_D: float = 0.0, mtf_cpd=(5.0, 10.0, 20.0,
     psf, ref = np.asarray(stack.psfs[0], np.float64), np.asarray(reference.psfs[0], np.float64)
     f, m = radial_mtf(psf, pixel)
     _, m_dl = radial_mtf(ref, pixel)
-    area_ratio = _mtf_area_ratio(psf, ref, pixel, eye)
+    area_ratio = _mtf_area_ratio(f, m, m_dl, eye)
     at = tuple(float(v) for v in mtf_cpd if v <= f[-1])
     radii = np.linspace(0.0, psf.shape[0] // 2 * pixel, 400)
     ee = encircled_energy(psf, pixel, radii)
     ee50 = float(np.interp(0.5, ee, radii))
-    from .clinical import rms
-
     return ImageQuality(strehl=strehl_ratio(psf, ref), mtf_cpd=at, mtf=tuple(float(np.interp(v, f, m)) for v in at),
                         mtf_area_ratio=area_ratio, ee50_radius_arcmin=ee50,
                         rms_um=float(rms(np.asarray(eye.zernike_um)).total_um),
@@ -217,20 +214,17 @@ def image_quality(eye: Eye, *, defocus_D: float = 0.0, mtf_cpd=(5.0, 10.0, 20.0,
 def _sampling(eye: Eye, defocus_D: np.ndarray) -> tuple[float, int]:
     """(pixel_arcmin, size) for wave PSFs of ``eye`` at ``defocus_D``: λ/4D pixels unless the blur plus
     16 λ/D of diffraction rings needs more than 129 of them."""
-    from .psf import _max_ray_angle_mrad
-
     lam, d = float(eye.wavelength_nm), float(eye.pupil_diameter_mm)
     quarter = lam * 1e-9 / (d * 1e-3) / 4 * 1e3 / ARCMIN_IN_MRAD  # λ/4D in arcmin
-    reach = float(_max_ray_angle_mrad(eye, np.atleast_1d(defocus_D))) / ARCMIN_IN_MRAD + 16 * 4 * quarter
+    reach = float(max_ray_angle_mrad(eye, np.atleast_1d(defocus_D))) / ARCMIN_IN_MRAD + 16 * 4 * quarter
     pixel = max(quarter, reach / 64.0)
     return pixel, 2 * int(math.ceil(reach / pixel)) + 1
 
 
-def _mtf_area_ratio(psf: np.ndarray, reference: np.ndarray, pixel: float, eye: Eye) -> float:
-    f, m = radial_mtf(psf, pixel)
-    f_dl, m_dl = radial_mtf(reference, pixel)
+def _mtf_area_ratio(f: np.ndarray, mtf: np.ndarray, mtf_dl: np.ndarray, eye: Eye) -> float:
+    """Area under the radial MTF over the diffraction-limited one's, up to min(cutoff, 60 c/deg)."""
     inside = f <= min(cutoff_cpd(eye.pupil_diameter_mm, eye.wavelength_nm), 60.0, f[-1])
-    return float(np.trapezoid(m[inside], f[inside]) / np.trapezoid(m_dl[inside], f_dl[inside]))
+    return float(np.trapezoid(mtf[inside], f[inside]) / np.trapezoid(mtf_dl[inside], f[inside]))
 
 
 def metric_refraction(eye: Eye, *, metric: str = "mtf_area", search_D: float = 1.5, step_D: float = 0.05):
@@ -239,9 +233,6 @@ def metric_refraction(eye: Eye, *, metric: str = "mtf_area", search_D: float = 1
     second-order and paraxial refractions in ``step_D`` steps (one batch of wave PSFs) and refined by
     a parabola through the best three; J0 and J45 from the second-order terms (higher-order m = ±2
     terms are left where they are). Returns a :class:`vrr_jax.clinical.Refraction`."""
-    from .clinical import _from_curvature, paraxial_refraction, refraction
-    from .psf import psf_stack
-
     if metric not in ("mtf_area", "strehl"):
         raise ValueError(f"metric must be 'mtf_area' or 'strehl', got {metric!r}")
     second = refraction(eye.zernike_um, eye.pupil_diameter_mm)
@@ -260,11 +251,13 @@ def metric_refraction(eye: Eye, *, metric: str = "mtf_area", search_D: float = 1
     psfs = np.asarray(psf_stack(corrected, trial, **common).psfs, np.float64)
     free = np.asarray(psf_stack(Eye(np.zeros_like(np.asarray(eye.zernike_um)), eye.pupil_diameter_mm,
                                     eye.wavelength_nm), [0.0], **common).psfs[0], np.float64)
-    score = np.array([strehl_ratio(p, free) if metric == "strehl" else _mtf_area_ratio(p, free, pixel, eye)
-                      for p in psfs])
+    if metric == "strehl":
+        score = np.array([strehl_ratio(p, free) for p in psfs])
+    else:
+        f, m_dl = radial_mtf(free, pixel)
+        score = np.array([_mtf_area_ratio(f, radial_mtf(p, pixel)[1], m_dl, eye) for p in psfs])
     i = int(np.clip(np.argmax(score), 1, len(trial) - 2))
     y0, y1, y2 = score[i - 1:i + 2]
     curvature = y0 - 2 * y1 + y2
     best = trial[i] + (0.5 * step_D * (y0 - y2) / curvature if curvature < 0 else 0.0)
-    r2 = (0.5 * eye.pupil_diameter_mm) ** 2
-    return _from_curvature(-0.5 * best * r2, -0.5 * second.J0 * r2, -0.5 * second.J45 * r2, r2)
+    return Refraction.from_power_vector(float(best), second.J0, second.J45)

@@ -79,6 +79,7 @@ __all__ = [
     "psf_stack",
     "ospsf",
     "psf_grid_size",
+    "max_ray_angle_mrad",
     "grid_size_for_angle",
     "splat_supersample_for",
     "airy_radius_arcmin",
@@ -379,8 +380,9 @@ def _is_traced(*xs) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in xs)
 
 
-def _max_ray_angle_mrad(eye: Eye, defocus_D: np.ndarray, n: int = 96) -> float:
-    """max |∇W_total| over the pupil and the depths (a dense grid including the rim)."""
+def max_ray_angle_mrad(eye: Eye, defocus_D: np.ndarray, n: int = 96) -> float:
+    """The largest ray angle, max |∇W_total| (mrad), over the pupil and the depths ``defocus_D`` (a dense
+    grid including the rim): the geometric reach of the PSFs."""
     return float(np.max(_ray_angles_mrad(eye, defocus_D, n), initial=0.0))
 
 
@@ -437,7 +439,7 @@ def psf_grid_size(eye: Eye, defocus_D: ArrayLike, *, pixel_arcmin: float, method
     """The odd grid (pixels) that ``size=None`` gives: the largest ray angle over the pupil and the
     depths plus 3% (wave optics: plus the diffraction margin that leaves at most ``lost_fraction``
     of the energy outside, ``0.1824 λ/(D lost_fraction)``; λ the longest wavelength)."""
-    g_max = _max_ray_angle_mrad(eye, np.atleast_1d(np.asarray(defocus_D, dtype=np.float64)))
+    g_max = max_ray_angle_mrad(eye, np.atleast_1d(np.asarray(defocus_D, dtype=np.float64)))
     margin = 0.0
     if method == "wave":
         lam_nm = eye.wavelength_nm if wavelength_nm is None else wavelength_nm
@@ -526,7 +528,7 @@ def _wave_pupil_samples(eye: Eye, d_np, lca, lams, size: int, pixel_rad: float, 
     must fit inside the alias-free angular period λ/du of the sampled pupil (only the far diffraction
     tails of the periodic copies then reach the grid; counted in lost_fraction)."""
     diameter = eye.pupil_diameter_mm
-    g_max = _max_ray_angle_mrad(eye, np.concatenate([d_np + v for v in lca]))
+    g_max = max_ray_angle_mrad(eye, np.concatenate([d_np + v for v in lca]))
     needed = wave_samples_needed(diameter, g_max, size * pixel_rad * 1e3, min(lams))
     if given is None:
         samples = default_pupil_samples(needed)

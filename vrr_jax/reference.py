@@ -27,7 +27,7 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 from . import zernike as zk
 from .eye import Eye
-from .psf import _max_ray_angle_mrad
+from .psf import max_ray_angle_mrad
 from .pupil import stratified_disc
 from .scenes import LayeredScene
 from .units import ARCMIN_IN_MRAD
@@ -87,7 +87,7 @@ def render_reference(
     key = jax.random.key(0) if key is None else key
     pixel_mrad = scene.pixel_arcmin * ARCMIN_IN_MRAD
     defocus = 1.0 / focus_m - 1.0 / np.asarray(scene.depth_m, dtype=np.float64)
-    max_angle = _max_ray_angle_mrad(eye, defocus)
+    max_angle = max_ray_angle_mrad(eye, defocus)
     if n_rays is None:
         # Neighbouring samples are 2R/n apart; the shift changes by at most max|∂angle/∂u| times that.
         slope = max_angle / eye.pupil_radius_mm  # mrad per mm, a bound for defocus-dominated blur
