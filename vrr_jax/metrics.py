@@ -180,20 +180,17 @@ class ImageQuality:
 def image_quality(eye: Eye, *, defocus_D: float = 0.0, mtf_cpd=(5.0, 10.0, 20.0, 30.0), key=None) -> ImageQuality:
     """The metrics of the module docstring for ``eye`` viewing a point ``defocus_D`` from its focus
     (0: its far point is not modelled; the eye as measured, at optical infinity)."""
-    lam, d = float(eye.wavelength_nm), float(eye.pupil_diameter_mm)
     # λ/4D pixels; the blur plus 16 λ/D of diffraction rings (≈1% of an Airy pattern's light beyond)
     pixel, size = _sampling(eye, np.array([defocus_D]))
     common = dict(pixel_arcmin=pixel, size=size, on_clip="ignore")
-    free = Eye(np.zeros_like(np.asarray(eye.zernike_um)), d, lam)
+    reference = psf_stack(_diffraction_limited(eye), [0.0], method="wave", **common)
     try:
         stack = psf_stack(eye, [defocus_D], method="wave", **common)
         method = "wave"
-        reference = psf_stack(free, [0.0], method="wave", **common)
     except ValueError:  # too steep to sample the pupil: geometric PSFs, as the renderer would
         method = "histogram"
         k = jax.random.key(0) if key is None else key
         stack = psf_stack(eye, [defocus_D], method="histogram", n_rays=4_000_000, key=k, noise_tolerance=1.0, **common)
-        reference = psf_stack(free, [0.0], method="wave", **common)
     psf, ref = np.asarray(stack.psfs[0], np.float64), np.asarray(reference.psfs[0], np.float64)
     f, m = radial_mtf(psf, pixel)
     _, m_dl = radial_mtf(ref, pixel)
@@ -209,6 +206,11 @@ def image_quality(eye: Eye, *, defocus_D: float = 0.0, mtf_cpd=(5.0, 10.0, 20.0,
                         pixel_arcmin=float(pixel), psf_method=method,
                         curves={"mtf_cpd": f.tolist(), "mtf": m.tolist(), "mtf_dl": m_dl.tolist(),
                                 "ee_arcmin": radii[::4].tolist(), "ee": ee[::4].tolist()})
+
+
+def _diffraction_limited(eye: Eye) -> Eye:
+    """The aberration-free eye of the same pupil and wavelength (the Strehl and MTF reference)."""
+    return Eye(np.zeros_like(np.asarray(eye.zernike_um)), eye.pupil_diameter_mm, eye.wavelength_nm)
 
 
 def _sampling(eye: Eye, defocus_D: np.ndarray) -> tuple[float, int]:
@@ -249,8 +251,7 @@ def metric_refraction(eye: Eye, *, metric: str = "mtf_area", search_D: float = 1
     pixel, size = _sampling(corrected, trial)
     common = dict(pixel_arcmin=pixel, size=size, method="wave", on_clip="ignore")
     psfs = np.asarray(psf_stack(corrected, trial, **common).psfs, np.float64)
-    free = np.asarray(psf_stack(Eye(np.zeros_like(np.asarray(eye.zernike_um)), eye.pupil_diameter_mm,
-                                    eye.wavelength_nm), [0.0], **common).psfs[0], np.float64)
+    free = np.asarray(psf_stack(_diffraction_limited(eye), [0.0], **common).psfs[0], np.float64)
     if metric == "strehl":
         score = np.array([strehl_ratio(p, free) for p in psfs])
     else:
