@@ -117,3 +117,22 @@ def test_a_saved_fit_round_trips_and_samples_without_refitting(fit, tmp_path, mo
     (moved / "old.json").write_text(json.dumps({"format": "vrr_jax.image_fit/1", "zernike_um": [0] * 6}))
     with pytest.raises(ValueError, match="re-run the fit"):
         ImageFit.load(moved / "old.json")
+
+
+def test_walkers_are_evaluated_in_one_batch_shape():
+    """emcee asks for all walkers, halves and quarters; each call is answered in batches of one shape
+    (one compilation), padded by a repeated walker and cut back, with the values of one big call."""
+    from vrr_jax.posterior import _batched
+
+    shapes = []
+
+    def log_prob(thetas):  # a stand-in that records the shapes it is called with
+        shapes.append(thetas.shape)
+        return -jnp.sum(thetas**2, axis=1)
+
+    lp = _batched(log_prob, batch=3)
+    rng = np.random.default_rng(0)
+    for n in (10, 5, 3, 1):
+        thetas = rng.normal(size=(n, 4))
+        np.testing.assert_allclose(lp(thetas), -np.sum(thetas.astype(np.float32) ** 2, axis=1), rtol=1e-6)
+    assert set(shapes) == {(3, 4)}

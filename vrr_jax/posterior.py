@@ -114,6 +114,25 @@ def _log_prob_fn(fit: ImageFit, prior: GaussianPrior | None):
     return jax.jit(jax.vmap(log_prob))
 
 
+WALKER_BATCH_DIVISOR = 4  # emcee asks for all walkers, halves (red-blue moves) or quarters (snooker)
+
+
+def _batched(log_prob, batch: int):
+    """``log_prob`` [B, P] → [B] as a NumPy function of any number of walkers, evaluated in batches
+    of exactly ``batch`` (the last padded by repeating a walker): one compiled shape for every call
+    emcee makes, instead of one compilation per batch size (3.3 s each for a 48×64 room)."""
+    dtype = jnp.result_type(float)
+
+    def lp(thetas):
+        thetas = np.asarray(thetas, dtype)
+        n = thetas.shape[0]
+        padded = np.concatenate([thetas, np.repeat(thetas[:1], -n % batch, axis=0)])
+        parts = [log_prob(jnp.asarray(padded[i:i + batch])) for i in range(0, padded.shape[0], batch)]
+        return np.asarray(jnp.concatenate(parts), dtype=np.float64)[:n]
+
+    return lp
+
+
 def sample_posterior(
     fit: ImageFit,
     *,
@@ -151,11 +170,7 @@ def sample_posterior(
         raise ValueError(f"n_steps must be a positive integer, got {n_steps}")
     if resume and overwrite:
         raise ValueError("resume and overwrite exclude each other")
-    log_prob = _log_prob_fn(fit, prior)
-    dtype = jnp.result_type(float)
-
-    def lp(thetas):
-        return np.asarray(log_prob(jnp.asarray(thetas, dtype)), dtype=np.float64)
+    lp = _batched(_log_prob_fn(fit, prior), -(-n_walkers // WALKER_BATCH_DIVISOR))
 
     scale = np.sqrt(np.clip(np.diag(fit.covariance), 1e-12, None))
     seed = np.asarray(jax.random.key_data(key), dtype=np.uint32).ravel()
