@@ -184,3 +184,14 @@ def test_fft_blur_is_the_same_convolution(size, channels, extra, pack, monkeypat
         monkeypatch.setattr(render_module, "PACK_MAX_BATCH_PIXELS", 0)
     fft = render_module._fft_blur(buffer, jnp.asarray(psfs), (20, 24), colours=3 if channels == 5 else None)
     np.testing.assert_allclose(np.asarray(fft), ref, rtol=1e-5, atol=1e-5)
+
+
+def test_consecutive_layers_of_one_window_shape_composite_in_one_scan():
+    """The far-to-near composite runs as one lax.scan per run of consecutive layers sharing a window
+    shape, cut where the fill runs: every layer exactly once, in order."""
+    from vrr_jax.render import _runs_of_one_shape
+
+    a, b = (8, 8), (4, 6)
+    assert _runs_of_one_shape([a, a, b, b, b, a], None) == [(0, 2), (2, 5), (5, 6)]
+    assert _runs_of_one_shape([a, a, a], 1) == [(0, 1), (1, 3)]
+    assert _runs_of_one_shape([a], 1) == [(0, 1)]

@@ -208,24 +208,48 @@ def _composite(acc, image, vergence, layer_vergence, layer_gaps, psfs, starts, v
 
     # 2. Composite far → near on each layer's window (elsewhere the layer leaves acc unchanged);
     #    outside its output window a layer's blur is 0 (and its S there is incomplete): masked.
-    acc_c, acc_a = jnp.moveaxis(acc[0], -1, 0), acc[1]
-    shape_of = {k: shape for members, shape in zip(classes, shapes) for k in members}
-    for k in range(psfs.shape[0]):
-        if k == fill_before:
-            acc_c, acc_a = _fill(acc_c, acc_a, fill_downsample, fill_levels)
-        wh, ww = shape_of[k]
-        y0, x0 = starts[k, 0], starts[k, 1]
-        zero = jnp.zeros_like(y0)
-        box = valid[k]
-        rows, cols = jnp.arange(wh)[:, None], jnp.arange(ww)[None, :]
-        inside = (rows >= box[0]) & (rows < box[1]) & (cols >= box[2]) & (cols < box[3])
-        layer = jnp.where(inside[None], blurred[k], 0.0)
-        win_c = jax.lax.dynamic_slice(acc_c, (zero, y0, x0), (c, wh, ww))
-        win_a = jax.lax.dynamic_slice(acc_a, (y0, x0), (wh, ww))
-        win_c, win_a = _composite_step(win_c, win_a, layer, c, normalize)
-        acc_c = jax.lax.dynamic_update_slice(acc_c, win_c, (zero, y0, x0))
-        acc_a = jax.lax.dynamic_update_slice(acc_a, win_a, (y0, x0))
-    return jnp.moveaxis(acc_c, 0, -1), acc_a
+    #    A run of consecutive layers of one window shape is one lax.scan (one copy of the step in the
+    #    compiled program, not one per layer: a 24-layer fit's solve compiled in 18 s unrolled).
+    acc = (jnp.moveaxis(acc[0], -1, 0), acc[1])
+    shape_of = [None] * psfs.shape[0]
+    for members, shape in zip(classes, shapes):
+        for k in members:
+            shape_of[k] = shape
+    for a, b in _runs_of_one_shape(shape_of, fill_before):
+        if a == fill_before:
+            acc = _fill(*acc, fill_downsample, fill_levels)
+        step = partial(_composite_window, shape=shape_of[a], c=c, normalize=normalize)
+        acc, _ = jax.lax.scan(lambda carry, xs: (step(carry, *xs), None), acc,
+                              (jnp.stack(blurred[a:b]), starts[a:b], valid[a:b]))
+    return jnp.moveaxis(acc[0], 0, -1), acc[1]
+
+
+def _runs_of_one_shape(shape_of, split_at) -> list[tuple[int, int]]:
+    """``[(a, b), …]``: the layers 0 … L−1 cut into runs of consecutive layers of one window shape,
+    with a cut also before ``split_at`` (where the fill runs; None: nowhere)."""
+    runs, a = [], 0
+    for k in range(1, len(shape_of) + 1):
+        if k == len(shape_of) or shape_of[k] != shape_of[a] or k == split_at:
+            runs.append((a, k))
+            a = k
+    return runs
+
+
+def _composite_window(acc, layer, start, box, *, shape, c: int, normalize: bool):
+    """One blurred layer ``[ch, wh, ww]`` composited over ``acc`` on its window at ``start`` (row,
+    column), the layer zeroed outside its valid ``box`` (row0, row1, col0, col1) within the window."""
+    acc_c, acc_a = acc
+    wh, ww = shape
+    y0, x0 = start[0], start[1]
+    zero = jnp.zeros_like(y0)
+    rows, cols = jnp.arange(wh)[:, None], jnp.arange(ww)[None, :]
+    inside = (rows >= box[0]) & (rows < box[1]) & (cols >= box[2]) & (cols < box[3])
+    layer = jnp.where(inside[None], layer, 0.0)
+    win_c = jax.lax.dynamic_slice(acc_c, (zero, y0, x0), (c, wh, ww))
+    win_a = jax.lax.dynamic_slice(acc_a, (y0, x0), (wh, ww))
+    win_c, win_a = _composite_step(win_c, win_a, layer, c, normalize)
+    return (jax.lax.dynamic_update_slice(acc_c, win_c, (zero, y0, x0)),
+            jax.lax.dynamic_update_slice(acc_a, win_a, (y0, x0)))
 
 
 def _upsample_axis(x, f: int, axis: int):
