@@ -374,7 +374,12 @@ class RenderSettings(_Base):
 
 
 def _fit_render_default() -> RenderSettings:
-    return RenderSettings(psf=PSFSettings(method=AUTO, n_rays=FIT_RAYS))
+    """The fit's forward model: one window size class (``size_classes=1``; the layers still cropped to
+    the largest one's support). The fit's frames are small and it compiles a Jacobian through every
+    layer, so fewer shapes pay more than tighter crops: the 256² room fit compiled 1.8 s sooner and
+    ran a second photo 0.8 s slower; a 24-layer 48×64 splat fit compiled each solve in 6.6 s against
+    12 s (BENCHMARKS, "Compilation of the fit")."""
+    return RenderSettings(psf=PSFSettings(method=AUTO, n_rays=FIT_RAYS), size_classes=1)
 
 
 @_settings
