@@ -389,7 +389,8 @@ class FitSettings(_Base):
     ``n_max``: highest radial order fitted (c_3 … c_J−1). ``render``: the forward model's
     :class:`RenderSettings`; its ``psf.method`` is ``AUTO`` (wave optics where the pupil grid
     stays ≤ ``FIT_WAVE_MAX_PUPIL_SAMPLES``, else splat), ``"wave"`` or ``"splat"``, its
-    ``psf.size`` None = from the scene's largest blur plus ``aberration_mrad``.
+    ``psf.size`` None = from the scene's largest blur plus ``aberration_mrad``; by default one window
+    size class (``size_classes=1``: fewer shapes to compile through the Jacobian).
     ``noise_sigma`` (None: fitted) and ``noise_model``; the solver's ``max_steps``, ``rtol``,
     ``atol``; ``twin_tolerance`` (NLL difference under which two minima are "equally good");
     ``covariance`` (``"robust"`` | ``"fisher"`` | ``"hessian"``) with ``tile_px`` tiles for the
