@@ -118,22 +118,23 @@ def test_fisher_information_agrees_with_the_hessian_of_the_log_likelihood(scene)
     fitter = ImageFitter(sharp, depth, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=2, key=KEY,
                          psf_size=41, noise_sigma=0.01, covariance="hessian", **SELF)
     fit = fitter.fit(obs)
-    jac = np.asarray(jax.jacfwd(lambda t: fitter.predict(t).ravel())(jnp.asarray(fit.theta, jnp.float32)))
-    # the fitter's own Jacobian (tangents through the render for the coefficients only, the camera's
-    # columns from the rendered frame) is the plain forward-mode one
-    own = np.asarray(fitter._jacobian(jnp.asarray(fit.theta, jnp.float32), fitter._scene)).reshape(jac.shape)
+    obs_j = jnp.asarray(obs, jnp.float32)
+    theta_s, _, _, at_solution = fitter._solve(jnp.asarray(fit.theta, jnp.float32), obs_j, fitter._scene, fitter._w)
+    jac = np.asarray(jax.jacfwd(lambda t: fitter.predict(t).ravel())(theta_s))
+    # the Jacobian the solve returns (of the residuals (pred - obs)/sigma: tangents through the render
+    # for the coefficients only, the camera's columns from the rendered frame) is the plain
+    # forward-mode one at the solution
+    own = np.asarray(at_solution[1]) * 0.01
     np.testing.assert_allclose(own, jac, rtol=1e-5, atol=1e-6 * np.abs(jac).max())
     # a twin solve that ends beside this minimum (and above it) is recognised as returning to it —
     # fit() then skips its covariance; one that ends at the sign-flipped eye is not
     near, far = fit.theta.copy(), fit.theta.copy()
     near[0] += 0.01
     far[:fitter.n_fit] *= -1
-    obs_j = jnp.asarray(obs, jnp.float32)
     assert fitter._returns_to(fit, jnp.asarray(near, jnp.float32), None, obs_j)
     assert not fitter._returns_to(fit, jnp.asarray(far, jnp.float32), None, obs_j)
     # The default (Fisher) covariance is summarised from the solve's own residuals and Jacobian at its
     # solution: the same RSS as a render there, and the information J^T J of the Jacobian above
-    theta_s, _, _, at_solution = fitter._solve(jnp.asarray(fit.theta, jnp.float32), obs_j, fitter._scene, fitter._w)
     rss, nll, info, meat, resid = (np.asarray(v, np.float64) for v in fitter._summary_at_solution(*at_solution, fitter._w))
     rss_render, _ = fitter._losses(theta_s, obs_j, jnp.asarray(1.0, jnp.float32), fitter._scene, fitter._w)
     assert rss == pytest.approx(float(rss_render), rel=1e-4) and nll == pytest.approx(rss / 2)

@@ -706,7 +706,6 @@ class ImageFitter:
         self._solve, self._summary, self._losses = solve, summary, losses
         self._summary_at_solution = summary_at_solution
         self._predict = jax.jit(predict)
-        self._jacobian = jax.jit(jacobian)
         self._nll = jax.jit(neg_log_likelihood)
 
     def _trust_weights(self, weights) -> np.ndarray:
