@@ -191,6 +191,15 @@ def test_the_fit_reports_its_psf_grid_and_clipping():
     with pytest.warns(UserWarning, match="PSF larger than the grid"):
         lost = tiny.psf_diagnostics([0, 0, 0, 0.2, 0.5, 0.0]).lost_fraction
     assert float(np.max(np.asarray(lost))) > 0.1
+    # what fit() reports: the same loss, warned in the fit's terms with a grid that holds the eye
+    with pytest.warns(UserWarning, match=r"the fit's 5-pixel PSF grid loses .*psf_size=(\d+) \(vrr fit-image --psf-size") as rec:
+        assert tiny._grid_loss([0, 0, 0, 0.2, 0.5, 0.0]) == pytest.approx(float(np.max(np.asarray(lost))), rel=1e-6)
+    import re
+
+    needed = int(re.search(r"psf_size=(\d+)", str(rec[0].message)).group(1))
+    roomy = ImageFitter(sharp, depth, fov_deg=s.fov_deg, focus_m=1.5, pupil_diameter_mm=6.0, key=KEY,
+                        psf_method="splat", psf_size=needed, n_max=2, border="keep", depth_edges="keep")
+    assert roomy._grid_loss([0, 0, 0, 0.2, 0.5, 0.0]) <= roomy.settings.render.psf.clip_tolerance  # and it does
 
 
 def test_a_misfit_fit_restarts_from_a_typical_eye():

@@ -102,8 +102,8 @@ from .clinical import defocus_um_from_diopters
 from .eye import Eye
 from .layers import vergence_D
 from .population import typical_eye_um
-from .psf import (PSFStack, default_pupil_samples, grid_size_for_angle, psf_stack, splat_supersample_for,
-                  wave_samples_needed)
+from .psf import (PSFStack, default_pupil_samples, grid_size_for_angle, psf_grid_size, psf_stack,
+                  splat_supersample_for, wave_samples_needed)
 from .render import plan_render, render_planned
 from .settings import AUTO, FitSettings, PSFSettings
 from .units import ARCMIN_IN_MRAD, pixel_arcmin
@@ -775,6 +775,29 @@ class ImageFitter:
         return psf_stack(eye, self.setup.defocus_D, pixel_arcmin=self.pixel_arcmin, key=self.key, frame="subject",
                          settings=self.settings.render.psf)
 
+    def _grid_loss(self, zernike_um) -> float:
+        """The largest energy fraction the model's PSF grid loses for an eye (over the layers), warned
+        in the fit's own terms (``psf_size``, ``--psf-size``) above the grid's ``clip_tolerance``."""
+        psf = self.settings.render.psf
+        eye = self.base.with_zernike(jnp.asarray(zernike_um, self.dtype)[: self.n_coef])
+        stack = psf_stack(eye, self.setup.defocus_D, pixel_arcmin=self.pixel_arcmin, key=self.key, frame="subject",
+                          settings=psf.replace(on_clip="ignore"))
+        lost = np.asarray(stack.lost_fraction, dtype=np.float64)
+        worst = int(np.argmax(lost))
+        if lost[worst] > psf.clip_tolerance and psf.on_clip != "ignore":
+            needed = psf_grid_size(eye, self.setup.defocus_D, pixel_arcmin=self.pixel_arcmin, method=psf.method,
+                                   lost_fraction=0.9 * psf.clip_tolerance)
+            needed = max(needed, self.psf_size + 2)
+            tail = " (its diffraction tail)" if psf.method == "wave" else ""
+            msg = (f"the fit's {self.psf_size}-pixel PSF grid loses {lost[worst]:.2%} of the fitted eye's light"
+                   f"{tail} at defocus {float(self.setup.defocus_D[worst]):+.3f} D (tolerance {psf.clip_tolerance:.2%});"
+                   f" the model renormalises what the grid holds. psf_size={needed} (vrr fit-image --psf-size "
+                   f"{needed}) holds it, at the cost of a larger model")
+            if psf.on_clip == "raise":
+                raise ValueError(msg)
+            warnings.warn(msg, stacklevel=3)
+        return float(lost[worst])
+
     # --- fitting -----------------------------------------------------------------------------
     def _n_data(self, obs) -> int:
         """The data that enter the likelihood: weighted pixels × channels."""
@@ -918,7 +941,7 @@ class ImageFitter:
                           f"residual correlation {best.residual_correlation:.2f}): the eye may have more aberration than "
                           f"n_max models, or the scene/photo differ from the model; the covariance is the robust "
                           f"(sandwich) one — check the residual image", stacklevel=2)
-        lost = float(np.max(np.asarray(self.psf_diagnostics(best.zernike_um).lost_fraction)))  # warns when clipped
+        lost = self._grid_loss(best.zernike_um)
         return dataclasses.replace(best, ambiguous=ambiguous, alternatives=tuple(distinct), psf_lost_fraction=lost)
 
 
