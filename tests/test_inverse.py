@@ -5,6 +5,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 
 import vrr_jax as vrr
@@ -227,3 +228,30 @@ def test_a_misfit_fit_restarts_from_a_typical_eye():
     stuck = [f for f in fit.alternatives if f.misfit]
     assert stuck and np.max(np.abs(stuck[0].zernike_um[3:] - truth[3:])) > 0.1  # measured: 0.28 µm
     assert stuck[0].neg_log_likelihood > fit.neg_log_likelihood + 100
+
+
+def test_the_lm_trial_step_without_linearisation_takes_optimistix_iterates():
+    """The fit's Levenberg–Marquardt evaluates a trial point by one plain residual call and predicts
+    its reduction from the Jacobian materialised at the last accepted point; optimistix's own step
+    linearises the residuals at every trial point instead. Same iterates to rounding (an exponential
+    fit from far away, with rejected steps)."""
+    from vrr_jax import inverse
+    from vrr_jax.inverse import _LevenbergMarquardt
+
+    assert inverse._GaussNewtonState is not None  # the installed optimistix has the 0.1 layout
+    x = jnp.linspace(0.0, 2.0, 40)
+    data = 1.5 * jnp.exp(-1.2 * x) + 0.3 + 0.01 * jnp.sin(37.0 * x)
+
+    def residual(t, _):
+        return t[0] * jnp.exp(t[1] * x) + t[2] - data
+
+    def solve(jacobian):
+        solver = _LevenbergMarquardt(rtol=1e-7, atol=1e-9, norm=optx.rms_norm, jacobian=jacobian)
+        sol = optx.least_squares(residual, solver, jnp.array([0.2, 0.5, 0.0]), max_steps=200, throw=False)
+        return np.asarray(sol.value), int(sol.stats["num_steps"]), sol.result == optx.RESULTS.successful
+
+    own, steps_own, ok_own = solve(jax.jacfwd(lambda t: residual(t, None)))  # the plain trial step
+    ref, steps_ref, ok_ref = solve(None)  # optimistix's step (its linearisation's Jacobian)
+    assert ok_own and ok_ref and steps_own == steps_ref and steps_own > 5
+    np.testing.assert_allclose(own, ref, rtol=1e-5)
+    np.testing.assert_allclose(own[:3], [1.5, -1.2, 0.3], atol=0.05)

@@ -95,8 +95,15 @@ import jax
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+import lineax as lx
 import optimistix as optx
 from jaxtyping import ArrayLike, PRNGKeyArray
+
+try:  # optimistix 0.1.0's Gauss–Newton internals, for _LevenbergMarquardt's plain trial step
+    from optimistix._misc import cauchy_termination, filter_cond, tree_full_like, tree_where
+    from optimistix._solver.gauss_newton import _GaussNewtonState
+except ImportError:  # another layout: optimistix's own step (the same iterates, a slower compilation)
+    _GaussNewtonState = None
 
 from .clinical import defocus_um_from_diopters
 from .eye import Eye
@@ -178,6 +185,53 @@ class _LevenbergMarquardt(optx.LevenbergMarquardt):
         super().__init__(rtol=rtol, atol=atol, norm=norm)
         self.descent = _FactoredDampedNewton(jacobian)
         self.stall_steps = stall_steps
+
+    # optimistix's Gauss–Newton step linearises the residuals (``jax.linearize``) at every trial point
+    # and predicts each step's reduction by a tangent through that linearisation. With the Jacobian
+    # materialised at each accepted point (the descent's state) neither is needed: the trial point is
+    # one plain render, and the prediction ``½(‖Jδ + r‖² − ‖r‖²)`` uses that matrix. Same iterates
+    # (to rounding); the 256² fit's solve compiled in 3.8 s instead of 6.6 s (BENCHMARKS). init and
+    # step follow optimistix 0.1.0's AbstractGaussNewton, with that one change.
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        if self.descent.jacobian is None or _GaussNewtonState is None:
+            return super().init(fn, y, args, options, f_struct, aux_struct, tags)
+        f_info = optx.FunctionInfo.ResidualJac(jnp.zeros(f_struct.shape, f_struct.dtype),
+                                               lx.MatrixLinearOperator(jnp.zeros((f_struct.size, y.size), y.dtype)))
+        zero = jnp.array(0)
+        return _GaussNewtonState(first_step=jnp.array(True), y_eval=y, search_state=self.search.init(y, f_info),
+                                 f_info=f_info, aux=tree_full_like(aux_struct, 0),
+                                 descent_state=self.descent.init(y, f_info), terminate=jnp.array(False),
+                                 result=optx.RESULTS.successful, num_steps=zero, num_accepted_steps=zero,
+                                 num_steps_since_acceptance=zero)
+
+    def step(self, fn, y, args, options, state, tags):
+        if self.descent.jacobian is None or _GaussNewtonState is None:
+            return super().step(fn, y, args, options, state, tags)
+        f_eval, aux_eval = fn(state.y_eval, args)
+        # The trial point's Jacobian is not known (nor needed) until it is accepted: keep the last one.
+        f_eval_info = optx.FunctionInfo.ResidualJac(f_eval, state.f_info.jac)
+        step_size, accept, search_result, search_state = self.search.step(
+            state.first_step, y, state.y_eval, state.f_info, f_eval_info, state.search_state)
+
+        def accepted(descent_state):
+            descent_state = self.descent.query(state.y_eval, f_eval_info, descent_state)
+            info = optx.FunctionInfo.ResidualJac(f_eval, lx.MatrixLinearOperator(descent_state.jac))
+            terminate = cauchy_termination(self.rtol, self.atol, self.norm, state.y_eval, state.y_eval - y, f_eval,
+                                           f_eval - state.f_info.residual)
+            return state.y_eval, info, aux_eval, descent_state, terminate
+
+        def rejected(descent_state):
+            return y, state.f_info, state.aux, descent_state, jnp.array(False)
+
+        y, f_info, aux, descent_state, terminate = filter_cond(accept, accepted, rejected, state.descent_state)
+        y_descent, descent_result = self.descent.step(step_size, descent_state)
+        result = optx.RESULTS.where(search_result == optx.RESULTS.successful, descent_result, search_result)
+        new_state = _GaussNewtonState(
+            first_step=jnp.array(False), y_eval=y + y_descent, search_state=search_state, f_info=f_info, aux=aux,
+            descent_state=descent_state, terminate=terminate, result=result, num_steps=state.num_steps + 1,
+            num_accepted_steps=state.num_accepted_steps + jnp.where(accept, 1, 0),
+            num_steps_since_acceptance=jnp.where(accept, 0, state.num_steps_since_acceptance + 1))
+        return y, new_state, tree_where(state.first_step, aux, state.aux)
 
     def terminate(self, fn, y, args, options, state, tags):
         done, result = super().terminate(fn, y, args, options, state, tags)
