@@ -950,9 +950,12 @@ class ImageFitter:
         # a geometric PSF is not differentiable there (a kink, |c|-like); the solver could not leave it.
         start[3:] = start[3:] + START_NUDGE_UM
         theta0 = jnp.asarray(np.concatenate([start[3:], [0.0, 0.0, 1.0, 0.0]]), self.dtype)
-        used = self._w[..., None] > 0  # exposure guess from the pixels the fit uses
-        gain0 = float(jnp.sum(jnp.where(used, obs, 0.0)) / jnp.maximum(jnp.sum(jnp.where(used, self.predict(theta0), 0.0)),
-                                                                         1e-12))
+        # Exposure guess from the pixels the fit uses: the photo's light over the sharp image's there
+        # (a blur moves light, it does not make or lose it; no render, so nothing to compile).
+        (m_r, m_c), (h_o, w_o) = self.margin, self.shape[:2]
+        used = self._w[..., None] > 0
+        sharp = self._scene[0][m_r:m_r + h_o, m_c:m_c + w_o]
+        gain0 = float(jnp.sum(jnp.where(used, obs, 0.0)) / jnp.maximum(jnp.sum(jnp.where(used, sharp, 0.0)), 1e-12))
         theta0 = theta0.at[self.n_fit + 2].set(gain0)
         bar = tqdm(total=4 if self.single_depth and self.n_coef >= 6 else 2, desc="fit: starts", unit="solve",
                    disable=not progress)
