@@ -190,7 +190,7 @@ class _LevenbergMarquardt(optx.LevenbergMarquardt):
     # and predicts each step's reduction by a tangent through that linearisation. With the Jacobian
     # materialised at each accepted point (the descent's state) neither is needed: the trial point is
     # one plain render, and the prediction ``½(‖Jδ + r‖² − ‖r‖²)`` uses that matrix. Same iterates
-    # (to rounding); the 256² fit's solve compiled in 3.8 s instead of 6.6 s (BENCHMARKS). init and
+    # (to rounding); the 256² fit's solve compiled in 3.9 s instead of 6.6 s (BENCHMARKS). init and
     # step follow optimistix 0.1.0's AbstractGaussNewton, with that one change.
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         if self.descent.jacobian is None or _GaussNewtonState is None:
@@ -823,23 +823,25 @@ class ImageFitter:
         return self._nll(theta, obs, jnp.asarray(noise_sigma, dt), (self._scene[0].astype(dt),
                                                                      self._scene[1].astype(dt)), self._w.astype(dt))
 
-    def psf_diagnostics(self, zernike_um) -> PSFStack:
-        """The model's PSF stack for an eye, concrete (its clipping is reported by ``psf_stack``)."""
-        eye = self.base.with_zernike(jnp.asarray(zernike_um, self.dtype)[: self.n_coef])
-        return psf_stack(eye, self.setup.defocus_D, pixel_arcmin=self.pixel_arcmin, key=self.key, frame="subject",
-                         settings=self.settings.render.psf)
+    def _eye(self, zernike_um) -> Eye:
+        """The model's eye for a coefficient vector (OSA j from 0, µm; cut to the fitted modes)."""
+        return self.base.with_zernike(jnp.asarray(zernike_um, self.dtype)[: self.n_coef])
+
+    def psf_diagnostics(self, zernike_um, *, on_clip: str | None = None) -> PSFStack:
+        """The model's PSF stack for an eye, concrete (its clipping is reported by ``psf_stack``, as
+        the model's ``on_clip`` says unless ``on_clip`` is given)."""
+        psf = self.settings.render.psf
+        return psf_stack(self._eye(zernike_um), self.setup.defocus_D, pixel_arcmin=self.pixel_arcmin, key=self.key,
+                         frame="subject", settings=psf if on_clip is None else psf.replace(on_clip=on_clip))
 
     def _grid_loss(self, zernike_um) -> float:
         """The largest energy fraction the model's PSF grid loses for an eye (over the layers), warned
         in the fit's own terms (``psf_size``, ``--psf-size``) above the grid's ``clip_tolerance``."""
         psf = self.settings.render.psf
-        eye = self.base.with_zernike(jnp.asarray(zernike_um, self.dtype)[: self.n_coef])
-        stack = psf_stack(eye, self.setup.defocus_D, pixel_arcmin=self.pixel_arcmin, key=self.key, frame="subject",
-                          settings=psf.replace(on_clip="ignore"))
-        lost = np.asarray(stack.lost_fraction, dtype=np.float64)
+        lost = np.asarray(self.psf_diagnostics(zernike_um, on_clip="ignore").lost_fraction, dtype=np.float64)
         worst = int(np.argmax(lost))
         if lost[worst] > psf.clip_tolerance and psf.on_clip != "ignore":
-            needed = psf_grid_size(eye, self.setup.defocus_D, pixel_arcmin=self.pixel_arcmin, method=psf.method,
+            needed = psf_grid_size(self._eye(zernike_um), self.setup.defocus_D, pixel_arcmin=self.pixel_arcmin, method=psf.method,
                                    lost_fraction=0.9 * psf.clip_tolerance)
             needed = max(needed, self.psf_size + 2)
             tail = " (its diffraction tail)" if psf.method == "wave" else ""
