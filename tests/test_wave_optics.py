@@ -4,6 +4,7 @@ sampling for an aberrated pupil."""
 
 import warnings
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from numpy.polynomial.legendre import leggauss
@@ -109,3 +110,35 @@ def test_aberrated_wave_psf_matches_a_brute_force_pixel_integral():
     ref = _brute_force_pixel_psf(np.asarray(eye.zernike_um), 6.0, pixel, size)
     assert np.abs(ours - ref).sum() <= 0.01
     assert ours.max() / ref.max() == pytest.approx(1.0, abs=0.01)  # pixel Strehl (the old default: −4%)
+
+
+def test_the_power_spectrum_contraction_equals_the_lag_sum_over_the_autocorrelation():
+    """The exact wave PSF is ``I(θ) = Σ_d R[d] sinc sinc e^{2πi(θ_y d_y − θ_x d_x) du/λ}`` over the
+    pupil autocorrelation ``R = F⁻¹|F P|²``; the code contracts the power spectrum ``|F P|²`` with
+    the lag sum's kernels instead (R never formed). Against that sum taken literally in float64."""
+    from vrr_jax.psf import _pupil_amplitude, _wave_psfs_exact
+
+    n, size, pixel_rad, lam_mm, radius_mm = 48, 15, 0.6 * ARCMIN_IN_MRAD * 1e-3, 555e-6, 2.0
+    c = np.zeros(10)
+    c[[3, 4, 6, 7, 8]] = [0.04, 0.1, 0.08, -0.05, 0.06]  # no mirror symmetry in x or y
+    amplitude = _pupil_amplitude(n)
+    defocus = np.array([0.4, -0.8])
+    ours = np.asarray(_wave_psfs_exact(jnp.asarray(c, jnp.float32), jnp.asarray(defocus, jnp.float32),
+                                       jnp.asarray(amplitude, jnp.float32), pupil_radius_mm=radius_mm,
+                                       pixel_rad=pixel_rad, size=size, n_pupil=n, wavelengths_mm=(lam_mm,),
+                                       spectral_weights=(1.0,), lca_D=(0.0,), x_sign=1.0)[0], np.float64)
+    du = 2 * radius_mm / n
+    u = (np.arange(n) + 0.5) * du - radius_mm
+    xx, yy = np.meshgrid(u, -u)
+    lag = np.fft.fftfreq(2 * n) * 2 * n * du
+    t = (np.arange(size) - size // 2) * pixel_rad
+    box = np.sinc(lag * pixel_rad / lam_mm)
+    for k, d in enumerate(defocus):
+        w = zk.wavefront_um(c, xx, yy, radius_mm) + d * (xx**2 + yy**2) / 2
+        field = amplitude * np.exp(2j * np.pi * w * 1e-3 / lam_mm)
+        r = np.fft.ifft2(np.abs(np.fft.fft2(field, s=(2 * n, 2 * n))) ** 2) * np.outer(box, box)
+        phase = np.exp(2j * np.pi * (-t[:, None, None, None] * lag[None, None, :, None]
+                                     - t[None, :, None, None] * lag[None, None, None, :]) / lam_mm)
+        ref = np.real((r[None, None] * phase).sum(axis=(2, 3)))
+        ref /= ref.sum()
+        np.testing.assert_allclose(ours[k] / ours[k].sum(), ref, atol=1e-6 * ref.max(), rtol=0)

@@ -39,7 +39,10 @@ Methods (``method=``)
   points. Its intensity PSF is the trigonometric polynomial ``I(θ) = Σ_d R[d] e^{−2πi θ·d du/λ}``
   over the pupil's autocorrelation ``R`` (the OTF, by FFT), so the *pixel integral* is exact:
   each lag is multiplied by the pixel's sinc, ``sinc(d_x du p/λ) sinc(d_y du p/λ)``, and a matrix
-  Fourier transform (Soummer et al. 2007) evaluates the result at the pixel centres. Includes
+  Fourier transform (Soummer et al. 2007) evaluates the result at the pixel centres. Since
+  ``R = F⁻¹|F P|²`` (zero-padded to ``2n``, so no lag wraps), the sum is taken over the pupil's power
+  spectrum ``|S|²`` instead, ``I = Re(g_y |S|² g_xᵀ)`` with ``g = F⁻¹`` of each axis' sinc-weighted
+  transform kernel: the same sum reordered, one FFT per PSF, and one per tangent (BENCHMARKS). Includes
   diffraction; optional polychromatic sum with the eye's chromatic defocus. Knob:
   ``pupil_samples``. (``oversample=k`` instead point-samples ``k×k`` amplitudes per pixel and
   averages them — the midpoint rule, kept for the speed/accuracy study.)
@@ -316,13 +319,13 @@ def _wave_psfs_exact(zernike_um, defocus_D, amplitude, *, pupil_radius_mm, pixel
     def mono(defocus, lam_mm):
         field = amplitude * jnp.exp(2j * jnp.pi * ((w_eye + defocus * r2) * 1e-3) / lam_mm)
         spectrum = jnp.fft.fft2(field, s=(n_fft, n_fft))
-        autocorrelation = jnp.fft.ifft2(spectrum.real**2 + spectrum.imag**2)  # R[da, db] = Σ P[a+da, b+db] P*[a, b]
+        power = spectrum.real**2 + spectrum.imag**2  # |S|²; R = F⁻¹|S|², R[da, db] = Σ P[a+da, b+db] P*[a, b]
         box = jnp.sinc(lag * pixel_rad / lam_mm)  # the pixel's average of each lag's fringe
-        weighted = autocorrelation * (box[:, None] * box[None, :]) * du**4
-        # I(θ) = Σ R[da, db] exp(2πi (θ_y da − θ_x db) du / λ): rows of the pupil run along −y.
-        ey = jnp.exp(2j * jnp.pi * theta_y[:, None] * lag[None, :] / lam_mm)
-        ex = jnp.exp(-2j * jnp.pi * theta_x[:, None] * lag[None, :] / lam_mm)
-        inten = jnp.real(ey @ weighted @ ex.T)
+        # I(θ) = Σ R[da, db] box box exp(2πi (θ_y da − θ_x db) du / λ) (rows of the pupil run along −y)
+        # = Re(g_y |S|² g_xᵀ), g = F⁻¹ along the lags of (box · the transform kernel): R is never formed.
+        g_y = jnp.fft.ifft(box * jnp.exp(2j * jnp.pi * theta_y[:, None] * lag[None, :] / lam_mm), axis=1)
+        g_x = jnp.fft.ifft(box * jnp.exp(-2j * jnp.pi * theta_x[:, None] * lag[None, :] / lam_mm), axis=1)
+        inten = (g_y.real @ power @ g_x.real.T - g_y.imag @ power @ g_x.imag.T) * du**4
         total = lam_mm**2 * jnp.sum(jnp.abs(field) ** 2) * du * du  # Parseval: energy in the whole plane
         return inten * pixel_rad**2 / total
 
