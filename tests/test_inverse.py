@@ -255,3 +255,37 @@ def test_the_lm_trial_step_without_linearisation_takes_optimistix_iterates():
     assert ok_own and ok_ref and steps_own == steps_ref and steps_own > 5
     np.testing.assert_allclose(own, ref, rtol=1e-5)
     np.testing.assert_allclose(own[:3], [1.5, -1.2, 0.3], atol=0.05)
+
+
+def test_a_solve_returning_to_a_known_minimum_stops_there_and_not_below_it():
+    """``options={"returning_to": (target, rss, radius)}`` (the fit's twin start): the solve stops at
+    its first accepted point within ``radius`` of ``target`` whose Σr² is not below ``rss`` — fewer
+    steps, the same minimum to the radius. A target it can get below does not stop it, nor does a
+    target it never comes near."""
+    from vrr_jax.inverse import _LevenbergMarquardt
+
+    x = jnp.linspace(0.0, 2.0, 40)
+    data = 1.5 * jnp.exp(-1.2 * x) + 0.3 + 0.01 * jnp.sin(37.0 * x)
+
+    def residual(t, _):
+        return t[0] * jnp.exp(t[1] * x) + t[2] - data
+
+    solver = _LevenbergMarquardt(rtol=1e-7, atol=1e-9, norm=optx.rms_norm, jacobian=jax.jacfwd(lambda t: residual(t, None)))
+
+    def solve(start, returning_to=None):
+        options = None if returning_to is None else {"returning_to": tuple(jnp.asarray(v) for v in returning_to)}
+        sol = optx.least_squares(residual, solver, jnp.asarray(start), max_steps=200, throw=False, options=options)
+        value = np.asarray(sol.value)
+        return value, int(sol.stats["num_steps"]), float(np.sum(np.asarray(residual(sol.value, None)) ** 2))
+
+    minimum, _, rss = solve([0.2, 0.5, 0.0])
+    plain, steps_plain, _ = solve([3.0, -3.0, 0.5])
+    np.testing.assert_allclose(plain, minimum, atol=1e-4)  # the same minimum from the other start
+    radius = 0.05
+    back, steps_back, rss_back = solve([3.0, -3.0, 0.5], (minimum[:2], rss, radius))
+    assert steps_back < steps_plain
+    assert np.linalg.norm(back[:2] - minimum[:2]) <= radius and rss_back >= rss
+    lower, steps_lower, _ = solve([3.0, -3.0, 0.5], (minimum[:2], 1e6, radius))  # always below that "minimum"
+    far, steps_far, _ = solve([3.0, -3.0, 0.5], (minimum[:2] + 10.0, rss, radius))  # never near
+    assert steps_lower == steps_far == steps_plain
+    np.testing.assert_allclose(lower, plain, rtol=1e-6)

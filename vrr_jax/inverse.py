@@ -106,6 +106,7 @@ except ImportError:  # another layout: optimistix's own step (the same iterates,
     _GaussNewtonState = None
 
 from .clinical import defocus_um_from_diopters
+from .compile_options import jit_fast_compile
 from .eye import Eye
 from .layers import vergence_D
 from .population import typical_eye_um
@@ -176,6 +177,11 @@ class _LevenbergMarquardt(optx.LevenbergMarquardt):
     minimum: the fit is done. Before the first accepted move the rule waits three times as long:
     from a start far from the minimum the first Gauss–Newton steps can overshoot many times over
     (measured: an eye with small aberrations, started from zero, stopped there after four).
+
+    ``options={"returning_to": (target, target_rss, radius)}`` also stops a solve that has come
+    back to a minimum found before: once the accepted point's leading parameters lie within
+    ``radius`` of ``target`` with ``‖r‖² ≥ target_rss`` (not below it). The fit's twin start uses it
+    (:meth:`ImageFitter.fit`); a solve that gets lower than the known minimum runs on.
     """
 
     stall_steps: int = 4
@@ -237,7 +243,17 @@ class _LevenbergMarquardt(optx.LevenbergMarquardt):
         done, result = super().terminate(fn, y, args, options, state, tags)
         moved = state.num_accepted_steps >= 2  # the first "accepted step" is the start itself
         limit = jnp.where(moved, self.stall_steps, 3 * self.stall_steps)
-        return done | (state.num_steps_since_acceptance >= limit), result
+        done = done | (state.num_steps_since_acceptance >= limit)
+        returning = (options or {}).get("returning_to")
+        if returning is not None:  # (the leading parameters of a known minimum, its ‖r‖², a radius)
+            target, target_rss, radius = returning
+            near = jnp.linalg.norm(y[:target.size] - target) <= radius
+            done = done | (moved & near & (jnp.sum(state.f_info.residual**2) >= target_rss))
+        return done, result
+
+
+# A twin's solve stops once this fraction of the distinct radius from the first minimum (not below it).
+RETURN_RADIUS_FRACTION = 0.5
 
 
 def _distinct_radius(best) -> float:
@@ -668,8 +684,8 @@ class ImageFitter:
         def make_solve(model_and_jacobian):
             model, model_jacobian = model_and_jacobian
 
-            @jax.jit
-            def solve(theta0, obs, scene, w):
+            @jit_fast_compile
+            def solve(theta0, obs, scene, w, returning_to):
                 if noise_model == "gaussian":
                     root_w = jnp.sqrt(w)[..., None]
 
@@ -680,7 +696,8 @@ class ImageFitter:
                     sol = optx.least_squares(lambda t, a: ((model(t, a[1]) - a[0]) * a[2]).ravel() / sigma,
                                              _LevenbergMarquardt(rtol=s.rtol, atol=s.atol, norm=optx.rms_norm,
                                                                  jacobian=jacobian),
-                                             theta0, args=(obs, scene, root_w), max_steps=s.max_steps, throw=False)
+                                             theta0, args=(obs, scene, root_w), max_steps=s.max_steps, throw=False,
+                                             options={"returning_to": returning_to})
                     # The residuals and their Jacobian at the solution (the last accepted point's):
                     # the covariance summary needs nothing else (summary_at_solution).
                     at_solution = (sol.state.f_info.residual, sol.state.descent_state.jac)
@@ -696,13 +713,18 @@ class ImageFitter:
         coarse_solve = make_solve(coarse)
         fine_solve = make_solve((predict, jacobian)) if refine else None
 
-        def solve(theta0, obs, scene, w):
+        nowhere = (jnp.full(n_fit, jnp.nan, self.dtype), jnp.asarray(0.0, self.dtype), jnp.asarray(0.0, self.dtype))
+
+        def solve(theta0, obs, scene, w, returning_to=None):
             """``(theta, converged, steps, at_solution)``: ``at_solution`` the weighted residuals and their
-            Jacobian at ``theta`` (Gaussian noise; None for Poisson)."""
-            theta, ok, steps, at_solution = coarse_solve(theta0, obs, scene, w)
+            Jacobian at ``theta`` (Gaussian noise; None for Poisson). ``returning_to``: a known minimum's
+            coefficients, its Σ r² and a radius (:class:`_LevenbergMarquardt`); the last stage stops
+            once back there. None: the solver's own stopping rules alone (NaN coefficients, never near)."""
+            last = nowhere if returning_to is None else tuple(jnp.asarray(v, self.dtype) for v in returning_to)
+            theta, ok, steps, at_solution = coarse_solve(theta0, obs, scene, w, nowhere if fine_solve else last)
             if fine_solve is None:
                 return theta, ok, steps, at_solution
-            theta, ok, more, at_solution = fine_solve(theta, obs, scene, w)
+            theta, ok, more, at_solution = fine_solve(theta, obs, scene, w, last)
             return theta, ok, steps + more, at_solution
 
         tile, covariance = s.tile_px, s.covariance
@@ -710,12 +732,12 @@ class ImageFitter:
         def rss_and_nll(pred, obs, sigma_value, w):
             return jnp.sum(w[..., None] * (pred - obs) ** 2), nll_of_prediction(pred, obs, sigma_value, w)
 
-        @jax.jit
+        @jit_fast_compile
         def losses(theta, obs, sigma_value, scene, w):
             """Weighted RSS and NLL at ``theta`` (one forward render)."""
             return rss_and_nll(predict(theta, scene), obs, sigma_value, w)
 
-        @jax.jit
+        @jit_fast_compile
         def summary(theta, obs, sigma_value, scene, w):
             """Weighted RSS, NLL, the information matrix (Fisher or Hessian), the tile-summed scores
             (the sandwich's meat) and the residual image at ``theta``, in one program."""
@@ -742,7 +764,7 @@ class ImageFitter:
             g = g.reshape(-1, g.shape[-1])
             return g.T @ g
 
-        @jax.jit
+        @jit_fast_compile
         def summary_at_solution(residual, jac_r, w):
             """:func:`summary`'s values (σ = 1, Gaussian noise, Fisher information) from a solve's weighted
             residuals ``r = √w (pred − obs)/σ_s`` and their Jacobian ``J_r = √w J/σ_s`` at its solution
@@ -759,7 +781,7 @@ class ImageFitter:
 
         self._solve, self._summary, self._losses = solve, summary, losses
         self._summary_at_solution = summary_at_solution
-        self._predict = jax.jit(predict)
+        self._predict = jax.jit(predict)  # plain jit: called under a user's own jit (the posterior's)
         self._nll = jax.jit(neg_log_likelihood)
 
     def _trust_weights(self, weights) -> np.ndarray:
@@ -872,7 +894,7 @@ class ImageFitter:
 
     def _finish(self, theta, ok, steps, at_solution, obs) -> ImageFit:
         s = self.settings
-        theta = jnp.asarray(theta)
+        theta = np.asarray(theta, dtype=np.float64)  # indexed on the host: no small programs to compile
         w = self.weights
         n_used = self._n_data(obs)
         n_par = theta.size
@@ -880,7 +902,8 @@ class ImageFitter:
         if at_solution is not None and s.covariance != "hessian":  # from the solve's own residuals and Jacobian
             rss, nll, info, meat, resid = self._summary_at_solution(*at_solution, self._w)
         else:
-            rss, nll, info, meat, resid = self._summary(theta, obs, jnp.asarray(1.0, self.dtype), self._scene, self._w)
+            rss, nll, info, meat, resid = self._summary(jnp.asarray(theta, self.dtype), obs, jnp.asarray(1.0, self.dtype),
+                                                        self._scene, self._w)
         rss = float(rss)
         info, meat = np.asarray(info, dtype=np.float64), np.asarray(meat, dtype=np.float64)
         dof = max(n_used - n_par, 1)
@@ -904,14 +927,14 @@ class ImageFitter:
         goodness = _goodness(np.asarray(resid, np.float64), w, rss, dof,
                              s.noise_sigma if s.noise_model == "gaussian" else None, s.noise_model)
         n_fit = self.n_fit
-        c = np.concatenate([np.zeros(3), np.asarray(theta[:n_fit], dtype=np.float64)])
+        c = np.concatenate([np.zeros(3), theta[:n_fit]])
         names = tuple(f"c{j}" for j in range(3, self.n_coef)) + ("shift_col_px", "shift_row_px", "gain", "offset")
         geometry = {"fov_deg": self.fov_deg, "focus_m": float(self.focus_m),
                     "pupil_diameter_mm": float(self.pupil_diameter_mm),
                     "key_data": np.asarray(jax.random.key_data(self.key)).ravel().tolist()}
         return ImageFit(self.base.with_zernike(jnp.asarray(c, self.dtype)), c, np.asarray(theta[n_fit:n_fit + 2]),
                         float(theta[n_fit + 2]), float(theta[n_fit + 3]), sig, nll, int(steps), bool(ok), cov, names,
-                        theta=np.asarray(theta, dtype=np.float64), fisher_covariance=fisher_cov,
+                        theta=theta, fisher_covariance=fisher_cov,
                         used_fraction=float((w > 0).mean()),
                         residual=np.asarray(resid, np.float64) * (w > 0)[..., None], psf_method=self.psf_method,
                         psf_size=int(self.psf_size), settings=s, geometry=geometry,
@@ -927,7 +950,7 @@ class ImageFitter:
             rss, nll = self._losses(theta, obs, jnp.asarray(1.0, self.dtype), self._scene, self._w)
         n_used = self._n_data(obs)
         nll, _ = self._reported_nll(float(rss), float(nll), n_used, max(n_used - int(theta.size), 1))
-        z = np.asarray(theta[:self.n_fit], dtype=np.float64)
+        z = np.asarray(theta, dtype=np.float64)[:self.n_fit]
         return nll >= first.neg_log_likelihood and np.linalg.norm(z - first.zernike_um[3:]) <= _distinct_radius(first)
 
     def fit(self, observed, *, start_um=None, progress: bool = False) -> ImageFit:
@@ -951,17 +974,17 @@ class ImageFitter:
         # Nudged off the start: at zero aberration every ray of an in-focus layer meets one point and
         # a geometric PSF is not differentiable there (a kink, |c|-like); the solver could not leave it.
         start[3:] = start[3:] + START_NUDGE_UM
-        theta0 = jnp.asarray(np.concatenate([start[3:], [0.0, 0.0, 1.0, 0.0]]), self.dtype)
         # Exposure guess from the pixels the fit uses: the photo's light over the sharp image's there
-        # (a blur moves light, it does not make or lose it; no render, so nothing to compile).
+        # (a blur moves light, it does not make or lose it; no render, on the host: nothing to compile).
         (m_r, m_c), (h_o, w_o) = self.margin, self.shape[:2]
-        used = self._w[..., None] > 0
-        sharp = self._scene[0][m_r:m_r + h_o, m_c:m_c + w_o]
-        gain0 = float(jnp.sum(jnp.where(used, obs, 0.0)) / jnp.maximum(jnp.sum(jnp.where(used, sharp, 0.0)), 1e-12))
-        theta0 = theta0.at[self.n_fit + 2].set(gain0)
+        used = (np.asarray(self._w) > 0)[..., None]
+        sharp = np.asarray(self._scene[0], np.float64)[m_r:m_r + h_o, m_c:m_c + w_o]
+        gain0 = float(np.sum(np.where(used, np.asarray(obs, np.float64), 0.0)) / max(np.sum(np.where(used, sharp, 0.0)), 1e-12))
+        theta0 = jnp.asarray(np.concatenate([start[3:], [0.0, 0.0, gain0, 0.0]]).astype(self.dtype))
         bar = tqdm(total=4 if self.single_depth and self.n_coef >= 6 else 2, desc="fit: starts", unit="solve",
                    disable=not progress)
-        first = self._finish(*self._solve(theta0, obs, self._scene, self._w), obs)
+        solved = self._solve(theta0, obs, self._scene, self._w)
+        first = self._finish(*solved, obs)
         bar.update(1)
         # The twin about the scene's median dioptric error (exact for a single depth).
         median_defocus_D = 1.0 / self.focus_m - float(np.median(self.vergence))
@@ -971,9 +994,16 @@ class ImageFitter:
             flip = meridian_flip_coefficients(first.zernike_um, c20)
             starts += [flip, twin_coefficients(flip, c20)]
         fits = [first]
+        # With depth diversity the twin is no minimum, and its solve comes back to the first's: it
+        # stops once well inside that minimum's distinct radius and not below its loss (it would be
+        # dropped as not distinct; 3-4 of its ~14 steps at 256², BENCHMARKS). Not at a single depth,
+        # where each start's own minimum is reported.
+        returning_to = None if len(starts) > 1 or solved[3] is None else (
+            first.zernike_um[3:], float(np.sum(np.asarray(solved[3][0], np.float64) ** 2)),
+            RETURN_RADIUS_FRACTION * _distinct_radius(first))
         for start in starts:
             theta = np.concatenate([start[3:], first.shift_px, [first.gain, first.offset]])
-            solved = self._solve(jnp.asarray(theta, self.dtype), obs, self._scene, self._w)
+            solved = self._solve(jnp.asarray(theta, self.dtype), obs, self._scene, self._w, returning_to)
             if len(starts) > 1 or not self._returns_to(first, solved[0], solved[3], obs):
                 fits.append(self._finish(*solved, obs))
             bar.update(1)
