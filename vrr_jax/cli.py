@@ -587,7 +587,7 @@ def compile_cache_dir(environ=None) -> Path | None:
 def _use_compile_cache(log) -> None:
     """JAX's persistent compilation cache for this process (the command line's, not the library's,
     choice): a second ``vrr fit-image`` of a photo of the same size skips XLA's compilation (the
-    built-in room, ``--n-max 3``: 34 → 30 s; BENCHMARKS). The folder holds only what JAX writes there."""
+    built-in room, ``--n-max 3``: 25 → 22 s; BENCHMARKS). The folder holds only what JAX writes there."""
     import jax
 
     folder = compile_cache_dir()

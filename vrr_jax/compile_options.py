@@ -4,7 +4,7 @@ A fit compiles one large program (its Levenberg–Marquardt solve: renders and t
 through every layer) and runs it for a few seconds; a user's first fit pays for the compilation.
 XLA:CPU's default ("fusion emitter") code generation of that program took 3.8 s; its
 classic elemental emitters took 2.6 s, with the same run time (256² room fit, 2 CPU cores,
-BENCHMARKS "Compiling the fit with XLA:CPU's classic emitters"). Renders are not compiled this
+BENCHMARKS "The 256² first fit under 10 s"). Renders are not compiled this
 way: there the default code ran up to 1.5× faster (whole 720p frames without crops: 0.65 against
 0.97 s).
 

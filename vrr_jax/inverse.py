@@ -996,7 +996,7 @@ class ImageFitter:
         fits = [first]
         # With depth diversity the twin is no minimum, and its solve comes back to the first's: it
         # stops once well inside that minimum's distinct radius and not below its loss (it would be
-        # dropped as not distinct; 3-4 of its ~14 steps at 256², BENCHMARKS). Not at a single depth,
+        # dropped as not distinct; 1-2 of its ~14 steps at 256², BENCHMARKS). Not at a single depth,
         # where each start's own minimum is reported.
         returning_to = None if len(starts) > 1 or solved[3] is None else (
             first.zernike_um[3:], float(np.sum(np.asarray(solved[3][0], np.float64) ** 2)),
