@@ -42,7 +42,9 @@ restarted from the twin of its solution (about the scene's median dioptric error
 minima whose negative log-likelihoods differ by less than ``twin_tolerance`` (default 1, a
 likelihood ratio of e) at clearly different coefficients, ``result.ambiguous`` is set and both
 solutions are returned — the data cannot tell them apart. Depth diversity (several depths, so
-defocus differs in sign across the scene) breaks the twin.
+defocus differs in sign across the scene) breaks the twin. There the twin's solve usually walks back
+to the first minimum, and it stops once it is within half the distinct radius of it and not below
+its loss (``RETURN_RADIUS_FRACTION``): the point would be dropped as not distinct anyway.
 
 Geometric optics adds a second single-depth degeneracy (found by the inverse study, where a fit
 landed on neither the truth nor its twin): the PSF of the second-order wavefront depends only on
@@ -713,14 +715,14 @@ class ImageFitter:
         coarse_solve = make_solve(coarse)
         fine_solve = make_solve((predict, jacobian)) if refine else None
 
-        nowhere = (jnp.full(n_fit, jnp.nan, self.dtype), jnp.asarray(0.0, self.dtype), jnp.asarray(0.0, self.dtype))
+        nowhere = (np.full(n_fit, np.nan, self.dtype), np.zeros((), self.dtype), np.zeros((), self.dtype))  # host arrays
 
         def solve(theta0, obs, scene, w, returning_to=None):
             """``(theta, converged, steps, at_solution)``: ``at_solution`` the weighted residuals and their
             Jacobian at ``theta`` (Gaussian noise; None for Poisson). ``returning_to``: a known minimum's
             coefficients, its Σ r² and a radius (:class:`_LevenbergMarquardt`); the last stage stops
             once back there. None: the solver's own stopping rules alone (NaN coefficients, never near)."""
-            last = nowhere if returning_to is None else tuple(jnp.asarray(v, self.dtype) for v in returning_to)
+            last = nowhere if returning_to is None else tuple(np.asarray(v, self.dtype) for v in returning_to)
             theta, ok, steps, at_solution = coarse_solve(theta0, obs, scene, w, nowhere if fine_solve else last)
             if fine_solve is None:
                 return theta, ok, steps, at_solution
