@@ -848,8 +848,9 @@ class ImageFitter:
                                                                      self._scene[1].astype(dt)), self._w.astype(dt))
 
     def _eye(self, zernike_um) -> Eye:
-        """The model's eye for a coefficient vector (OSA j from 0, µm; cut to the fitted modes)."""
-        return self.base.with_zernike(jnp.asarray(zernike_um, self.dtype)[: self.n_coef])
+        """The model's eye for a coefficient vector (OSA j from 0, µm; cut to the fitted modes; cast on
+        the host, concrete values only)."""
+        return self.base.with_zernike(np.asarray(zernike_um, self.dtype)[: self.n_coef])
 
     def psf_diagnostics(self, zernike_um, *, on_clip: str | None = None) -> PSFStack:
         """The model's PSF stack for an eye, concrete (its clipping is reported by ``psf_stack``, as
@@ -934,7 +935,7 @@ class ImageFitter:
         geometry = {"fov_deg": self.fov_deg, "focus_m": float(self.focus_m),
                     "pupil_diameter_mm": float(self.pupil_diameter_mm),
                     "key_data": np.asarray(jax.random.key_data(self.key)).ravel().tolist()}
-        return ImageFit(self.base.with_zernike(jnp.asarray(c, self.dtype)), c, np.asarray(theta[n_fit:n_fit + 2]),
+        return ImageFit(self._eye(c), c, np.asarray(theta[n_fit:n_fit + 2]),
                         float(theta[n_fit + 2]), float(theta[n_fit + 3]), sig, nll, int(steps), bool(ok), cov, names,
                         theta=theta, fisher_covariance=fisher_cov,
                         used_fraction=float((w > 0).mean()),
