@@ -105,7 +105,7 @@ def test_auto_run_records_its_choice_and_charts(tmp_path):
     assert metrics["layer_spacing_D"] == pytest.approx(auto["layer_spacing_D"], rel=0.2)  # plan may round
     quality = metrics["image_quality"]  # the eye's optics (lasik-post at 6 mm): far from diffraction-limited
     assert 0 < quality["strehl"] < 0.1 and quality["psf_method"] == "wave" and len(quality["mtf"]) == 4
-    assert 0 < quality["vsx"] < 0.2 and quality["neural_csf"].startswith("Mannos")  # Thibos 2004's visual Strehl
+    assert 0 < quality["vsx"] < 0.2 and quality["neural_csf"].startswith("Campbell")  # Thibos 2004's visual Strehl
     assert 0.0 < quality["logmar"] < 1.0  # predicted acuity (vrr_jax.acuity): blurred, yet reads part of a chart
     assert quality["logmar_corrected"] <= quality["logmar"]  # best-corrected: spectacles, or none
     assert (root / "image_quality.png").exists()  # MTF in cycles/degree, encircled energy in arcmin

@@ -161,11 +161,18 @@ def test_visual_strehl_of_gaussians_is_analytic():
 
 
 def test_visual_strehl_of_eyes():
-    """The default weighting (Mannos & Sakrison's closed form, a stand-in for Campbell & Green):
-    the aberration-free eye scores 1; defocus lowers VSX monotonically; keratoconus' coma leaves
-    VSX well above its VSOTF (its OTF's phase cancels in VSOTF's real part)."""
-    csf = metrics.NeuralCSF.mannos_sakrison()
-    assert csf(0.0) == pytest.approx(2.6 * 0.0192) and 7.0 < csf.frequencies_cpd[int(np.argmax(csf.sensitivity))] < 9.0
+    """The default weighting is Thibos et al.'s: Campbell & Green's neural CSF for interference
+    fringes — band-pass (a third of its peak at 0), peaking near 8 c/deg at a threshold contrast of
+    about 0.5%, threshold contrast 100% (the fringe resolution limit) at 64 c/deg, nothing beyond;
+    the aberration-free eye scores 1; defocus lowers VSX monotonically; keratoconus' coma leaves VSX
+    well above its VSOTF (its OTF's phase cancels in VSOTF's real part)."""
+    csf = metrics.NeuralCSF.or_default(None)
+    peak_at = csf.frequencies_cpd[int(np.argmax(csf.sensitivity))]
+    assert csf.source.startswith("Campbell & Green") and 8.0 < peak_at < 9.0
+    assert 190 < max(csf.sensitivity) < 230 and 0.3 < csf(0.0) / max(csf.sensitivity) < 0.4
+    assert csf(63.9) == pytest.approx(1.0, abs=0.05) and csf(64.2) == 0.0
+    ms = metrics.NeuralCSF.mannos_sakrison()
+    assert ms(0.0) == pytest.approx(2.6 * 0.0192) and 7.0 < ms.frequencies_cpd[int(np.argmax(ms.sensitivity))] < 9.0
     free = vrr.preset("aberration-free").with_pupil(4.0)
     assert metrics.image_quality(free).vsx == pytest.approx(1.0)
     z = np.zeros(15)
@@ -173,7 +180,7 @@ def test_visual_strehl_of_eyes():
     vsx = [metrics.image_quality(vrr.Eye(z, 4.0, LAM_NM), defocus_D=d).vsx for d in (0.0, 0.1, 0.25)]
     assert 1.0 > vsx[0] > vsx[1] > vsx[2]
     kc = metrics.image_quality(vrr.preset("keratoconus"))
-    assert kc.neural_csf.startswith("Mannos") and kc.vsx > 5 * abs(kc.vsotf)
+    assert kc.neural_csf.startswith("Campbell") and kc.vsx > 5 * abs(kc.vsotf)
     with pytest.raises(ValueError, match="start at 0"):
         metrics.NeuralCSF((1.0, 2.0), (1.0, 1.0))
     with pytest.raises(ValueError, match="non-negative"):

@@ -26,12 +26,17 @@ downward). Spatial frequency is in cycles/degree: DFT bin ``k`` of an ``n``-pixe
   (tilt) does not change it (Iskander 2006, "Computational aspects of the visual Strehl ratio",
   Optom. Vis. Sci. 83(1), on VSOTF's sensitivity to prism; tested). For a centred symmetric PSF the two agree (Parseval). Sums run over the 2-D
   frequency grid up to its Nyquist frequency, on the eye's optical OTF (pixel removed).
-  **The weighting is a stand-in:** Thibos et al. weight by Campbell & Green's (1965) neural CSF for
-  interference fringes, a measured curve this package does not ship. The default
-  :meth:`NeuralCSF.mannos_sakrison` is the closed-form CSF of Mannos & Sakrison (1974, IEEE
-  Trans. Inf. Theory 20:525), ``2.6 (0.0192 + 0.114 f) exp(−(0.114 f)^1.1)``, peaking near 8 c/deg
-  (only its shape matters: the ratios do not depend on its scale). Pass a measured curve — the
-  Campbell & Green data, or the subject's own — as a :class:`NeuralCSF` table.
+  **The weighting** is, by default, the one Thibos et al. define: Campbell & Green's (1965, J. Physiol.
+  181:576) neural contrast sensitivity for interference fringes (:meth:`NeuralCSF.campbell_green`),
+  in the form the Indiana group's code carries it — ``log10 N(f)`` a fifth-order polynomial in ``f``
+  (c/deg), tabulated 0–64 c/deg and 0 beyond (:data:`CAMPBELL_GREEN_LOG10_POLY`, from the Fourier Optics
+  Calculator of Thibos (2004) as adapted in the Visual Optics simulator of Jaskulski, University of
+  Murcia 2015, public MATLAB): band-pass, 73 at 0, a peak of 210 at 8.5 c/deg, 1 (100% threshold
+  contrast, the fringe resolution limit) at 64 c/deg (tested). Only its shape matters: the ratios do
+  not depend on its scale. :meth:`NeuralCSF.mannos_sakrison`, the closed-form CSF of Mannos &
+  Sakrison (1974, IEEE Trans. Inf. Theory 20:525), ``2.6 (0.0192 + 0.114 f) exp(−(0.114 f)^1.1)``
+  (an image-coding CSF, optics included), is an alternative; pass a measured curve — the subject's
+  own — as a :class:`NeuralCSF` table.
 
 :func:`image_quality` evaluates them for an eye from wave-optics PSFs sampled finely enough for
 its MTF (at most λ/4D per pixel, coarser only when the blur needs a wider field), and falls back to
@@ -62,10 +67,16 @@ from .psf import max_ray_angle_mrad, psf_stack
 from .units import ARCMIN_IN_MRAD
 
 __all__ = ["strehl_ratio", "otf", "radial_mtf", "encircled_energy", "diffraction_limited_mtf",
-           "airy_encircled_energy", "cutoff_cpd", "wavefront_peak_to_valley_um", "NeuralCSF", "VisualStrehl",
+           "airy_encircled_energy", "cutoff_cpd", "wavefront_peak_to_valley_um", "CAMPBELL_GREEN_LOG10_POLY",
+           "NeuralCSF", "VisualStrehl",
            "visual_strehl", "ImageQuality", "image_quality", "metric_refraction"]
 
 _DEG_PER_ARCMIN = 1.0 / 60.0
+
+#: ``log10`` of Campbell & Green's neural CSF as a polynomial in spatial frequency (c/deg), highest
+#: power first (``numpy.polyval`` order), valid 0–64 c/deg (module docstring).
+CAMPBELL_GREEN_LOG10_POLY = (2.8876e-08, -5.2957e-06, 3.5818e-04, -1.1241e-02, 1.2704e-01, 1.8636e+00)
+CAMPBELL_GREEN_MAX_CPD = 64.0
 
 
 def strehl_ratio(psf: ArrayLike, diffraction_limited_psf: ArrayLike) -> float:
@@ -141,17 +152,26 @@ class NeuralCSF:
             raise ValueError("NeuralCSF sensitivities must be non-negative and not all zero")
 
     @classmethod
+    def campbell_green(cls, step_cpd: float = 0.1) -> "NeuralCSF":
+        """Campbell & Green's (1965) neural CSF for interference fringes, ``10**polyval(``
+        :data:`CAMPBELL_GREEN_LOG10_POLY` ``, f)`` tabulated every ``step_cpd`` from 0 to 64 c/deg, 0 beyond —
+        the weighting of Thibos et al.'s (2004) visual Strehl ratios, and the default (module docstring)."""
+        f = np.arange(0.0, CAMPBELL_GREEN_MAX_CPD + step_cpd / 2, step_cpd)
+        s = 10.0 ** np.polyval(CAMPBELL_GREEN_LOG10_POLY, f)
+        return cls(tuple(f.tolist()), tuple(s.tolist()), "Campbell & Green 1965 neural CSF (Thibos et al. 2004)")
+
+    @classmethod
     def mannos_sakrison(cls, max_cpd: float = 120.0, step_cpd: float = 0.1) -> "NeuralCSF":
-        """Mannos & Sakrison's (1974) CSF ``2.6 (0.0192 + 0.114 f) exp(−(0.114 f)^1.1)``, tabulated (the
-        default stand-in for the Campbell & Green neural CSF; module docstring)."""
+        """Mannos & Sakrison's (1974) CSF ``2.6 (0.0192 + 0.114 f) exp(−(0.114 f)^1.1)``, tabulated (an
+        alternative to the default :meth:`campbell_green`; module docstring)."""
         f = np.arange(0.0, max_cpd + step_cpd / 2, step_cpd)
         s = 2.6 * (0.0192 + 0.114 * f) * np.exp(-((0.114 * f) ** 1.1))
-        return cls(tuple(f.tolist()), tuple(s.tolist()), "Mannos & Sakrison 1974 (stand-in for Campbell & Green 1965)")
+        return cls(tuple(f.tolist()), tuple(s.tolist()), "Mannos & Sakrison 1974")
 
     @classmethod
     def or_default(cls, neural_csf: "NeuralCSF | None") -> "NeuralCSF":
-        """``neural_csf``, or the default weighting (:meth:`mannos_sakrison`) when it is None."""
-        return cls.mannos_sakrison() if neural_csf is None else neural_csf
+        """``neural_csf``, or the default weighting (:meth:`campbell_green`) when it is None."""
+        return cls.campbell_green() if neural_csf is None else neural_csf
 
     def __call__(self, f_cpd: ArrayLike) -> np.ndarray:
         return np.interp(np.abs(np.asarray(f_cpd, np.float64)), self.frequencies_cpd, self.sensitivity, right=0.0)
@@ -169,7 +189,7 @@ class VisualStrehl:
 def visual_strehl(psf: ArrayLike, diffraction_limited_psf: ArrayLike, pixel_arcmin: float,
                   neural_csf: NeuralCSF | None = None) -> VisualStrehl:
     """VSX, VSOTF and VSMTF of ``psf`` against the diffraction-limited PSF on the same grid, weighted by
-    ``neural_csf`` (default :meth:`NeuralCSF.mannos_sakrison`)."""
+    ``neural_csf`` (default :meth:`NeuralCSF.campbell_green`)."""
     csf = NeuralCSF.or_default(neural_csf)
     fx, fy, o = otf(psf, pixel_arcmin)
     _, _, o_dl = otf(diffraction_limited_psf, pixel_arcmin)
@@ -270,7 +290,7 @@ def image_quality(eye: Eye, *, defocus_D: float = 0.0, mtf_cpd=(5.0, 10.0, 20.0,
                   neural_csf: NeuralCSF | None = None, acuity: AcuitySettings | None = None) -> ImageQuality:
     """The metrics of the module docstring for ``eye`` viewing a point ``defocus_D`` from its focus
     (0: its far point is not modelled; the eye as measured, at optical infinity); the visual Strehl
-    ratios weighted by ``neural_csf`` (default :meth:`NeuralCSF.mannos_sakrison`); the predicted
+    ratios weighted by ``neural_csf`` (default :meth:`NeuralCSF.campbell_green`); the predicted
     acuity by :func:`vrr_jax.acuity.predicted_acuity` with ``acuity`` settings, of the eye as given
     (unaided when its refractive error is in its coefficients) and best-corrected: through the
     sphero-cylinder of :func:`metric_refraction` with ``metric="acuity"`` in 0.25 D steps (the
