@@ -113,9 +113,18 @@ def test_windows_hold_what_each_layer_needs(ramp_with_occluder):
         # ... the output window is the support padded by r
         r0, r1, c0, c1 = crops.valid[k] + np.array([y0, y0, x0, x0])
         assert (r0, r1, c0, c1) == (max(box[0] - pad, 0), min(box[1] + pad, h), max(box[2] - pad, 0), min(box[3] + pad, w))
-        # sizes come from the FFT ladder unless they are the whole frame
-        assert wh == h or wh + pad in ladder
-        assert ww == w or ww + pad in ladder
+        # sizes come from the FFT ladder (less the margin of a window at a frame edge) unless they are the
+        # whole frame
+        assert wh == h or wh in ladder or wh + pad in ladder
+        assert ww == w or ww in ladder or ww + pad in ladder
+        # the FFT buffer: every input the circular convolution reads for an output pixel is the window's
+        # data, or a zero of the buffer standing for a pixel past the frame edge (no wrap-around)
+        fh, fw = crops.ffts[[i for i, m in enumerate(crops.classes) if k in m][0]]
+        for origin, v0, v1, window, buffer, frame in ((y0, r0 - y0, r1 - y0, wh, fh, h), (x0, c0 - x0, c1 - x0, ww, fw, w)):
+            reads = np.arange(v0 - pad, v1 + pad)
+            outside = (reads < 0) | (reads >= window)
+            assert buffer >= window and np.all((reads[outside] + origin < 0) | (reads[outside] + origin >= frame))
+            assert np.all(reads[outside] % buffer >= window)
     # the support boxes contain every pixel a layer's mask touches
     v = vergence_D(depth)
     below, above = setup.plan.gaps_D()
@@ -135,6 +144,13 @@ def test_layer_work_follows_content_on_a_ramp():
     assert len(setup.used_layers) == 11
     crops = layer_crops(setup, 25, RenderSettings())
     assert 2.0 < crops.area_fraction((h, w)) < 3.5
+    # the stripes inside the frame need no wrap-around margin across the width: their FFT buffer is their
+    # window; the rows (the frame's height) and the stripes at the frame's sides have it
+    inside = [i for i, m in enumerate(crops.classes)
+              if all(setup.support_px[k][2] > 24 and setup.support_px[k][3] < w - 24 for k in m)]
+    assert inside and all(crops.ffts[i][1] == crops.shapes[i][1] for i in inside)
+    assert all(fh >= sh + 12 for (sh, _), (fh, _) in zip(crops.shapes, crops.ffts))
+    assert all(fw >= sw + 12 for i, ((_, sw), (_, fw)) in enumerate(zip(crops.shapes, crops.ffts)) if i not in inside)
     whole = layer_crops(setup, 25, RenderSettings(crop_layers=False))
     assert whole.area_fraction((h, w)) == 11 and whole.shapes == ((h, w),)
 

@@ -14,13 +14,21 @@ reach: vergence strictly inside its tent, hard layers inside their half gaps). W
   zero padding equals the full frame's.
 
 Each window is widened to a **size class** ``(h, w)`` from a ladder of 2·3·5-smooth FFT lengths
-``n ∈ {2^a, 5·2^(a−2), 3·2^(a−1)}`` (window ``n − r``, at most the frame), and the classes are
-merged greedily (the merge that adds the least FFT area first) down to ``max_classes``, so a
-render compiles a handful of batched FFT shapes however many layers it has, and nearby frames of a
-video keep their compiled shapes. The FFT buffer of a class is :func:`vrr_jax.render.fft_shape`
-of its window — the full frame's rule, so a layer that covers the frame costs what it did before.
-The window origin is placed inside the frame (``min(R_k start, frame − h)``), so it always
-contains ``R_k``.
+``n ∈ {2^a, 5·2^(a−2), 3·2^(a−1)}``, and the classes are merged greedily (the merge that adds the
+least FFT area first) down to ``max_classes``, so a render compiles a handful of batched FFT shapes
+however many layers it has, and nearby frames of a video keep their compiled shapes.
+
+**FFT buffer** of a class (``LayerCrops.ffts``): the circular convolution on an ``N``-long buffer
+holding the window's data in ``[0, L)`` and zeros beyond reads, for an output pixel ``x`` of
+``W_k``, the inputs ``x − r … x + r``. Where ``R_k`` lies inside the frame on an axis, those reads
+stay inside ``R_k`` — inside the window — so ``N = L`` suffices: no wrap-around can reach ``W_k``.
+Where ``R_k`` is clipped by a frame edge, the reads past that edge must see zeros, which the buffer
+has only ``r`` pixels past the data: ``N ≥ L + r`` (one margin serves both edges, the wrap joining
+them). So a window's length is ``n`` (inside the frame) or ``n − r`` (at an edge) for a ladder
+length ``n``, at most the frame, and a class's buffer is the 2·3·5-smooth length of ``L``, or of
+``L + r`` when any member is at an edge on that axis — the full frame's rule,
+:func:`fft_shape`, for layers at the frame's edges. The window origin is placed inside the frame
+(``min(R_k start, frame − h)``), so it always contains ``R_k``.
 """
 
 from __future__ import annotations
@@ -119,13 +127,15 @@ class LayerCrops:
 
     ``starts`` ``[L, 2]``: each window's origin (row, col) in the frame; ``valid`` ``[L, 4]``: its
     output window ``W_k`` relative to that origin ``(row0, row1, col0, col1)``; ``classes``: the
-    layer indices of each size class, ``shapes``: each class's window ``(h, w)``.
+    layer indices of each size class, ``shapes``: each class's window ``(h, w)``, ``ffts``: its FFT
+    buffer ``(fh, fw)``.
     """
 
     starts: np.ndarray
     valid: np.ndarray
     classes: tuple[tuple[int, ...], ...]
     shapes: tuple[tuple[int, int], ...]
+    ffts: tuple[tuple[int, int], ...]  # each class's FFT buffer (module docstring)
 
     def shape_of(self, k: int) -> tuple[int, int]:
         for members, shape in zip(self.classes, self.shapes):
@@ -135,13 +145,14 @@ class LayerCrops:
 
     def restricted(self, a: int, b: int) -> "LayerCrops":
         """The crops of layers ``a … b−1``, re-indexed from 0 (one compiled chunk of the render)."""
-        classes, shapes = [], []
-        for members, shape in zip(self.classes, self.shapes):
+        classes, shapes, ffts = [], [], []
+        for members, shape, fft in zip(self.classes, self.shapes, self.ffts):
             inside = tuple(k - a for k in members if a <= k < b)
             if inside:
                 classes.append(inside)
                 shapes.append(shape)
-        return LayerCrops(self.starts[a:b], self.valid[a:b], tuple(classes), tuple(shapes))
+                ffts.append(fft)
+        return LayerCrops(self.starts[a:b], self.valid[a:b], tuple(classes), tuple(shapes), tuple(ffts))
 
     def area_fraction(self, frame_hw: tuple[int, int]) -> float:
         """Σ window areas / frame area: the FFT work relative to blurring every layer on the frame."""
@@ -149,17 +160,24 @@ class LayerCrops:
         return float(sum(len(m) * sh * sw for m, (sh, sw) in zip(self.classes, self.shapes)) / (h * w))
 
 
-def full_frame_crops(n_layers: int, frame_hw: tuple[int, int]) -> LayerCrops:
-    """Every layer blurred on the whole frame (``crop_layers=False``)."""
+def full_frame_crops(n_layers: int, frame_hw: tuple[int, int], psf_size: int) -> LayerCrops:
+    """Every layer blurred on the whole frame (``crop_layers=False``), on :func:`fft_shape` buffers."""
     h, w = frame_hw
     return LayerCrops(np.zeros((n_layers, 2), np.int64), np.tile(np.array([0, h, 0, w], np.int64), (n_layers, 1)),
-                      (tuple(range(n_layers)),) if n_layers else (), ((h, w),) if n_layers else ())
+                      (tuple(range(n_layers)),) if n_layers else (), ((h, w),) if n_layers else (),
+                      (fft_shape(h, w, psf_size),) if n_layers else ())
 
 
-def _class_length(extent: int, frame: int, pad: int, ladder: np.ndarray) -> int:
-    """The smallest ladder window (FFT length − pad) holding ``extent`` pixels, at most the frame."""
-    fits = ladder[ladder - pad >= extent]
-    return int(min(frame, fits[0] - pad)) if fits.size else int(frame)
+def _class_length(extent: int, frame: int, margin: int, ladder: np.ndarray) -> int:
+    """The smallest window (ladder FFT length − ``margin``) holding ``extent`` pixels, at most the frame."""
+    fits = ladder[ladder - margin >= extent]
+    return int(min(frame, fits[0] - margin)) if fits.size else int(frame)
+
+
+def _buffer_length(window: int, at_edge: bool, pad: int) -> int:
+    """The FFT length of a class's window on one axis: ``window`` (+ ``pad`` when a member's input
+    window is clipped by a frame edge), 2·3·5-smooth (module docstring)."""
+    return fast_fft_size(window + (pad if at_edge else 0))
 
 
 def plan_crops(boxes: np.ndarray, frame_hw: tuple[int, int], psf_size: int, max_classes: int = 4) -> LayerCrops:
@@ -169,43 +187,51 @@ def plan_crops(boxes: np.ndarray, frame_hw: tuple[int, int], psf_size: int, max_
     pad = psf_size // 2
     n = len(boxes)
     if n == 0:
-        return full_frame_crops(0, frame_hw)
+        return full_frame_crops(0, frame_hw, psf_size)
     ladder_h, ladder_w = fft_lengths(2 * (h + pad) + psf_size), fft_lengths(2 * (w + pad) + psf_size)
     r0 = np.maximum(boxes[:, 0] - 2 * pad, 0)
     r1 = np.minimum(boxes[:, 1] + 2 * pad, h)
     c0 = np.maximum(boxes[:, 2] - 2 * pad, 0)
     c1 = np.minimum(boxes[:, 3] + 2 * pad, w)
-    per_layer = [(_class_length(max(int(b - a), 1), h, pad, ladder_h), _class_length(max(int(d - c), 1), w, pad, ladder_w))
-                 for a, b, c, d in zip(r0, r1, c0, c1)]
-    groups: dict[tuple[int, int], list[int]] = {}
-    for k, shape in enumerate(per_layer):
-        groups.setdefault(shape, []).append(k)
-    classes = [(shape, members) for shape, members in groups.items()]
+    edge_h, edge_w = (r0 == 0) | (r1 == h), (c0 == 0) | (c1 == w)  # the input window clipped by the frame
+    # a class: (window (h, w), any member at an edge (rows, columns)) -> its members
+    groups: dict[tuple[tuple[int, int], tuple[bool, bool]], list[int]] = {}
+    for k in range(n):
+        eh, ew = bool(edge_h[k]), bool(edge_w[k])
+        shape = (_class_length(max(int(r1[k] - r0[k]), 1), h, pad if eh else 0, ladder_h),
+                 _class_length(max(int(c1[k] - c0[k]), 1), w, pad if ew else 0, ladder_w))
+        groups.setdefault((shape, (eh, ew)), []).append(k)
+    classes = [(shape, edges, members) for (shape, edges), members in groups.items()]
 
-    def cost(shape, count):
-        fh, fw = fft_shape(shape[0], shape[1], psf_size)
+    def buffer(shape, edges):
+        return _buffer_length(shape[0], edges[0], pad), _buffer_length(shape[1], edges[1], pad)
+
+    def cost(shape, edges, count):
+        fh, fw = buffer(shape, edges)
         return count * fh * fw
 
     while len(classes) > max_classes:  # merge the pair whose union adds the least FFT area
         best = None
         for i in range(len(classes)):
             for j in range(i + 1, len(classes)):
-                (si, mi), (sj, mj) = classes[i], classes[j]
+                (si, ei, mi), (sj, ej, mj) = classes[i], classes[j]
                 merged = (max(si[0], sj[0]), max(si[1], sj[1]))
-                extra = cost(merged, len(mi) + len(mj)) - cost(si, len(mi)) - cost(sj, len(mj))
+                edges = (ei[0] or ej[0], ei[1] or ej[1])
+                extra = cost(merged, edges, len(mi) + len(mj)) - cost(si, ei, len(mi)) - cost(sj, ej, len(mj))
                 if best is None or extra < best[0]:
-                    best = (extra, i, j, merged)
-        _, i, j, merged = best
-        members = sorted(classes[i][1] + classes[j][1])
-        classes = [c for t, c in enumerate(classes) if t not in (i, j)] + [(merged, members)]
+                    best = (extra, i, j, merged, edges)
+        _, i, j, merged, edges = best
+        members = sorted(classes[i][2] + classes[j][2])
+        classes = [c for t, c in enumerate(classes) if t not in (i, j)] + [(merged, edges, members)]
     starts = np.zeros((n, 2), np.int64)
     valid = np.zeros((n, 4), np.int64)
-    for (sh, sw), members in classes:
+    for (sh, sw), _, members in classes:
         for k in members:
             y0, x0 = min(int(r0[k]), h - sh), min(int(c0[k]), w - sw)
             starts[k] = y0, x0
             empty = boxes[k, 1] <= boxes[k, 0]
             valid[k] = (0, 0, 0, 0) if empty else (max(boxes[k, 0] - pad, 0) - y0, min(boxes[k, 1] + pad, h) - y0,
                                                    max(boxes[k, 2] - pad, 0) - x0, min(boxes[k, 3] + pad, w) - x0)
-    classes.sort(key=lambda c: c[1][0])
-    return LayerCrops(starts, valid, tuple(tuple(m) for _, m in classes), tuple(s for s, _ in classes))
+    classes.sort(key=lambda c: c[2][0])
+    return LayerCrops(starts, valid, tuple(tuple(m) for _, _, m in classes), tuple(s for s, _, _ in classes),
+                      tuple(buffer(s, e) for s, e, _ in classes))

@@ -136,22 +136,20 @@ def _fft_blur(stack, psfs, shape, colours: int | None = None):
 
     Two real channels ride one complex FFT: the kernel is real, so ``F⁻¹(F(a + ib)·K) = a⊛k + i b⊛k``
     (:func:`_channel_pairs`: the first ``colours`` channels pair among themselves, the rest among
-    themselves; a channel left over takes the real FFT). The kernel's full spectrum comes from its
-    real FFT by Hermitian symmetry, ``K[u, v] = conj K[−u, −v]``. On 2 CPU cores the 720p ramp
+    themselves; a channel left over takes the real FFT); the kernel's spectrum is computed once per
+    call, pruned to its non-zero rows (:func:`_kernel_spectrum`). On 2 CPU cores the 720p ramp
     (11 layers × 5 channels on crops) renders ~20% faster this way than with a real FFT per channel,
     while a batch of many whole frames is slower: past ``PACK_MAX_BATCH_PIXELS`` each channel takes
     its own real FFT (BENCHMARKS)."""
-    size, pad = psfs.shape[-1], psfs.shape[-1] // 2
     n, ch, fh, fw = stack.shape
-    kernels = jnp.zeros((n, fh, fw), psfs.dtype).at[:, :size, :size].set(psfs)
-    k_half = jnp.fft.rfft2(jnp.roll(kernels, (-pad, -pad), axis=(1, 2)))  # [n, fh, fw // 2 + 1]
     if n * fh * fw > PACK_MAX_BATCH_PIXELS:  # a large batch: a real FFT per channel is faster (BENCHMARKS)
+        k_half = _kernel_spectrum(psfs, fh, fw, half=True)
         return jnp.fft.irfft2(jnp.fft.rfft2(stack) * k_half[:, None], s=(fh, fw))[..., :shape[0], :shape[1]]
     pairs, singles = _channel_pairs(ch, ch if colours is None else colours)
     channel = {}  # channel index -> its blurred buffer [n, 1, fh, fw]
+    k_full = _kernel_spectrum(psfs, fh, fw, half=not pairs)
+    k_half = k_full[:, :, :fw // 2 + 1]
     if pairs:
-        k_rest = jnp.conj(jnp.roll(jnp.flip(k_half[:, :, 1:fw - fw // 2], axis=(1, 2)), 1, axis=1))
-        k_full = jnp.concatenate([k_half, k_rest], axis=2)  # [n, fh, fw]
         first, second = [p[0] for p in pairs], [p[1] for p in pairs]
         z = stack[:, np.array(first)] + 1j * stack[:, np.array(second)]
         blurred = jnp.fft.ifft2(jnp.fft.fft2(z) * k_full[:, None])
@@ -164,33 +162,53 @@ def _fft_blur(stack, psfs, shape, colours: int | None = None):
     return jnp.concatenate([channel[k] for k in range(ch)], axis=1)[..., :shape[0], :shape[1]]
 
 
-@partial(jax.jit, static_argnames=("classes", "shapes", "soft", "normalize", "fill_before", "fill_downsample",
-                                   "fill_levels"))
-def _composite(acc, image, vergence, layer_vergence, layer_gaps, psfs, starts, valid, *, classes, shapes, soft,
+def _kernel_spectrum(psfs, fh: int, fw: int, *, half: bool):
+    """The DFT on an ``fh × fw`` buffer of each centred ``[n, s, s]`` kernel, its centre moved to the
+    origin (``roll`` by ``−s // 2``): ``[n, fh, fw // 2 + 1]`` (``half``, the real FFT's half) or the
+    full ``[n, fh, fw]``. Pruned: the kernel has only ``s`` non-zero rows, so the transform along
+    the rows runs on those ``s`` rows (wrapped into the width) before they are wrapped into the
+    height for the column transform — the zero rows cost nothing, and the full spectrum is
+    computed directly instead of from the half by Hermitian symmetry."""
+    size, pad = psfs.shape[-1], psfs.shape[-1] // 2
+
+    def wrap(x, length, axis):  # index i of the centred kernel → (i − pad) mod length, zeros between
+        gap = [(0, 0)] * x.ndim
+        gap[axis] = (0, length - size)
+        front, back = jnp.split(x, [pad], axis=axis)
+        return jnp.concatenate([jnp.pad(back, gap), front], axis=axis)
+
+    if size > min(fh, fw):
+        raise ValueError(f"a {size}-pixel PSF does not fit an {fh} x {fw} FFT buffer")
+    rows = wrap(psfs, fw, axis=2)
+    rows = jnp.fft.rfft(rows, axis=2) if half else jnp.fft.fft(rows, axis=2)  # [n, s, fw'] along the width
+    return jnp.fft.fft(wrap(rows, fh, axis=1), axis=1)
+
+
+@partial(jax.jit, static_argnames=("classes", "shapes", "ffts", "soft", "normalize", "fill_before",
+                                   "fill_downsample", "fill_levels"))
+def _composite(acc, image, vergence, layer_vergence, layer_gaps, psfs, starts, valid, *, classes, shapes, ffts, soft,
                normalize, fill_before, fill_downsample, fill_levels):
     """Blur and composite the given layers (far → near) over ``acc`` = (colour [H,W,C], alpha [H,W]).
 
     ``layer_gaps`` [L, 2]: each layer's gaps to its farther and nearer neighbour (D); ``starts`` [L, 2]
-    and ``valid`` [L, 4]: each layer's window (:class:`vrr_jax.crops.LayerCrops`, whose ``classes``
-    and ``shapes`` are static); ``fill_before``: the index of the layer the hidden-background fill
+    and ``valid`` [L, 4]: each layer's window (:class:`vrr_jax.crops.LayerCrops`, whose ``classes``,
+    ``shapes`` and ``ffts`` are static); ``fill_before``: the index of the layer the hidden-background fill
     runs before (None: no fill in this call)."""
     c = image.shape[-1]
-    size = psfs.shape[-1]
     image_c = jnp.moveaxis(image, -1, 0)
 
     # 1. Blur each size class's layers at once on their windows (one batched FFT per class; the
     #    blurred layers do not depend on acc). A window of h × w pixels is read as the corner of its
-    #    FFT buffer, zero past h × w (so the circular convolution cannot wrap around); the frame is
-    #    zero-padded once so every buffer-sized read stays inside it.
-    ffts = {shape: fft_shape(*shape, size) for shape in shapes}
-    extra_h = max((fh - wh for (wh, _), (fh, _) in ffts.items()), default=0)
-    extra_w = max((fw - ww for (_, ww), (_, fw) in ffts.items()), default=0)
+    #    FFT buffer, zero past h × w; the buffer (``ffts``) is long enough that the circular
+    #    convolution cannot wrap onto the output window (vrr_jax.crops); the frame is zero-padded
+    #    once so every buffer-sized read stays inside it.
+    extra_h = max((fh - wh for (wh, _), (fh, _) in zip(shapes, ffts)), default=0)
+    extra_w = max((fw - ww for (_, ww), (_, fw) in zip(shapes, ffts)), default=0)
     image_p = jnp.pad(image_c, ((0, 0), (0, extra_h), (0, extra_w)))
     vergence_p = jnp.pad(vergence, ((0, extra_h), (0, extra_w)))
     blurred = [None] * psfs.shape[0]
-    for members, (wh, ww) in zip(classes, shapes):
+    for members, (wh, ww), (fh, fw) in zip(classes, shapes, ffts):
         idx = np.asarray(members)
-        fh, fw = ffts[(wh, ww)]
         st = starts[idx]
         img_w = jax.vmap(lambda o: jax.lax.dynamic_slice(image_p, (jnp.zeros_like(o[0]), o[0], o[1]), (c, fh, fw)))(st)
         v_w = jax.vmap(lambda o: jax.lax.dynamic_slice(vergence_p, (o[0], o[1]), (fh, fw)))(st)
@@ -341,7 +359,7 @@ def layer_crops(setup: LayerSetup, psf_size: int, settings: RenderSettings) -> L
     support padded by the PSF's reach in ``settings.size_classes`` shared shapes, or the whole frame
     for every layer without ``settings.crop_layers``."""
     if not settings.crop_layers:
-        return full_frame_crops(len(setup.used_layers), setup.frame_hw)
+        return full_frame_crops(len(setup.used_layers), setup.frame_hw, psf_size)
     return plan_crops(setup.support_px, setup.frame_hw, psf_size, settings.size_classes)
 
 
@@ -458,7 +476,7 @@ def _composite_layers(image_j, vergence_j, psfs, setup: LayerSetup, s: RenderSet
         part = crops.restricted(a, b)
         acc = _composite(acc, image_j, vergence_j, jnp.asarray(setup.layer_vergence_D[a:b], dtype),
                          jnp.asarray(gaps[a:b], dtype), psfs[a:b], jnp.asarray(part.starts, jnp.int32),
-                         jnp.asarray(part.valid, jnp.int32), classes=part.classes, shapes=part.shapes,
+                         jnp.asarray(part.valid, jnp.int32), classes=part.classes, shapes=part.shapes, ffts=part.ffts,
                          soft=setup.soft_layers, normalize=s.normalize,
                          fill_before=fill_at - a if fill_at is not None and a <= fill_at < b else None,
                          fill_downsample=s.fill_downsample, fill_levels=fill_levels)
