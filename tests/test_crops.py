@@ -202,12 +202,12 @@ def test_fft_blur_is_the_same_convolution(size, channels, extra, pack, monkeypat
     np.testing.assert_allclose(np.asarray(fft), ref, rtol=1e-5, atol=1e-5)
 
 
-def test_consecutive_layers_of_one_window_shape_composite_in_one_scan():
-    """The far-to-near composite runs as one lax.scan per run of consecutive layers sharing a window
-    shape, cut where the fill runs: every layer exactly once, in order."""
-    from vrr_jax.render import _runs_of_one_shape
+def test_consecutive_layers_of_one_class_composite_in_one_scan():
+    """The far-to-near composite runs as one lax.scan per run of consecutive layers of one size class,
+    cut where the fill runs: every layer exactly once, in order."""
+    from vrr_jax.render import _runs_of_one_class
 
     a, b = (8, 8), (4, 6)
-    assert _runs_of_one_shape([a, a, b, b, b, a], None) == [(0, 2), (2, 5), (5, 6)]
-    assert _runs_of_one_shape([a, a, a], 1) == [(0, 1), (1, 3)]
-    assert _runs_of_one_shape([a], 1) == [(0, 1)]
+    assert _runs_of_one_class([a, a, b, b, b, a], None) == [(0, 2), (2, 5), (5, 6)]
+    assert _runs_of_one_class([a, a, a], 1) == [(0, 1), (1, 3)]
+    assert _runs_of_one_class([a], 1) == [(0, 1)]

@@ -206,7 +206,7 @@ def _composite(acc, image, vergence, layer_vergence, layer_gaps, psfs, starts, v
     extra_w = max((fw - ww for (_, ww), (_, fw) in zip(shapes, ffts)), default=0)
     image_p = jnp.pad(image_c, ((0, 0), (0, extra_h), (0, extra_w)))
     vergence_p = jnp.pad(vergence, ((0, extra_h), (0, extra_w)))
-    blurred = [None] * psfs.shape[0]
+    blurred = []  # each class's blurred layers [n, ch, wh, ww], in its members' order
     for members, (wh, ww), (fh, fw) in zip(classes, shapes, ffts):
         idx = np.asarray(members)
         st = starts[idx]
@@ -220,34 +220,35 @@ def _composite(acc, image, vergence, layer_vergence, layer_gaps, psfs, starts, v
         if normalize:
             channels.append(cumulative[:, None])
         stack = jnp.concatenate(channels, axis=1)  # [n, ch, fh, fw]
-        out = _fft_blur(stack, psfs[idx], (wh, ww), colours=c)
-        for i, k in enumerate(members):
-            blurred[k] = out[i]
+        blurred.append(_fft_blur(stack, psfs[idx], (wh, ww), colours=c))
 
     # 2. Composite far → near on each layer's window (elsewhere the layer leaves acc unchanged);
     #    outside its output window a layer's blur is 0 (and its S there is incomplete): masked.
-    #    A run of consecutive layers of one window shape is one lax.scan (one copy of the step in the
-    #    compiled program, not one per layer: a 24-layer fit's solve compiled in 18 s unrolled).
+    #    A run of consecutive layers of one class is one lax.scan (one copy of the step in the
+    #    compiled program, not one per layer: a 24-layer fit's solve compiled in 18 s unrolled) over a
+    #    slice of that class's blurred layers (consecutive members: no copy into a new stack).
     acc = (jnp.moveaxis(acc[0], -1, 0), acc[1])
-    shape_of = [None] * psfs.shape[0]
-    for members, shape in zip(classes, shapes):
-        for k in members:
-            shape_of[k] = shape
-    for a, b in _runs_of_one_shape(shape_of, fill_before):
+    class_of, place = [None] * psfs.shape[0], [None] * psfs.shape[0]
+    for ci, members in enumerate(classes):
+        for i, k in enumerate(members):
+            class_of[k], place[k] = ci, i
+    for a, b in _runs_of_one_class(class_of, fill_before):
         if a == fill_before:
             acc = _fill(*acc, fill_downsample, fill_levels)
-        step = partial(_composite_window, shape=shape_of[a], c=c, normalize=normalize)
+        ci, first = class_of[a], place[a]
+        step = partial(_composite_window, shape=shapes[ci], c=c, normalize=normalize)
         acc, _ = jax.lax.scan(lambda carry, xs: (step(carry, *xs), None), acc,
-                              (jnp.stack(blurred[a:b]), starts[a:b], valid[a:b]))
+                              (blurred[ci][first:first + b - a], starts[a:b], valid[a:b]))
     return jnp.moveaxis(acc[0], 0, -1), acc[1]
 
 
-def _runs_of_one_shape(shape_of, split_at) -> list[tuple[int, int]]:
-    """``[(a, b), …]``: the layers 0 … L−1 cut into runs of consecutive layers of one window shape,
-    with a cut also before ``split_at`` (where the fill runs; None: nowhere)."""
+def _runs_of_one_class(class_of, split_at) -> list[tuple[int, int]]:
+    """``[(a, b), …]``: the layers 0 … L−1 cut into runs of consecutive layers of one label
+    (``class_of[k]``: layer k's size class), with a cut also before ``split_at`` (where the fill runs;
+    None: nowhere)."""
     runs, a = [], 0
-    for k in range(1, len(shape_of) + 1):
-        if k == len(shape_of) or shape_of[k] != shape_of[a] or k == split_at:
+    for k in range(1, len(class_of) + 1):
+        if k == len(class_of) or class_of[k] != class_of[a] or k == split_at:
             runs.append((a, k))
             a = k
     return runs
