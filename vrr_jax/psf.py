@@ -64,6 +64,7 @@ import dataclasses
 import math
 import warnings
 from functools import partial
+from collections.abc import Callable
 from typing import Literal
 
 import jax
@@ -80,6 +81,7 @@ from .pupil import STILES_CRAWFORD_RHO_PER_MM2, chromatic_defocus_D, stiles_craw
 __all__ = [
     "PSFStack",
     "psf_stack",
+    "dispatch_psf_stack",
     "ospsf",
     "psf_grid_size",
     "max_ray_angle_mrad",
@@ -471,6 +473,18 @@ def psf_stack(eye: Eye, defocus_D: ArrayLike, *, pixel_arcmin: float, key: PRNGK
     Works under ``jax.jit``/``jax.grad`` when ``size`` (and for ``wave`` ``pupil_samples``) are
     given; the warnings that need concrete values are skipped there (the diagnostics are returned).
     """
+    result, report = dispatch_psf_stack(eye, defocus_D, pixel_arcmin=pixel_arcmin, key=key,
+                                        pupil_diameter_mm=pupil_diameter_mm, frame=frame, settings=settings, **changes)
+    report()
+    return result
+
+
+def dispatch_psf_stack(eye: Eye, defocus_D: ArrayLike, *, pixel_arcmin: float, key: PRNGKeyArray | None = None,
+                       pupil_diameter_mm: float | None = None, frame: Literal["pupil", "subject"] = "pupil",
+                       settings: PSFSettings | None = None, **changes) -> tuple[PSFStack, Callable[[], None]]:
+    """:func:`psf_stack` without waiting for it: the stack (its arrays still being computed — JAX
+    dispatches asynchronously) and the call that checks its diagnostics (the warnings, or the error
+    of ``on_clip="raise"``), to be made once the caller has queued the work that uses the PSFs."""
     s = PSFSettings.of(settings, **changes)
     if s.method is AUTO or s.n_rays is AUTO:
         raise ValueError("psf_stack needs a concrete method and n_rays; 'auto' is chosen by vrr_jax.auto "
@@ -498,10 +512,10 @@ def psf_stack(eye: Eye, defocus_D: ArrayLike, *, pixel_arcmin: float, key: PRNGK
         result = _wave_stack(eye, defocus, d_np, pixel_arcmin, s, x_sign, traced)
     else:
         result = _ray_stack(eye, defocus, d_np, pixel_arcmin, s, key, x_sign)
-    if not traced:
-        _report(result, eye, on_clip=s.on_clip, clip_tolerance=s.clip_tolerance, noise_tolerance=s.noise_tolerance,
-                size_chosen=size_chosen)
-    return result
+    if traced:  # the diagnostics are returned, not checked
+        return result, lambda: None
+    return result, partial(_report, result, eye, on_clip=s.on_clip, clip_tolerance=s.clip_tolerance,
+                           noise_tolerance=s.noise_tolerance, size_chosen=size_chosen)
 
 
 def _grid_for(eye: Eye, d_np: np.ndarray, pixel_arcmin: float, s: PSFSettings) -> int:

@@ -44,7 +44,7 @@ from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 from .crops import LayerCrops, fast_fft_size, fft_shape, full_frame_crops, layer_bits, plan_crops, side_code, support_boxes
 from .eye import Eye
 from .layers import LayerPlan, default_spacing_D, plan_layers, pull_push_fill, vergence_D
-from .psf import PSFStack, psf_stack
+from .psf import PSFStack, dispatch_psf_stack, psf_stack
 from .pupil import chromatic_defocus_D
 from .settings import AUTO, MAX_LAYERS, RenderSettings
 from .units import ARCMIN_IN_MRAD, pixel_arcmin
@@ -410,13 +410,18 @@ def render_planned(image: Float[Array, "H W C"], vergence_D: Float[Array, "H W"]
     s = RenderSettings.of(settings, **changes)
     key = jax.random.key(0) if key is None else key
     dtype = jnp.result_type(float)
-    image_j = jnp.asarray(image, dtype)
-    vergence_j = jnp.asarray(vergence_D, dtype)
     psf_args = dict(pixel_arcmin=setup.pixel_arcmin, key=key, pupil_diameter_mm=pupil_diameter_mm, frame="subject")
     lams = s.channel_wavelengths_nm
     if lams is None:
-        stack = psf_stack(eye, setup.defocus_D, settings=s.psf, **psf_args)
-        return _composite_layers(image_j, vergence_j, stack.psfs, setup, s, progress), stack
+        # The PSFs are queued first and checked last: the host converts the image and plans the windows
+        # while they are computed.
+        stack, report = dispatch_psf_stack(eye, setup.defocus_D, settings=s.psf, **psf_args)
+        out = _composite_layers(jnp.asarray(image, dtype), jnp.asarray(vergence_D, dtype), stack.psfs, setup, s,
+                                progress)
+        report()
+        return out, stack
+    image_j = jnp.asarray(image, dtype)
+    vergence_j = jnp.asarray(vergence_D, dtype)
     if len(lams) != image.shape[-1]:
         raise ValueError(f"channel_wavelengths_nm has {len(lams)} wavelengths for an image of {image.shape[-1]} "
                          f"channels: give one per channel")
