@@ -123,6 +123,37 @@ def test_empty_layers_are_skipped_and_chunking_changes_nothing(small_room):
     np.testing.assert_allclose(np.asarray(chunked), np.asarray(out), atol=1e-6)
 
 
+def test_psfs_queued_before_the_plan_change_nothing(small_room):
+    """render_layers queues the PSFs before planning the windows when a pixel sample already uses every
+    layer (a ramp), and not when it does not (three planes leave layers empty); either way its image
+    and PSFs are render_planned's on plan_render's setup. The sample never claims a layer it misses."""
+    from vrr_jax.render import _every_layer_used, plan_render, render_planned
+    from vrr_jax.layers import plan_layers, vergence_D
+
+    h, w = 24, 40
+    rng = np.random.default_rng(2)
+    ramp = (rng.uniform(0.1, 1.0, (h, w, 3)), np.broadcast_to(1.0 / np.linspace(0.5, 2.0, w)[None, :], (h, w)).copy())
+    kw = dict(n_rays=20_000, noise_tolerance=1.0, on_clip="ignore", exact_depths=False, layer_spacing_D=0.25)
+    settings = vrr.RenderSettings().replace_flat(**kw)
+    for (img, depth), queued, fov in ((ramp, True, 2.0), (small_room.flatten(), False, small_room.fov_deg)):
+        v = vergence_D(depth)
+        plan = plan_layers(v, spacing_D=0.25, max_layers=settings.max_layers, exact_depths=False)
+        assert _every_layer_used(plan, v, True) is queued
+        out, info = render_layers(img, depth, FREE, fov_deg=fov, focus_m=1.0, key=KEY, settings=settings)
+        setup = plan_render(depth, fov_deg=fov, width_px=img.shape[1], pupil_diameter_mm=FREE.pupil_diameter_mm,
+                            focus_m=1.0, settings=settings)
+        ref, stack = render_planned(img, v, FREE, setup, settings=settings, key=KEY)
+        np.testing.assert_array_equal(np.asarray(info.psfs.psfs), np.asarray(stack.psfs))
+        np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-6)
+    # one pixel alone uses the far layer: the sample (every 2nd pixel here) misses it
+    v = np.full((64, 64), 1.0)
+    v[10:20, 10:20] = 0.5
+    v[1, 1] = 0.0
+    plan = plan_layers(v, spacing_D=0.5, exact_depths=False)
+    assert plan.n_layers == 3 and not _every_layer_used(plan, v, True, samples=32 * 32)
+    assert _every_layer_used(plan, v, True, samples=64 * 64)
+
+
 def test_a_stack_of_planes_gets_one_layer_per_plane_and_matches_the_reference_better(small_room):
     """Three planes at 0.4 / 1 / 2.5 m span 2.1 D: the uniform grid (24 layers at 0.091 D) puts the
     1 m plane between two layers and blurs it with a mix of PSFs ±0.05 D off its own."""

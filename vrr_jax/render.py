@@ -376,6 +376,11 @@ def plan_render(depth_m: ArrayLike, *, fov_deg: float, width_px: int, pupil_diam
 def _plan_vergence(vergence: np.ndarray, fov_deg: float, width_px: int, pupil_diameter_mm: float, focus_m: float,
                    s: RenderSettings) -> LayerSetup:
     """:func:`plan_render` of a checked vergence map (D)."""
+    return _setup_on_grid(_layer_grid(vergence, pupil_diameter_mm, focus_m, s), vergence, fov_deg, width_px, focus_m, s)
+
+
+def _layer_grid(vergence: np.ndarray, pupil_diameter_mm: float, focus_m: float, s: RenderSettings) -> LayerPlan:
+    """The layer grid of :func:`plan_render` (its arguments checked)."""
     if s.layer_spacing_D is AUTO:
         raise ValueError("plan_render needs a concrete layer_spacing_D; 'auto' is chosen by render / render_layers")
     if not (pupil_diameter_mm > 0 and math.isfinite(pupil_diameter_mm)):
@@ -383,14 +388,32 @@ def _plan_vergence(vergence: np.ndarray, fov_deg: float, width_px: int, pupil_di
     if not (focus_m > 0):  # inf (optical infinity) is allowed; 0, negative and NaN are not distances
         raise ValueError(f"focus_m must be a positive distance in metres (inf for optical infinity), got {focus_m}")
     spacing = default_spacing_D(pupil_diameter_mm) if s.layer_spacing_D is None else s.layer_spacing_D
-    plan = plan_layers(vergence, spacing_D=spacing, max_layers=s.max_layers, exact_depths=s.exact_depths)
-    # Which layers does any pixel touch (weight above float32 rounding), and where (their boxes)?
+    return plan_layers(vergence, spacing_D=spacing, max_layers=s.max_layers, exact_depths=s.exact_depths)
+
+
+def _used_code(t: np.ndarray, soft: bool) -> np.ndarray:
+    """Which of its two layers a pixel uses (:func:`vrr_jax.crops.side_code`), from the nearer one's
+    weight ``t``: a weight above float32 rounding (soft layers), or the nearest layer (hard)."""
+    return side_code(t < 1 - 1e-6, t > 1e-6) if soft else side_code(t < 0.5, t >= 0.5)
+
+
+def _used_layers(plan: LayerPlan, vergence: np.ndarray, soft: bool) -> np.ndarray:
+    """The layers some pixel of ``vergence`` uses (:func:`_used_code`), and the pixels' weights."""
     lo, hi, t = plan.weights(vergence, True)
-    if s.soft_layers:
-        code = side_code(t < 1 - 1e-6, t > 1e-6)
-    else:  # the nearest layer (LayerPlan.weights' hard rule)
-        code = side_code(t < 0.5, t >= 0.5)
-    used = np.flatnonzero(layer_bits(lo, code, plan.n_layers)[0].any(axis=1))
+    return np.flatnonzero(layer_bits(lo, _used_code(t, soft), plan.n_layers)[0].any(axis=1)), (lo, hi, t)
+
+
+def _every_layer_used(plan: LayerPlan, vergence: np.ndarray, soft: bool, samples: int = 1 << 15) -> bool:
+    """True when a strided sample of about ``samples`` pixels already uses every layer of ``plan`` — so
+    the whole map does (the rule is per pixel) and the PSFs can be queued before the full plan."""
+    step = max(1, int(math.sqrt(vergence.size / samples)))
+    return len(_used_layers(plan, vergence[::step, ::step], soft)[0]) == plan.n_layers
+
+
+def _setup_on_grid(plan: LayerPlan, vergence: np.ndarray, fov_deg: float, width_px: int, focus_m: float,
+                   s: RenderSettings) -> LayerSetup:
+    """The :class:`LayerSetup` of a layer grid: which layers any pixel uses, and where (their boxes)."""
+    used, (lo, hi, t) = _used_layers(plan, vergence, s.soft_layers)
     layer_v = plan.vergence_D[used]
     boxes = support_boxes(lo, hi, t, plan.n_layers, s.soft_layers)[used]
     return LayerSetup(plan, used, layer_v, 1.0 / focus_m - layer_v, pixel_arcmin(fov_deg, width_px), s.soft_layers,
@@ -408,14 +431,21 @@ def render_planned(image: Float[Array, "H W C"], vergence_D: Float[Array, "H W"]
     diffracts at the channel's wavelength); the PSF stack returned is then the channel nearest the
     eye's measurement wavelength."""
     s = RenderSettings.of(settings, **changes)
-    key = jax.random.key(0) if key is None else key
+    return _render_planned(image, vergence_D, eye, setup, s, jax.random.key(0) if key is None else key,
+                           pupil_diameter_mm, progress)
+
+
+def _render_planned(image, vergence_D, eye: Eye, setup: LayerSetup, s: RenderSettings, key: PRNGKeyArray,
+                    pupil_diameter_mm: float | None, progress: bool, queued=None):
+    """:func:`render_planned` with its settings resolved; ``queued``: the ``(stack, report)`` of
+    :func:`vrr_jax.psf.dispatch_psf_stack` for ``setup.defocus_D``, already queued (or None)."""
     dtype = jnp.result_type(float)
     psf_args = dict(pixel_arcmin=setup.pixel_arcmin, key=key, pupil_diameter_mm=pupil_diameter_mm, frame="subject")
     lams = s.channel_wavelengths_nm
     if lams is None:
         # The PSFs are queued first and checked last: the host converts the image and plans the windows
         # while they are computed.
-        stack, report = dispatch_psf_stack(eye, setup.defocus_D, settings=s.psf, **psf_args)
+        stack, report = queued or dispatch_psf_stack(eye, setup.defocus_D, settings=s.psf, **psf_args)
         out = _composite_layers(jnp.asarray(image, dtype), jnp.asarray(vergence_D, dtype), stack.psfs, setup, s,
                                 progress)
         report()
@@ -506,9 +536,16 @@ def render_layers(image: ArrayLike, depth_m: ArrayLike, eye: Eye, *, fov_deg: fl
                                key=key)
         s = auto.settings
     vergence = vergence_D(depth_m)
-    setup = _plan_vergence(vergence, fov_deg, img.shape[1], pupil, focus_m, s)
-    out, stack = render_planned(img, vergence, eye, setup, settings=s, key=key,
-                                pupil_diameter_mm=pupil_diameter_mm, progress=progress)
+    key = jax.random.key(0) if key is None else key
+    plan = _layer_grid(vergence, pupil, focus_m, s)
+    queued = None
+    if s.channel_wavelengths_nm is None and _every_layer_used(plan, vergence, s.soft_layers):
+        # Every layer is used: their PSFs are queued now, and computed while the host plans the windows.
+        queued = dispatch_psf_stack(eye, 1.0 / focus_m - plan.vergence_D, settings=s.psf, key=key, frame="subject",
+                                    pixel_arcmin=pixel_arcmin(fov_deg, img.shape[1]),
+                                    pupil_diameter_mm=pupil_diameter_mm)
+    setup = _setup_on_grid(plan, vergence, fov_deg, img.shape[1], focus_m, s)
+    out, stack = _render_planned(img, vergence, eye, setup, s, key, pupil_diameter_mm, progress, queued)
     return out, RenderInfo(setup.plan, setup.used_layers, setup.defocus_D, setup.pixel_arcmin, stack, auto, s)
 
 
