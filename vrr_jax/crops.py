@@ -26,7 +26,7 @@ Where ``R_k`` is clipped by a frame edge, the reads past that edge must see zero
 has only ``r`` pixels past the data: ``N ≥ L + r`` (one margin serves both edges, the wrap joining
 them). So a window's length is ``n`` (inside the frame) or ``n − r`` (at an edge) for a ladder
 length ``n``, at most the frame, and a class's buffer is the 2·3·5-smooth length of ``L``, or of
-``L + r`` when any member is at an edge on that axis — the full frame's rule,
+``L + r`` when any member is at an edge on that axis, and at least the kernel — the full frame's rule,
 :func:`fft_shape`, for layers at the frame's edges. The window origin is placed inside the frame
 (``min(R_k start, frame − h)``), so it always contains ``R_k``.
 """
@@ -174,10 +174,10 @@ def _class_length(extent: int, frame: int, margin: int, ladder: np.ndarray) -> i
     return int(min(frame, fits[0] - margin)) if fits.size else int(frame)
 
 
-def _buffer_length(window: int, at_edge: bool, pad: int) -> int:
-    """The FFT length of a class's window on one axis: ``window`` (+ ``pad`` when a member's input
-    window is clipped by a frame edge), 2·3·5-smooth (module docstring)."""
-    return fast_fft_size(window + (pad if at_edge else 0))
+def _buffer_length(window: int, at_edge: bool, psf_size: int) -> int:
+    """The FFT length of a class's window on one axis: ``window`` (+ the PSF radius when a member's
+    input window is clipped by a frame edge), at least the kernel, 2·3·5-smooth (module docstring)."""
+    return fast_fft_size(max(window + (psf_size // 2 if at_edge else 0), psf_size))
 
 
 def plan_crops(boxes: np.ndarray, frame_hw: tuple[int, int], psf_size: int, max_classes: int = 4) -> LayerCrops:
@@ -204,7 +204,7 @@ def plan_crops(boxes: np.ndarray, frame_hw: tuple[int, int], psf_size: int, max_
     classes = [(shape, edges, members) for (shape, edges), members in groups.items()]
 
     def buffer(shape, edges):
-        return _buffer_length(shape[0], edges[0], pad), _buffer_length(shape[1], edges[1], pad)
+        return _buffer_length(shape[0], edges[0], psf_size), _buffer_length(shape[1], edges[1], psf_size)
 
     def cost(shape, edges, count):
         fh, fw = buffer(shape, edges)
