@@ -187,13 +187,17 @@ def blur_crossover(sizes=(3, 5, 7, 9, 11, 13, 15), shape=(720, 1280), n_layers=1
     return out
 
 
-def best_of(fn, repeats=3):
+def best_of(fn, repeats=3, times=None):
+    """The fastest of ``repeats`` calls of ``fn`` after a warm-up call (the wall times appended to ``times``)."""
     fn()
     best = np.inf
     for _ in range(repeats):
         t = time.perf_counter()
         jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t)
+        elapsed = time.perf_counter() - t
+        best = min(best, elapsed)
+        if times is not None:
+            times.append(elapsed)
     return best
 
 
@@ -285,7 +289,12 @@ def main():
         for name, options in variants.items():
             fn = lambda: render_layers(image, depth, eye, fov_deg=FOV_DEG, focus_m=FOCUS_M,  # noqa: E731
                                        settings=base.replace(**options))[0]
-            results[f"{scene}: vrr_jax {name} s"] = best_of(fn)
+            if name == "all occlusion fixes":  # the headline: best and median of 9 (this machine scatters ±15%)
+                times = []
+                results[f"{scene}: vrr_jax {name} s"] = best_of(fn, 9, times)
+                results[f"{scene}: vrr_jax {name}, median of 9 s"] = float(np.median(times))
+            else:
+                results[f"{scene}: vrr_jax {name} s"] = best_of(fn)
             print(scene, name, results[f"{scene}: vrr_jax {name} s"])
         out, info = render_layers(image, depth, eye, fov_deg=FOV_DEG, focus_m=FOCUS_M, settings=base)
         crops = layer_crops(plan_render(depth, fov_deg=FOV_DEG, width_px=1280, pupil_diameter_mm=eye.pupil_diameter_mm,
