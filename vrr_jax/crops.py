@@ -194,35 +194,37 @@ def plan_crops(boxes: np.ndarray, frame_hw: tuple[int, int], psf_size: int, max_
     c0 = np.maximum(boxes[:, 2] - 2 * pad, 0)
     c1 = np.minimum(boxes[:, 3] + 2 * pad, w)
     edge_h, edge_w = (r0 == 0) | (r1 == h), (c0 == 0) | (c1 == w)  # the input window clipped by the frame
-    # a class: (window (h, w), any member at an edge (rows, columns)) -> its members
-    groups: dict[tuple[tuple[int, int], tuple[bool, bool]], list[int]] = {}
+    extent = np.stack([np.maximum(r1 - r0, 1), np.maximum(c1 - c0, 1)], axis=1)
+
+    def window(need, edges):  # the class window holding inputs of ``need`` (rows, cols) pixels
+        return (_class_length(int(need[0]), h, pad if edges[0] else 0, ladder_h),
+                _class_length(int(need[1]), w, pad if edges[1] else 0, ladder_w))
+
+    def cost(need, edges, count):
+        sh, sw = window(need, edges)
+        return count * _buffer_length(sh, edges[0], psf_size) * _buffer_length(sw, edges[1], psf_size)
+
+    # a class: (the largest input extent of its members, any member at an edge (rows, columns)), members;
+    # layers whose windows would coincide start in one class
+    groups: dict[tuple, list[int]] = {}
     for k in range(n):
-        eh, ew = bool(edge_h[k]), bool(edge_w[k])
-        shape = (_class_length(max(int(r1[k] - r0[k]), 1), h, pad if eh else 0, ladder_h),
-                 _class_length(max(int(c1[k] - c0[k]), 1), w, pad if ew else 0, ladder_w))
-        groups.setdefault((shape, (eh, ew)), []).append(k)
-    classes = [(shape, edges, members) for (shape, edges), members in groups.items()]
-
-    def buffer(shape, edges):
-        return _buffer_length(shape[0], edges[0], psf_size), _buffer_length(shape[1], edges[1], psf_size)
-
-    def cost(shape, edges, count):
-        fh, fw = buffer(shape, edges)
-        return count * fh * fw
-
+        edges = (bool(edge_h[k]), bool(edge_w[k]))
+        groups.setdefault((window(extent[k], edges), edges), []).append(k)
+    classes = [(tuple(extent[m].max(axis=0)), edges, m) for (_, edges), m in groups.items()]
     while len(classes) > max_classes:  # merge the pair whose union adds the least FFT area
         best = None
         for i in range(len(classes)):
             for j in range(i + 1, len(classes)):
-                (si, ei, mi), (sj, ej, mj) = classes[i], classes[j]
-                merged = (max(si[0], sj[0]), max(si[1], sj[1]))
+                (ni, ei, mi), (nj, ej, mj) = classes[i], classes[j]
+                need = (max(ni[0], nj[0]), max(ni[1], nj[1]))
                 edges = (ei[0] or ej[0], ei[1] or ej[1])
-                extra = cost(merged, edges, len(mi) + len(mj)) - cost(si, ei, len(mi)) - cost(sj, ej, len(mj))
+                extra = cost(need, edges, len(mi) + len(mj)) - cost(ni, ei, len(mi)) - cost(nj, ej, len(mj))
                 if best is None or extra < best[0]:
-                    best = (extra, i, j, merged, edges)
-        _, i, j, merged, edges = best
+                    best = (extra, i, j, need, edges)
+        _, i, j, need, edges = best
         members = sorted(classes[i][2] + classes[j][2])
-        classes = [c for t, c in enumerate(classes) if t not in (i, j)] + [(merged, edges, members)]
+        classes = [c for t, c in enumerate(classes) if t not in (i, j)] + [(need, edges, members)]
+    classes = [(window(need, edges), edges, members) for need, edges, members in classes]
     starts = np.zeros((n, 2), np.int64)
     valid = np.zeros((n, 4), np.int64)
     for (sh, sw), _, members in classes:
@@ -234,4 +236,5 @@ def plan_crops(boxes: np.ndarray, frame_hw: tuple[int, int], psf_size: int, max_
                                                    max(boxes[k, 2] - pad, 0) - x0, min(boxes[k, 3] + pad, w) - x0)
     classes.sort(key=lambda c: c[2][0])
     return LayerCrops(starts, valid, tuple(tuple(m) for _, _, m in classes), tuple(s for s, _, _ in classes),
-                      tuple(buffer(s, e) for s, e, _ in classes))
+                      tuple((_buffer_length(sh, e[0], psf_size), _buffer_length(sw, e[1], psf_size))
+                            for (sh, sw), e, _ in classes))
