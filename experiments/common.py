@@ -40,6 +40,21 @@ def best_time(fn, *, repeats: int = 5) -> float:
     return best
 
 
+def best_times_interleaved(fns: list, *, rounds: int = 7) -> list[float]:
+    """Best wall time (s) of each of ``fns`` over ``rounds`` round-robin passes (one call of each per
+    pass, after a warm-up call of each): a slow spell of the machine then costs every candidate alike,
+    not the few that happened to run in it."""
+    for fn in fns:
+        jax.block_until_ready(fn())
+    best = [float("inf")] * len(fns)
+    for _ in range(rounds):
+        for i, fn in enumerate(fns):
+            t = time.perf_counter()
+            jax.block_until_ready(fn())
+            best[i] = min(best[i], time.perf_counter() - t)
+    return best
+
+
 def write_csv(path: Path, rows: list[dict]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="") as fh:

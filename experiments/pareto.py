@@ -41,7 +41,7 @@ from vrr_jax.render import render_layers
 from vrr_jax.scenes import room
 from vrr_jax.zernike import n_modes
 
-from common import RESULTS, best_time, machine, markdown_table, write_csv
+from common import RESULTS, best_time, best_times_interleaved, machine, markdown_table, write_csv
 
 KEY = jax.random.key(0)
 POPULATION = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "thibos2002" / "thibos2002_pupil6mm.json"
@@ -104,18 +104,18 @@ def render_stage(x64: bool, reference=None):
     precision = "float64" if x64 else "float32"
     rows = []
 
+    runs = []
+
     def measure(label, kind, **opts):
-        run = lambda: render_layers(image, depth, eye, **opts, **base)[0]  # noqa: E731
-        seconds = best_time(run, repeats=3)
+        runs.append(lambda: render_layers(image, depth, eye, **opts, **base)[0])  # timed below, all together
         out, info = render_layers(image, depth, eye, **opts, **base)
         err = float(np.sqrt(np.mean((np.asarray(out, np.float64) - reference) ** 2)) / contrast)
         row = dict(stage="render", kind=kind, precision=precision, setting=label, n_rays=info.psfs.n_rays,
-                   layer_spacing_D=float(info.plan.spacing_D), layers=len(info.used_layers), seconds=seconds,
+                   layer_spacing_D=float(info.plan.spacing_D), layers=len(info.used_layers), seconds=None,
                    error=err)
         if info.auto is not None:
             row["predicted_error"] = info.auto.predicted_error["total"]
         rows.append(row)
-        print(row)
 
     spacings = (0.5, 1, 2, 4, 8) if not x64 else (1,)
     rays = (10_000, 100_000, 1_000_000) if not x64 else (100_000,)
@@ -126,6 +126,10 @@ def render_stage(x64: bool, reference=None):
         for tol in (0.02, 0.01, 0.005, 0.002):
             measure(f"auto tol={tol}", "auto", psf_method="histogram", n_rays="auto", layer_spacing_D="auto",
                     tolerance=tol)
+    # this machine scatters ±15%: each setting's best of 7 round-robin passes over all of them
+    for row, seconds in zip(rows, best_times_interleaved(runs, rounds=7)):
+        row["seconds"] = seconds
+        print(row)
     return rows, reference
 
 

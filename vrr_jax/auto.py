@@ -150,7 +150,8 @@ def choose_settings(eye: Eye, depth_m, *, fov_deg: float, width_px: int, focus_m
     luminance = None
     if image is not None:
         img = np.asarray(image, np.float64)
-        luminance = img.mean(axis=-1) if img.ndim == 3 else img
+        if settings.psf.method is AUTO:  # the diffraction estimate convolves the luminance
+            luminance = img.mean(axis=-1) if img.ndim == 3 else img
         contrast = float(img.max() - img.min())
     c = max(float(contrast), 1e-12)
     stage = _Stage(eye, vergence_D(depth_m), units.pixel_arcmin(fov_deg, width_px), c,
