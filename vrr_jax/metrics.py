@@ -31,7 +31,7 @@ downward). Spatial frequency is in cycles/degree: DFT bin ``k`` of an ``n``-pixe
   in the form the Indiana group's code carries it — ``log10 N(f)`` a fifth-order polynomial in ``f``
   (c/deg), tabulated 0–64 c/deg and 0 beyond (:data:`CAMPBELL_GREEN_LOG10_POLY`, from the Fourier Optics
   Calculator of Thibos (2004) as adapted in the Visual Optics simulator of Jaskulski, University of
-  Murcia 2015, public MATLAB): band-pass, 73 at 0, a peak of 210 at 8.5 c/deg, 1 (100% threshold
+  Murcia 2015, public MATLAB): band-pass, 73 at 0, a peak of 211 at 8.7 c/deg, 1 (100% threshold
   contrast, the fringe resolution limit) at 64 c/deg (tested). Only its shape matters: the ratios do
   not depend on its scale. :meth:`NeuralCSF.mannos_sakrison`, the closed-form CSF of Mannos &
   Sakrison (1974, IEEE Trans. Inf. Theory 20:525), ``2.6 (0.0192 + 0.114 f) exp(−(0.114 f)^1.1)``
