@@ -147,12 +147,12 @@ def _fft_blur(stack, psfs, shape, colours: int | None = None):
         return jnp.fft.irfft2(jnp.fft.rfft2(stack) * k_half[:, None], s=(fh, fw))[..., :shape[0], :shape[1]]
     pairs, singles = _channel_pairs(ch, ch if colours is None else colours)
     channel = {}  # channel index -> its blurred buffer [n, 1, fh, fw]
-    k_full = _kernel_spectrum(psfs, fh, fw, half=not pairs)
-    k_half = k_full[:, :, :fw // 2 + 1]
+    spectrum = _kernel_spectrum(psfs, fh, fw, half=not pairs)  # the full one where channels pair
+    k_half = spectrum[:, :, :fw // 2 + 1]
     if pairs:
         first, second = [p[0] for p in pairs], [p[1] for p in pairs]
         z = stack[:, np.array(first)] + 1j * stack[:, np.array(second)]
-        blurred = jnp.fft.ifft2(jnp.fft.fft2(z) * k_full[:, None])
+        blurred = jnp.fft.ifft2(jnp.fft.fft2(z) * spectrum[:, None])
         for i, (a, b) in enumerate(pairs):
             channel[a], channel[b] = blurred.real[:, i:i + 1], blurred.imag[:, i:i + 1]
     if singles:
@@ -397,7 +397,7 @@ def _used_code(t: np.ndarray, soft: bool) -> np.ndarray:
     return side_code(t < 1 - 1e-6, t > 1e-6) if soft else side_code(t < 0.5, t >= 0.5)
 
 
-def _used_layers(plan: LayerPlan, vergence: np.ndarray, soft: bool) -> np.ndarray:
+def _used_layers(plan: LayerPlan, vergence: np.ndarray, soft: bool) -> tuple[np.ndarray, tuple]:
     """The layers some pixel of ``vergence`` uses (:func:`_used_code`), and the pixels' weights."""
     lo, hi, t = plan.weights(vergence, True)
     return np.flatnonzero(layer_bits(lo, _used_code(t, soft), plan.n_layers)[0].any(axis=1)), (lo, hi, t)
