@@ -198,28 +198,22 @@ def _composite(acc, image, vergence, layer_vergence, layer_gaps, psfs, starts, v
     image_c = jnp.moveaxis(image, -1, 0)
 
     # 1. Blur each size class's layers at once on their windows (one batched FFT per class; the
-    #    blurred layers do not depend on acc). A window of h × w pixels is read as the corner of its
-    #    FFT buffer, zero past h × w; the buffer (``ffts``) is long enough that the circular
-    #    convolution cannot wrap onto the output window (vrr_jax.crops); the frame is zero-padded
-    #    once so every buffer-sized read stays inside it.
-    extra_h = max((fh - wh for (wh, _), (fh, _) in zip(shapes, ffts)), default=0)
-    extra_w = max((fw - ww for (_, ww), (_, fw) in zip(shapes, ffts)), default=0)
-    image_p = jnp.pad(image_c, ((0, 0), (0, extra_h), (0, extra_w)))
-    vergence_p = jnp.pad(vergence, ((0, extra_h), (0, extra_w)))
+    #    blurred layers do not depend on acc). A window of h × w pixels (inside the frame) is the
+    #    corner of its FFT buffer, zero past h × w; the buffer (``ffts``) is long enough that the
+    #    circular convolution cannot wrap onto the output window (vrr_jax.crops).
     blurred = []  # each class's blurred layers [n, ch, wh, ww], in its members' order
     for members, (wh, ww), (fh, fw) in zip(classes, shapes, ffts):
         idx = np.asarray(members)
         st = starts[idx]
-        img_w = jax.vmap(lambda o: jax.lax.dynamic_slice(image_p, (jnp.zeros_like(o[0]), o[0], o[1]), (c, fh, fw)))(st)
-        v_w = jax.vmap(lambda o: jax.lax.dynamic_slice(vergence_p, (o[0], o[1]), (fh, fw)))(st)
+        img_w = jax.vmap(lambda o: jax.lax.dynamic_slice(image_c, (jnp.zeros_like(o[0]), o[0], o[1]), (c, wh, ww)))(st)
+        v_w = jax.vmap(lambda o: jax.lax.dynamic_slice(vergence, (o[0], o[1]), (wh, ww)))(st)
         alpha, cumulative = jax.vmap(lambda v, v_k, g: _layer_masks(v, v_k, g[0], g[1], soft))(
             v_w, layer_vergence[idx], layer_gaps[idx])
-        in_window = ((jnp.arange(fh) < wh)[:, None] & (jnp.arange(fw) < ww)[None, :]).astype(alpha.dtype)
-        alpha, cumulative = alpha * in_window, cumulative * in_window
         channels = [alpha[:, None] * img_w, alpha[:, None]]
         if normalize:
             channels.append(cumulative[:, None])
-        stack = jnp.concatenate(channels, axis=1)  # [n, ch, fh, fw]
+        stack = jnp.concatenate(channels, axis=1)  # [n, ch, wh, ww], zero-padded to the buffer [n, ch, fh, fw]
+        stack = jnp.pad(stack, ((0, 0), (0, 0), (0, fh - wh), (0, fw - ww)))
         blurred.append(_fft_blur(stack, psfs[idx], (wh, ww), colours=c))
 
     # 2. Composite far → near on each layer's window (elsewhere the layer leaves acc unchanged);
