@@ -51,15 +51,23 @@ def _count(minimum: int):
 
 
 def _check_output(path: str, suffixes: tuple[str, ...], flag: str = "-o") -> Path:
-    """An output path we can write: a known suffix and an existing folder (checked before any work)."""
+    """An output path with a known suffix (its folder and the other checks: :func:`_check_outputs`)."""
     p = Path(path)
     if p.suffix.lower() not in suffixes:
         raise UsageError(f"{flag} {path}: expected a file ending in {' / '.join(suffixes)}")
-    if not p.parent.is_dir():
-        raise UsageError(f"{flag} {path}: folder {str(p.parent)!r} does not exist")
-    if p.is_dir():
-        raise UsageError(f"{flag} {path}: is a folder")
     return p
+
+
+def _check_outputs(outputs: dict[str, str | Path], inputs: dict[str, str | Path | None] | None = None) -> None:
+    """Every file a command will write — its main output and the side outputs named after it — checked
+    before any work (:func:`vrr_jax.safe_files.check_output_paths`): an existing folder that takes a
+    new file, not a folder, no two outputs alike, no output that is an input."""
+    from .safe_files import check_output_paths
+
+    try:
+        check_output_paths(outputs, inputs)
+    except (OSError, ValueError) as err:
+        raise UsageError(str(err)) from None
 
 
 def _load_eye(spec: str):
@@ -96,7 +104,8 @@ def _cmd_fit_slopes(args) -> int:
     from .shack_hartmann import slopes_from_spots
     from .slope_fit import fit_slopes
 
-    _check_output(args.output, (".json",))
+    _check_outputs({"-o": _check_output(args.output, (".json",))},
+                   {"slopes": args.slopes, "--spots": args.spots, "--reference": args.reference})
     if args.spots:
         missing = [n for n in ("reference", "pixel_size_um", "lenslet_pitch_mm", "focal_length_mm") if getattr(args, n) is None]
         if missing:
@@ -143,8 +152,9 @@ def _cmd_simulate_spots(args) -> int:
     from . import io
     from .shack_hartmann import LensletArray, flat_reference, simulate_spots
 
-    _check_output(args.output, (".npy", ".png", ".tif", ".tiff"))
-    _check_output(args.reference, (".npy", ".png", ".tif", ".tiff"), "--reference")
+    _check_outputs({"-o": _check_output(args.output, (".npy", ".png", ".tif", ".tiff")),
+                    "--reference": _check_output(args.reference, (".npy", ".png", ".tif", ".tiff"), "--reference")},
+                   {"--eye": args.eye if Path(args.eye).is_file() else None})
     eye = _load_eye(args.eye)
     lenslets = LensletArray(args.lenslet_pitch_mm, args.focal_length_mm, args.pixel_size_um, args.sensor_pixels)
     key = jax.random.key(args.seed) if args.photons_per_spot > 0 else None
@@ -161,7 +171,7 @@ def _cmd_scene(args) -> int:
     from . import io
     from .scenes import load_scene
 
-    _check_output(args.output, (".exr",))
+    _check_outputs({"-o": _check_output(args.output, (".exr",))})
     image, depth, fov = load_scene(args.name)
     io.write_exr(args.output, image, depth)
     print(f"wrote {args.output}: {image.shape[1]}x{image.shape[0]} px, linear RGB + Z (m), "
@@ -174,7 +184,8 @@ def _cmd_simulate_slopes(args) -> int:
     from .shack_hartmann import LensletArray
     from .zernike import slopes_mrad
 
-    _check_output(args.output, (".csv",))
+    _check_outputs({"-o": _check_output(args.output, (".csv",))},
+                   {"--eye": args.eye if Path(args.eye).is_file() else None})
     eye = _load_eye(args.eye)
     pupil = args.pupil_diameter_mm or eye.pupil_diameter_mm
     eye = eye.with_pupil(pupil)
@@ -245,7 +256,10 @@ def _cmd_render(args) -> int:
     from .render import render_layers
     from .settings import RenderSettings
 
-    _check_output(args.output, (".png", ".tif", ".tiff", ".exr"))
+    output = _check_output(args.output, (".png", ".tif", ".tiff", ".exr"))
+    record = output.with_suffix(".render.json")  # what made the image: settings, eye, geometry
+    _check_outputs({"-o": output, "-o (its record)": record},
+                   {"--image": args.image, "--depth": args.depth, "--eye": args.eye if Path(args.eye).is_file() else None})
     settings = _settings_from_flags(RenderSettings, args, RENDER_FLAGS)
     eye = _load_eye(args.eye)
     if args.spectacles:
@@ -268,7 +282,6 @@ def _cmd_render(args) -> int:
         io.write_exr(args.output, out, depth)
     else:
         io.write_png(args.output, out)
-    record = Path(args.output).with_suffix(".render.json")  # what made the image: settings, eye, geometry
     io.write_json(record, {"image": Path(args.output).name, "settings": info.settings.to_dict(),
                            "eye": eye.to_dict(), "fov_deg": args.fov_deg,
                            "focus_m": "inf" if math.isinf(focus_m) else focus_m,
@@ -288,11 +301,14 @@ def _cmd_fit_image(args) -> int:
     from .inverse import fit_image
     from .settings import FitSettings
 
-    _check_output(args.output, (".json",))
-    for flag, value in (("--sharp", args.sharp), ("--depth", args.depth), ("--observed", args.observed),
-                        ("--weights", args.weights)):
+    output = _check_output(args.output, (".json",))
+    residual_png = output.with_name(output.stem + "_residual.png")
+    given = {"--sharp": args.sharp, "--depth": args.depth, "--observed": args.observed, "--weights": args.weights}
+    for flag, value in given.items():
         if value is not None and not Path(value).is_file():
             raise UsageError(f"{flag} {value}: no such file")
+    _check_outputs({"-o": output, "-o (its data)": output.with_name(output.stem + ".data.npz"),
+                    "-o (its residual chart)": residual_png}, given)
     settings = _settings_from_flags(FitSettings, args, FIT_FLAGS)
     sharp, depth = io.read_rgbd(args.sharp, args.depth)
     observed = io.read_image(args.observed)
@@ -308,7 +324,6 @@ def _cmd_fit_image(args) -> int:
                     weights=weights, start_um=start, progress=not args.quiet)
     from .charts import residual_chart
 
-    residual_png = Path(args.output).with_name(Path(args.output).stem + "_residual.png")
     residual_chart(residual_png, fit.residual, fit.noise_sigma)
     inputs = {k: None if v is None else str(Path(v).resolve()) for k, v in
               (("sharp", args.sharp), ("depth", args.depth), ("observed", args.observed), ("weights", args.weights))}
@@ -331,9 +346,15 @@ def _cmd_sample(args) -> int:
 
     from . import io
     from .inverse import ImageFit
-    from .posterior import corner_plot, population_prior, sample_posterior, sandwich_adjusted
+    from .posterior import claim_chain, corner_plot, population_prior, sample_posterior, sandwich_adjusted
 
     out_path = _check_output(args.output, (".h5", ".hdf5"))
+    stem = out_path.with_suffix("")
+    corner_png, summary_json = Path(f"{stem}_corner.png"), Path(f"{stem}_summary.json")
+    fit_path = Path(args.fit)
+    data_path = fit_path.with_name(fit_path.stem + ".data.npz")
+    _check_outputs({"-o": out_path, "-o (its corner plot)": corner_png, "-o (its summary)": summary_json},
+                   {"fit": fit_path, "fit (its data)": data_path, "--prior": args.prior})
     if args.resume and args.overwrite:
         raise UsageError("--resume and --overwrite exclude each other")
     if out_path.exists() and not (args.resume or args.overwrite):
@@ -350,19 +371,22 @@ def _cmd_sample(args) -> int:
     pupil = fit.geometry["pupil_diameter_mm"]
     prior = population_prior(args.prior, pupil_diameter_mm=pupil) if args.prior else None
     key = jax.random.wrap_key_data(np.asarray(fit.geometry["key_data"], np.uint32))
-    result = sample_posterior(fit, n_walkers=args.walkers, n_steps=args.steps, prior=prior, key=key,
-                              backend_path=args.output, resume=args.resume, overwrite=args.overwrite,
-                              progress=not args.quiet, moves=args.moves)
+    with claim_chain(out_path):  # a second sampler of this chain is refused before anything is touched
+        if out_path.exists():  # the old chain's plot and summary would describe a chain about to change:
+            for derived in (corner_png, summary_json):  # removed now (the chain itself stays until the new
+                derived.unlink(missing_ok=True)       # one is complete); rewritten from the new chain below
+        result = sample_posterior(fit, n_walkers=args.walkers, n_steps=args.steps, prior=prior, key=key,
+                                  backend_path=args.output, resume=args.resume, overwrite=args.overwrite,
+                                  progress=not args.quiet, moves=args.moves)
     if args.adjust == "sandwich":
         result = sandwich_adjusted(result, fit, prior)
-    stem = out_path.with_suffix("")
-    corner_plot(result, f"{stem}_corner.png")
+    corner_plot(result, corner_png)
     summary = {"parameter_names": list(result.parameter_names), "mean": result.mean.tolist(),
                "interval_68": result.interval(0.68).tolist(), "interval_95": result.interval(0.95).tolist(),
                "tau": result.tau.tolist(), "acceptance_fraction": result.acceptance_fraction,
                "n_steps": result.n_steps, "burn": result.burn, "thin": result.thin, "converged": result.converged,
                "moves": args.moves, "fit_misfit": bool(fit.misfit), "adjusted": result.adjusted}
-    io.write_json(f"{stem}_summary.json", summary)
+    io.write_json(summary_json, summary)
     print(f"wrote {args.output}, {stem}_corner.png, {stem}_summary.json (τ_max {max(result.tau):.1f}, "
           f"acceptance {result.acceptance_fraction:.2f})")
     return 0

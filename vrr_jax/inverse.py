@@ -416,22 +416,29 @@ class ImageFit:
 
     def save(self, path: str | Path, *, extra: dict | None = None) -> Path:
         """Write ``path`` (JSON, format ``vrr_jax.image_fit/2``) and its data ``<stem>.data.npz`` (the
-        sharp scene, depth, photo, user weights and residual), each atomically. ``extra``: more keys
-        for the JSON (provenance: input paths, labels), kept on load in :attr:`geometry`'s sibling."""
+        sharp scene, depth, photo, user weights and residual), each atomically, data first. Both carry
+        one new ``fit_id`` (a UUID), which :meth:`load` compares: a kill between the two renames, or a
+        data file of another save, is refused instead of mixing two fits. ``extra``: more keys for the
+        JSON (provenance: input paths, labels), kept on load in :attr:`geometry`'s sibling."""
+        import uuid
+
         from .io import atomic_output, write_json
 
         path = Path(path)
         data_path = path.with_name(path.stem + ".data.npz")
         out = self.to_dict()
+        fit_id = uuid.uuid4().hex
         if self.data is not None:
             with atomic_output(data_path) as tmp:
                 with open(tmp, "wb") as fh:
                     np.savez_compressed(fh, sharp=self.data.sharp, depth_m=self.data.depth_m,
                                         observed=self.data.observed,
                                         weights=np.zeros(0) if self.data.weights is None else self.data.weights,
-                                        residual=np.zeros(0) if self.residual is None else self.residual)
+                                        residual=np.zeros(0) if self.residual is None else self.residual,
+                                        fit_id=np.array(fit_id))
             out["data"] = data_path.name
         out.update(extra or {})
+        out["fit_id"] = fit_id
         return write_json(path, out)
 
     @classmethod
@@ -448,20 +455,31 @@ class ImageFit:
                    if k not in saved]
         if missing:
             raise ValueError(f"{path}: missing {', '.join(missing)} (a truncated or hand-edited fit file?)")
-        data_path = path.with_name(saved["data"])
+        data_path = path.with_name(Path(str(saved["data"])).name)  # beside the JSON, never elsewhere
         if not data_path.is_file():
             raise FileNotFoundError(f"{path}: its data file {data_path} does not exist")
         try:
-            with np.load(data_path) as z:
+            with np.load(data_path, allow_pickle=False) as z:
                 arrays = {k: np.asarray(z[k]) for k in ("sharp", "depth_m", "observed", "weights", "residual")}
-        except (OSError, ValueError, KeyError) as err:
-            raise ValueError(f"{data_path}: not the data of a vrr fit ({err})") from None
-        data = FitData(arrays["sharp"], arrays["depth_m"], arrays["observed"],
-                       arrays["weights"] if arrays["weights"].size else None)
-        g = dict(saved["geometry"])
-        g["focus_m"] = float(g["focus_m"])
-        settings = FitSettings.from_dict(saved["settings"])
-        eye = Eye.from_dict(saved["eye"], source=str(path))
+                data_id = str(z["fit_id"]) if "fit_id" in z.files else None
+        except Exception as err:  # zipfile, zlib, EOF, pickle and key errors of a damaged or foreign file
+            raise ValueError(f"{data_path}: not the data of a vrr fit ({type(err).__name__}: {err})") from None
+        if saved.get("fit_id") is not None or data_id is not None:
+            if saved.get("fit_id") != data_id:
+                raise ValueError(f"{path} and {data_path.name} are from different saves (fit ids "
+                                 f"{saved.get('fit_id')} and {data_id}: a save interrupted between its two files, or "
+                                 f"a file copied from another fit); refit, or restore the pair")
+        try:
+            g = dict(saved["geometry"])
+            g["focus_m"] = float(g["focus_m"])
+            settings = FitSettings.from_dict(saved["settings"])
+            eye = Eye.from_dict(saved["eye"], source=str(path))
+        except (TypeError, KeyError) as err:
+            raise ValueError(f"{path}: damaged geometry, settings or eye ({type(err).__name__}: {err})") from None
+        _check_saved_fit(path, saved, arrays, settings, g)
+        data = FitData(arrays["sharp"].astype(np.float64), arrays["depth_m"].astype(np.float64),
+                       arrays["observed"].astype(np.float64),
+                       arrays["weights"].astype(np.float64) if arrays["weights"].size else None)
 
         def build(s: dict, residual=None, alternatives=()) -> ImageFit:
             good, psf = s["goodness"], s["psf"]
@@ -476,6 +494,77 @@ class ImageFit:
 
         alternatives = tuple(build(a) for a in saved.get("alternatives", []))
         return build(saved, arrays["residual"] if arrays["residual"].size else None, alternatives)
+
+
+def _check_saved_fit(path: Path, saved: dict, arrays: dict, settings: FitSettings, geometry: dict) -> None:
+    """A loaded fit validated as a fresh fit would be, before anything samples it: real, finite
+    arrays of matching shapes and channels, a parameter vector and covariances of the model's size,
+    a symmetric positive semi-definite covariance, a positive noise σ and a usable geometry."""
+    def bad(what: str):
+        raise ValueError(f"{path}: {what} (a damaged or hand-edited fit file?)")
+
+    for name in ("sharp", "depth_m", "observed", "weights", "residual"):
+        a = arrays[name]
+        if a.dtype.kind not in "fiu" or a.dtype == bool:
+            bad(f"its data {name!r} has dtype {a.dtype}; expected real numbers")
+    sharp, depth, observed = arrays["sharp"], arrays["depth_m"], arrays["observed"]
+    if sharp.ndim != 3 or sharp.shape[-1] < 1 or min(sharp.shape[:2]) < 1:
+        bad(f"its sharp scene has shape {sharp.shape}; expected H x W x C")
+    if depth.shape != sharp.shape[:2]:
+        bad(f"its depth {depth.shape} does not match the scene {sharp.shape[:2]}")
+    if observed.ndim != 3 or observed.shape[-1] != sharp.shape[-1]:
+        bad(f"its photo has shape {observed.shape} against a scene of {sharp.shape[-1]} channels")
+    if any(o > s_ for o, s_ in zip(observed.shape[:2], sharp.shape[:2])):
+        bad(f"its photo {observed.shape[:2]} is larger than its scene {sharp.shape[:2]}")
+    if not (np.all(np.isfinite(sharp)) and np.all(np.isfinite(observed))):
+        bad("its scene or photo holds NaN/inf")
+    if np.any(sharp < 0):
+        bad("its scene holds negative light")
+    if np.any(np.isnan(depth)) or np.any(depth <= 0):
+        bad("its depth holds NaN or non-positive values")
+    w = arrays["weights"]
+    if w.size and (w.shape != observed.shape[:2] or not np.all(np.isfinite(w)) or np.any(w < 0)):
+        bad(f"its weights ({w.shape}) are not a finite, non-negative map of the photo's {observed.shape[:2]}")
+    r = arrays["residual"]
+    if r.size and r.shape != observed.shape:
+        bad(f"its residual {r.shape} does not match the photo {observed.shape}")
+    n_par = n_modes(settings.n_max) - 3 + 4
+    try:
+        theta = np.asarray(saved["theta"], np.float64)
+        z = np.asarray(saved["zernike_um"], np.float64)
+        cov = np.asarray(saved["covariance"], np.float64)
+        fisher = np.asarray(saved.get("fisher_covariance", saved["covariance"]), np.float64)
+        sigma = float(saved["noise_sigma"])
+        names = list(saved["parameter_names"])
+    except (TypeError, ValueError, KeyError) as err:
+        bad(f"its numbers do not parse ({type(err).__name__}: {err})")
+    if theta.shape != (n_par,) or z.shape != (n_par - 1,) or len(names) != n_par:
+        bad(f"theta {theta.shape}, zernike_um {z.shape} and {len(names)} names do not match n_max="
+            f"{settings.n_max} ({n_par} parameters)")
+    for name, m in (("covariance", cov), ("fisher_covariance", fisher)):
+        if m.shape != (n_par, n_par):
+            bad(f"its {name} has shape {m.shape}; expected {n_par} x {n_par}")
+        if not np.all(np.isfinite(m)):
+            bad(f"its {name} holds NaN/inf")
+        scale = max(float(np.max(np.abs(m))), 1e-300)
+        if np.max(np.abs(m - m.T)) > 1e-6 * scale:
+            bad(f"its {name} is not symmetric")
+    low = float(np.linalg.eigvalsh(cov)[0])
+    if low < -1e-9 * max(float(np.max(np.abs(cov))), 1e-300) or np.any(np.diag(cov) <= 0):
+        bad(f"its covariance is not positive definite (smallest eigenvalue {low:.3g})")
+    if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(z))):
+        bad("its coefficients hold NaN/inf")
+    if not (math.isfinite(sigma) and sigma > 0):
+        bad(f"its noise_sigma is {sigma}; expected a positive number")
+    for key in ("fov_deg", "pupil_diameter_mm"):
+        v = geometry.get(key)
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not (math.isfinite(v) and v > 0):
+            bad(f"its geometry {key} is {v!r}")
+    if not (0 < geometry["fov_deg"] < 180) or not (geometry["focus_m"] > 0):
+        bad(f"its geometry (fov_deg {geometry['fov_deg']}, focus_m {geometry['focus_m']}) is out of range")
+    kd = np.asarray(geometry.get("key_data", []))
+    if kd.dtype.kind not in "iu" or kd.size == 0:
+        bad("its geometry key_data is not a PRNG key")
 
 
 @dataclasses.dataclass(frozen=True)

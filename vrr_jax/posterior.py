@@ -52,6 +52,7 @@ like a fresh one: its fitter is rebuilt from the saved data and settings, nothin
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import warnings
 from pathlib import Path
@@ -70,7 +71,8 @@ LAPLACE_MOVES = (("laplace", 0.8), ("de", 0.15), ("snooker", 0.05))  # the defau
 RECENTRE_AT_STEP = 100  # the Laplace proposal moves to the mean of the chain's steps 50 … 99 (module docstring)
 
 __all__ = ["GaussianPrior", "population_prior", "PosteriorResult", "sample_posterior", "read_chain", "corner_plot",
-           "laplace_modes", "LaplaceProposal", "laplace_move", "misfit_warning", "sandwich_adjusted"]
+           "laplace_modes", "LaplaceProposal", "laplace_move", "misfit_warning", "sandwich_adjusted",
+           "claim_chain"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -334,30 +336,37 @@ def sample_posterior(
     rng = np.random.default_rng(seed)
     backend = None
     start = fit.theta + init_scale * scale * rng.normal(size=(n_walkers, n_par))
-    final_path = tmp_path = None
+    final_path = tmp_path = claim = None
     if backend_path is not None:
-        backend, start, final_path, tmp_path = _open_backend(Path(backend_path), start, n_walkers, n_par,
-                                                             resume=resume, overwrite=overwrite)
-    if isinstance(moves, str):
-        moves, recentred = _named_moves(moves, fit, prior, lp)
-    sampler = emcee.EnsembleSampler(n_walkers, n_par, lp, vectorize=True, backend=backend, moves=moves)
-    if start is not None:  # a fresh chain: emcee's moves draw from a RandomState seeded by the key (emcee
-        sampler.random_state = np.random.RandomState(seed).get_state()  # silently ignores other states)
+        final_path = Path(backend_path)
+        claim = claim_chain(final_path)
     try:
-        _run_until_converged(sampler, start, int(n_steps), progress=progress, target_tau=target_tau,
-                             check_every=int(check_every), recentre=recentred)
-    except BaseException:
-        if tmp_path is not None:
-            tmp_path.unlink(missing_ok=True)
-        raise
-    if final_path is not None:  # the names travel with the chain
-        import h5py
+        if backend_path is not None:
+            backend, start, tmp_path = _open_backend(final_path, start, n_walkers, n_par, int(n_steps),
+                                                     resume=resume, overwrite=overwrite)
+        if isinstance(moves, str):
+            moves, recentred = _named_moves(moves, fit, prior, lp)
+        sampler = emcee.EnsembleSampler(n_walkers, n_par, lp, vectorize=True, backend=backend, moves=moves)
+        if start is not None:  # a fresh chain: emcee's moves draw from a RandomState seeded by the key (emcee
+            sampler.random_state = np.random.RandomState(seed).get_state()  # silently ignores other states)
+        try:
+            _run_until_converged(sampler, start, int(n_steps), progress=progress, target_tau=target_tau,
+                                 check_every=int(check_every), recentre=recentred)
+            if final_path is not None:  # the names travel with the chain
+                import h5py
 
-        with h5py.File(tmp_path or final_path, "a") as f:
-            f[backend.name].attrs["parameter_names"] = list(fit.parameter_names)
-    if tmp_path is not None:
-        os.replace(tmp_path, final_path)  # the new chain replaces the old one only when complete
-        backend.filename = str(final_path)
+                with h5py.File(tmp_path or final_path, "a") as f:
+                    f[backend.name].attrs["parameter_names"] = list(fit.parameter_names)
+        except BaseException:
+            if tmp_path is not None:
+                tmp_path.unlink(missing_ok=True)
+            raise
+        if tmp_path is not None:
+            os.replace(tmp_path, final_path)  # a new chain lands (or replaces the old one) only when complete
+            backend.filename = str(final_path)
+    finally:
+        if claim is not None:
+            claim.release()
     return _summarise(sampler, fit.parameter_names, stacklevel=3)
 
 
@@ -409,14 +418,27 @@ def _run_until_converged(sampler, start, n_steps: int, *, progress: bool, target
 def _summarise(chain, names, *, stacklevel: int = 2) -> PosteriorResult:
     """Burn-in 2 τ_max, thinning τ_max/2 and the 50 τ convergence rule, from an emcee sampler or backend."""
     chain_len = int(chain.iteration)
-    tau = np.asarray(chain.get_autocorr_time(tol=0), dtype=np.float64)
-    tau_max = float(np.nanmax(tau))
-    converged = chain_len >= TARGET_TAU * tau_max
-    if not converged:
-        warnings.warn(f"chain of {chain_len} steps is shorter than 50 τ = {50 * tau_max:.0f} steps "
-                      f"(τ_max = {tau_max:.1f}); intervals may be unreliable — run longer", stacklevel=stacklevel)
-    burn = int(min(2 * tau_max, chain_len // 2))
-    thin = max(1, int(tau_max / 2))
+    if chain_len < 1:
+        raise ValueError("the chain has no steps; nothing to summarise")
+    with warnings.catch_warnings():  # emcee warns on chains too short for its estimate; said below instead
+        warnings.simplefilter("ignore")
+        tau = np.asarray(chain.get_autocorr_time(tol=0), dtype=np.float64)
+    finite = tau[np.isfinite(tau)]
+    if finite.size < tau.size:  # a chain of a few steps (or a stuck walker) has no autocorrelation estimate
+        tau_max = math.nan
+        converged = False
+        warnings.warn(f"chain of {chain_len} steps is too short to estimate its autocorrelation time τ; "
+                      f"summarised with half of it as burn-in and no thinning — run longer (50 τ)",
+                      stacklevel=stacklevel)
+        burn, thin = chain_len // 2, 1
+    else:
+        tau_max = float(np.max(finite))
+        converged = chain_len >= TARGET_TAU * tau_max
+        if not converged:
+            warnings.warn(f"chain of {chain_len} steps is shorter than 50 τ = {50 * tau_max:.0f} steps "
+                          f"(τ_max = {tau_max:.1f}); intervals may be unreliable — run longer", stacklevel=stacklevel)
+        burn = int(min(2 * tau_max, chain_len // 2))
+        thin = max(1, int(tau_max / 2))
     samples = chain.get_chain(discard=burn, thin=thin, flat=True)
     acceptance = float(np.mean(chain.acceptance_fraction)) if hasattr(chain, "acceptance_fraction") else \
         float(np.mean(chain.accepted / max(chain_len, 1)))
@@ -456,22 +478,43 @@ def read_chain(path: str | Path) -> PosteriorResult:
     return _summarise(backend, names)
 
 
-def _open_backend(path: Path, start, n_walkers: int, n_par: int, *, resume: bool, overwrite: bool):
-    """``(backend, start or None, final path, temporary path or None)`` for an HDF5 chain file."""
-    import emcee
-    import h5py
+CHAIN_BYTES_PER_VALUE = 8  # emcee's HDF5 backend stores float64 samples and log-probabilities
+
+
+def claim_chain(path: Path):
+    """The exclusive claim on a chain file (:class:`vrr_jax.safe_files.Claim`), held while sampling: a
+    second process sampling into, resuming or replacing the same chain is refused before it writes."""
+    from .safe_files import Claim
 
     if not path.parent.is_dir():
         raise FileNotFoundError(f"{path}: folder {str(path.parent)!r} does not exist")
+    claim = Claim(path.with_name(f".{path.name}.lock"), what=f"another sampler of {path.name}").acquire()
+    for stale in path.parent.glob(f".{path.name}.partial-*"):  # left by a killed sampler (ours is not made yet)
+        stale.unlink(missing_ok=True)
+    return claim
+
+
+def _open_backend(path: Path, start, n_walkers: int, n_par: int, n_steps: int, *, resume: bool, overwrite: bool):
+    """``(backend, start or None, temporary path or None)`` for the HDF5 chain file ``path``: a fresh
+    or replacing chain is written to a temporary name and renamed over ``path`` when complete (a
+    killed or failed run leaves nothing under the final name); a resumed one grows in place. The
+    disk must hold the chain (a full disk can crash the HDF5 library instead of raising)."""
+    import emcee
+    import h5py
+
+    from .safe_files import check_free_space
+
     exists = path.exists()
     if exists and not (resume or overwrite):
         raise FileExistsError(f"{path} exists (a saved chain?): pass resume=True (--resume) to continue it or "
                               f"overwrite=True (--overwrite) to replace it")
+    check_free_space(path.parent, n_steps * n_walkers * (n_par + 2) * CHAIN_BYTES_PER_VALUE,
+                     f"a chain of {n_steps} steps x {n_walkers} walkers")
     if exists and resume:
         if not h5py.is_hdf5(path):
             raise ValueError(f"{path}: not an HDF5 chain file; cannot resume from it")
-        backend = emcee.backends.HDFBackend(str(path))
         try:
+            backend = emcee.backends.HDFBackend(str(path))
             shape = backend.shape
             iteration = backend.iteration
         except (KeyError, OSError, AttributeError) as err:
@@ -480,13 +523,13 @@ def _open_backend(path: Path, start, n_walkers: int, n_par: int, *, resume: bool
             raise ValueError(f"{path}: the saved chain has {shape[0]} walkers x {shape[1]} parameters, this fit "
                              f"needs {n_walkers} x {n_par}")
         if iteration > 0:
-            return backend, None, path, None
+            return backend, None, None
         backend.reset(n_walkers, n_par)
-        return backend, start, path, None
-    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}{path.suffix}") if exists else None
-    backend = emcee.backends.HDFBackend(str(tmp or path))
+        return backend, start, None
+    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}{path.suffix}")
+    backend = emcee.backends.HDFBackend(str(tmp))
     backend.reset(n_walkers, n_par)
-    return backend, start, path, tmp
+    return backend, start, tmp
 
 
 def corner_plot(result: PosteriorResult, path: str | Path, *, truths=None, n_modes: int | None = None) -> Path:

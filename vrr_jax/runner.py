@@ -16,13 +16,21 @@ Data safety (what a run may touch):
   anything is written; a config error leaves no folder behind.
 * The run name is one safe path component (:func:`vrr_jax.config.check_run_name`); the folder is
   ``output_dir/name`` and nothing outside it is ever written or removed.
+* The name is claimed for the whole run (``output_dir/.name.lock``, :class:`vrr_jax.safe_files.Claim`):
+  a second run of the same name while one is under way is refused at its start.
 * A run is written into a hidden partial folder ``output_dir/.name.partial-PID-XXXX`` and renamed
-  into place when complete (a sweep's ``sweep.csv`` is its last file), so a folder named after the
-  run is always a finished run. A killed run leaves only its partial folder, which the next run
-  of that name removes (when its process is gone).
-* Every run folder carries a marker file ``.vrr_run``. ``overwrite=True`` (``--overwrite``)
-  replaces an existing folder only if it has that marker — a folder the runner made itself —
-  and only after the new run is complete; anything else is refused.
+  into place when complete (a sweep's ``sweep.csv`` is its last file) without replacing anything
+  (``RENAME_NOREPLACE``): a folder named after the run is always a finished run, and a folder
+  someone created under the name while the run was under way is kept — the run lands beside it as
+  ``name-2`` and says so. A killed run leaves only its partial folder, which the next run of that
+  name removes (its process being gone).
+* Every run folder carries a marker file ``.vrr_run`` whose manifest lists every file the run
+  wrote, with its size. ``overwrite=True`` (``--overwrite``) replaces an existing folder only if its
+  marker is such a manifest and the folder holds nothing else (no file it does not list, no changed
+  size, no symbolic link) — checked at the start and again just before the replacement, which
+  happens only once the new run is complete. The old run is moved aside (``.name.replaced-PID-…``),
+  the new one renamed in, the old one removed; a kill between the two renames is rolled back by the
+  next run of that name (the old run is put back).
 """
 
 from __future__ import annotations
@@ -33,6 +41,7 @@ import datetime
 import io as _stdio
 import itertools
 import json
+import logging
 import os
 import shutil
 import time
@@ -42,6 +51,7 @@ from pathlib import Path
 from .cohort import Cohort
 from .config import (ConfigError, EyeConfig, RunConfig, SceneConfig, _lookup, apply_overrides, check_run_name,
                      config_from_dict, config_to_dict, fit_settings, render_settings, validate_config)
+from .safe_files import Claim, pid_alive, rename_noreplace
 
 __all__ = ["run_config", "RUN_MARKER"]
 
@@ -394,41 +404,108 @@ def _expand_sweep(config: RunConfig) -> list[RunConfig]:
     return singles
 
 
+RUN_FORMAT = "vrr_jax.run/2"  # the marker: the run's name, its process and, once complete, its manifest
+
+
+def _manifest(folder: Path) -> dict[str, int]:
+    """``{relative path: size in bytes}`` of every file under ``folder`` but the marker."""
+    files = {}
+    for here, dirs, names in os.walk(folder):
+        for n in names:
+            p = Path(here) / n
+            rel = p.relative_to(folder).as_posix()
+            if rel != RUN_MARKER:
+                files[rel] = p.lstat().st_size
+    return files
+
+
+def _not_ours(root: Path, name: str | None = None) -> str | None:
+    """Why ``root`` may not be replaced or removed by the runner, or None when it is a complete run of
+    ours (of ``name``, default the folder's name) whose marker lists every file in it: no file it
+    does not list, no changed size, no symbolic link."""
+    if root.is_symlink() or not root.is_dir():
+        return "it is not a plain folder"
+    marker = root / RUN_MARKER
+    if marker.is_symlink() or not marker.is_file():
+        return f"it has no {RUN_MARKER} marker"
+    try:
+        record = json.loads(marker.read_text())
+    except (OSError, ValueError):
+        return f"its {RUN_MARKER} marker is not one vrr wrote"
+    files = record.get("files") if isinstance(record, dict) else None
+    if not isinstance(record, dict) or record.get("format") != RUN_FORMAT or not isinstance(files, dict):
+        return f"its {RUN_MARKER} marker records no manifest of what vrr wrote (an older or a hand-made marker)"
+    if record.get("name") != (name or root.name):
+        return f"its {RUN_MARKER} marker is for the run {record.get('name')!r}"
+    foreign = []
+    for here, dirs, names in os.walk(root):
+        for n in dirs + names:
+            p = Path(here) / n
+            rel = p.relative_to(root).as_posix()
+            if p.is_symlink():
+                return f"it holds a symbolic link ({rel})"
+            if rel == RUN_MARKER or p.is_dir():
+                continue
+            if files.get(rel) != p.lstat().st_size:
+                foreign.append(rel)
+    if foreign:
+        more = f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""
+        return f"it holds files vrr did not write there ({', '.join(sorted(foreign)[:3])}{more})"
+    return None
+
+
 def _destination(output_dir: Path, name: str, overwrite: bool) -> Path:
-    """``output_dir/name``, checked: inside ``output_dir``, and replaceable only if the runner made it."""
+    """``output_dir/name``, checked: inside ``output_dir``, and replaceable only if the runner made it
+    and it holds nothing else (:func:`_not_ours`)."""
     if output_dir.exists() and not output_dir.is_dir():
         raise ConfigError(f"output_dir: {output_dir} exists and is not a folder")
     root = output_dir / check_run_name(name)
-    if root.resolve().parent != output_dir.resolve():  # a symlinked run folder pointing elsewhere
+    if output_dir.is_dir() and root.resolve().parent != output_dir.resolve():  # a symlinked run folder
         raise FileExistsError(f"{root} resolves outside {output_dir}; refusing to write there")
     if root.exists() or root.is_symlink():
         if not overwrite:
             raise FileExistsError(f"{root} exists; pass overwrite=True (--overwrite) or choose another name")
-        if root.is_symlink() or not root.is_dir() or not (root / RUN_MARKER).is_file():
-            raise FileExistsError(f"{root} was not made by vrr run (no {RUN_MARKER} marker); refusing to replace it "
+        why = _not_ours(root)
+        if why:
+            raise FileExistsError(f"{root} was not made by vrr run as it is now ({why}); refusing to replace it "
                                   f"— move it away or choose another name")
     return root
 
 
-def _pid_alive(pid: int) -> bool:
+def _dead(folder: Path) -> bool:
+    """A partial or replaced folder whose process (the PID in its name) is gone."""
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+        pid = int(folder.name.rsplit("-", 2)[-2])
+    except (IndexError, ValueError):
         return False
-    except PermissionError:
-        return True
-    return True
+    return not pid_alive(pid)
 
 
-def _remove_stale_partials(output_dir: Path, name: str) -> None:
-    """Remove partial folders of ``name`` left by killed runs (marker present, process gone)."""
-    for folder in output_dir.glob(f".{name}.partial-*"):
+def _recover(output_dir: Path, name: str) -> list[str]:
+    """Under the run's claim: clean up after killed runs of ``name``. A partial folder whose process is
+    gone is removed; a previous run moved aside by an ``--overwrite`` that was killed before its new
+    run landed is put back (or, if the new run did land, removed — when it verifies as ours).
+    Returns what was done, for the log."""
+    done = []
+    for folder in sorted(output_dir.glob(f".{name}.partial-*")):
         try:
-            marker = json.loads((folder / RUN_MARKER).read_text())
+            record = json.loads((folder / RUN_MARKER).read_text())
         except (OSError, ValueError):
             continue  # not ours, or unreadable: leave it
-        if marker.get("name") == name and not _pid_alive(int(marker.get("pid", -1))):
+        if record.get("name") == name and _dead(folder):
             shutil.rmtree(folder, ignore_errors=True)
+            done.append(f"removed the partial folder {folder.name} of a killed run")
+    root = output_dir / name
+    for folder in sorted(output_dir.glob(f".{name}.replaced-*")):
+        if not _dead(folder):
+            continue
+        if not (root.exists() or root.is_symlink()):
+            rename_noreplace(folder, root)
+            done.append(f"restored {root} (an --overwrite was killed before its new run landed)")
+        elif _not_ours(folder, name) is None:
+            shutil.rmtree(folder)
+            done.append(f"removed {folder.name}, the old run an --overwrite replaced")
+    return done
 
 
 def _new_partial(output_dir: Path, name: str) -> Path:
@@ -436,20 +513,60 @@ def _new_partial(output_dir: Path, name: str) -> Path:
 
     folder = output_dir / f".{name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     folder.mkdir()
-    io.write_json(folder / RUN_MARKER, {"format": "vrr_jax.run/1", "name": name, "pid": os.getpid(),
+    io.write_json(folder / RUN_MARKER, {"format": RUN_FORMAT, "name": name, "pid": os.getpid(), "complete": False,
                                         "started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat()})
     return folder
 
 
-def _commit(partial: Path, root: Path) -> None:
-    """Rename the finished ``partial`` folder to ``root`` (replacing a previous run only now)."""
-    if root.exists():
-        old = root.with_name(f".{root.name}.replaced-{uuid.uuid4().hex[:8]}")
-        os.rename(root, old)
-        os.rename(partial, root)
+def _seal(folder: Path, name: str) -> None:
+    """Write the finished run's manifest into its marker: what ``--overwrite`` may later delete."""
+    from . import io
+
+    record = json.loads((folder / RUN_MARKER).read_text())
+    record.update(complete=True, files=_manifest(folder),
+                  finished_utc=datetime.datetime.now(datetime.timezone.utc).isoformat())
+    io.write_json(folder / RUN_MARKER, record)
+
+
+def _named_apart(partial: Path, root: Path, why: str) -> Path:
+    """Land ``partial`` beside ``root`` as ``root-2``, ``root-3``, … and say so."""
+    import warnings
+
+    for k in range(2, 1000):
+        other = root.with_name(f"{root.name}-{k}")
+        try:
+            rename_noreplace(partial, other)
+        except FileExistsError:
+            continue
+        warnings.warn(f"{root}: {why}; this run was written to {other} instead", stacklevel=3)
+        return other
+    raise FileExistsError(f"{root}: {why}, and no free name {root.name}-2 … -999; the run is kept in {partial}")
+
+
+def _commit(partial: Path, root: Path, overwrite: bool) -> Path:
+    """Rename the finished ``partial`` folder to ``root``, atomically and without replacing anything
+    the runner did not make: an existing run is replaced only with ``overwrite`` and only if it still
+    verifies as ours; a folder that appeared under the name during the run makes this run land under
+    a name apart (:func:`_named_apart`). Returns where the run landed."""
+    if root.exists() or root.is_symlink():
+        why = _not_ours(root) if overwrite else "it was created while this run was under way"
+        if why is not None:
+            return _named_apart(partial, root, why if not overwrite else f"it changed during the run ({why})")
+        old = root.with_name(f".{root.name}.replaced-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+        rename_noreplace(root, old)  # a kill from here to the next rename is undone by the next run (_recover)
+        try:
+            rename_noreplace(partial, root)
+        except FileExistsError:  # someone made the name again in between: keep both, lose nothing
+            landed = _named_apart(partial, root, "it was created again while the old run was being replaced")
+            rename_noreplace(old, root.with_name(f"{root.name}-old-{uuid.uuid4().hex[:6]}"))
+            return landed
         shutil.rmtree(old)
-    else:
-        os.rename(partial, root)
+        return root
+    try:
+        rename_noreplace(partial, root)
+    except FileExistsError:
+        return _named_apart(partial, root, "it was created while this run was under way")
+    return root
 
 
 def _run_sweep(config: RunConfig, singles: list[RunConfig], inputs: list[_Inputs], root: Path, bar) -> None:
@@ -490,18 +607,23 @@ def run_config(config: RunConfig, *, overwrite: bool = False, progress: bool = F
     cache: dict = {}
     inputs = [_prepare(single, cache) for single in singles]
     output_dir = Path(config.output_dir)
-    root = _destination(output_dir, config.name, overwrite)
+    name = config.name
+    _destination(output_dir, name, overwrite)  # refused before anything is written
     output_dir.mkdir(parents=True, exist_ok=True)
-    _remove_stale_partials(output_dir, config.name)
-    partial = _new_partial(output_dir, config.name)
-    try:
-        with tqdm(total=len(singles), desc=f"vrr run {config.name}", unit="run", disable=not progress) as bar:
-            if config.sweep:
-                _run_sweep(config, singles, inputs, partial, bar)
-            else:
-                _run_one(config, partial, inputs[0], bar)
-        _commit(partial, root)
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
+    with Claim(output_dir / f".{name}.lock", what=f"another 'vrr run' of {name!r}"):
+        for line in _recover(output_dir, name):
+            logging.getLogger("vrr_jax").info("vrr run %s: %s", name, line)
+        root = _destination(output_dir, name, overwrite)  # again, under the claim
+        partial = _new_partial(output_dir, name)
+        try:
+            with tqdm(total=len(singles), desc=f"vrr run {name}", unit="run", disable=not progress) as bar:
+                if config.sweep:
+                    _run_sweep(config, singles, inputs, partial, bar)
+                else:
+                    _run_one(config, partial, inputs[0], bar)
+            _seal(partial, name)
+            root = _commit(partial, root, overwrite)
+        except BaseException:
+            shutil.rmtree(partial, ignore_errors=True)
+            raise
     return root
