@@ -36,13 +36,14 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import numbers
 import types
 import typing
 from pathlib import Path
 from typing import Any
 
-from .settings import (AUTO, POSTERIOR_MOVES, PSF_FLAT_NAMES, Auto, FitSettings, PSFSettings, RenderSettings,
-                       SettingsError)
+from .settings import (AUTO, MAX_CHAIN_STEPS, MAX_POPULATION, MAX_WALKERS, POSTERIOR_MOVES, PSF_FLAT_NAMES, Auto,
+                       FitSettings, PSFSettings, RenderSettings, SettingsError)
 
 __all__ = ["RunConfig", "load_config", "render_settings", "fit_settings", "run_name", "apply_overrides", "config_from_dict", "config_to_dict", "validate_config",
            "check_run_name", "ConfigError"]
@@ -177,13 +178,13 @@ def _coerce(value: Any, kind: Any, path: str) -> Any:
             raise ConfigError(f"{path}: expected true/false, got {value!r}")
         return value
     if kind is int:
-        if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
             raise ConfigError(f"{path}: expected an integer, got {value!r}")
-        return value
+        return int(value)
     if kind is float:
         if isinstance(value, str) and value.lower() in ("inf", "infinity", ".inf"):
             return math.inf
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
             raise ConfigError(f"{path}: expected a number, got {value!r}")
         return float(value)
     if kind is Auto:
@@ -238,9 +239,11 @@ def load_config(source: str | Path | dict, overrides: list[str] | tuple[str, ...
         path = Path(source)
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such config file")
+        if path.stat().st_size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{path}: {path.stat().st_size:,} bytes; a config is at most {MAX_CONFIG_BYTES:,}")
         try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except (yaml.YAMLError, UnicodeDecodeError) as err:
+            data = _load_yaml(path.read_text(), str(path)) or {}
+        except UnicodeDecodeError as err:
             raise ConfigError(f"{path}: not a YAML config ({str(err).splitlines()[0]})") from None
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: a config is a YAML mapping of sections, got {type(data).__name__}")
@@ -270,7 +273,38 @@ def apply_overrides(data: dict, overrides) -> dict:
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
                 raise ConfigError(f"override {key!r}: {part!r} is not a section")
-        node[parts[-1]] = yaml.safe_load(raw)
+        node[parts[-1]] = _load_yaml(raw, f"override {key.strip()!r}")
+    return data
+
+
+MAX_CONFIG_BYTES = 1 << 20  # a config file (YAML) is at most 1 MiB
+MAX_CONFIG_VALUES = 100_000  # ... and expands to at most this many values (YAML aliases counted each time)
+MAX_SWEEP_POINTS = 1000  # runs of one sweep (the product of its lists' lengths)
+
+
+def _load_yaml(text: str, source: str):
+    """``yaml.safe_load`` with its errors as :class:`ConfigError` and the expansion bounded: aliases
+    are references, so a kilobyte of nested aliases stands for billions of values; every value is
+    counted each time it is reachable, and the walk stops at :data:`MAX_CONFIG_VALUES`."""
+    import yaml
+
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{source}: not valid YAML ({' '.join(str(err).split())[:200]})") from None
+    count = 0
+    stack = [data]
+    while stack:
+        node = stack.pop()
+        count += 1
+        if count > MAX_CONFIG_VALUES:
+            raise ConfigError(f"{source}: expands to more than {MAX_CONFIG_VALUES:,} values (nested YAML aliases?); "
+                              f"a config is a few hundred")
+        if isinstance(node, dict):
+            stack.extend(node.keys())
+            stack.extend(node.values())
+        elif isinstance(node, (list, tuple)):
+            stack.extend(node)
     return data
 
 
@@ -389,6 +423,18 @@ def validate_config(config: RunConfig) -> RunConfig:
     _require(sa.moves in POSTERIOR_MOVES, "sampling.moves", ", ".join(POSTERIOR_MOVES[:-1]) + " or " + POSTERIOR_MOVES[-1],
              sa.moves)
     _existing_file("sampling.prior", sa.prior, builtin_ok=True)
+    points = 1
+    for key, values in config.sweep.items():
+        _require(len(values) >= 1, f"sweep.{key}", "a non-empty list", values)
+        points *= len(values)
+    _require(points <= MAX_SWEEP_POINTS, "sweep", f"at most {MAX_SWEEP_POINTS} combinations (split a larger study "
+             f"into several runs)", f"{points:,} combinations")
+    _require(e.population_size <= MAX_POPULATION, "eye.population_size", f"an integer in [1, {MAX_POPULATION}]",
+             e.population_size)
+    _require(sc.downsample <= 64, "scene.downsample", "an integer in [1, 64]", sc.downsample)
+    _require(0 <= config.seed < 2**63, "seed", "an integer in [0, 2^63)", config.seed)
+    _require(sa.n_steps <= MAX_CHAIN_STEPS, "sampling.n_steps", f"an integer in [0, {MAX_CHAIN_STEPS:,}]", sa.n_steps)
+    _require(sa.n_walkers <= MAX_WALKERS, "sampling.n_walkers", f"an integer in [2, {MAX_WALKERS:,}]", sa.n_walkers)
     _require(sa.n_steps == 0 or f.enabled, "sampling.n_steps", "0 unless fitting.enabled: true (the posterior is "
              "around a fit)", sa.n_steps)
     return config

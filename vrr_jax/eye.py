@@ -37,6 +37,10 @@ __all__ = ["Eye", "PRESETS", "preset"]
 FORMAT = "vrr_jax.eye/1"
 
 
+MAX_RADIAL_ORDER = 20  # the highest Zernike order an eye may carry (work and memory grow as its square)
+MAX_MODES = (MAX_RADIAL_ORDER + 1) * (MAX_RADIAL_ORDER + 2) // 2
+
+
 class Eye(eqx.Module):
     """An eye's wavefront aberration: ``W = sum_j zernike_um[j] Z_j`` over ``pupil_diameter_mm``."""
 
@@ -59,6 +63,9 @@ class Eye(eqx.Module):
         if len(shape) != 1 or shape[0] < 1:  # one eye; many eyes are a vrr_jax.cohort.Cohort
             raise ValueError(f"zernike_um must be a non-empty 1-D vector (OSA j from 0), got shape {shape}; "
                              f"several eyes are a vrr_jax.cohort.Cohort")
+        if shape[0] > MAX_MODES:
+            raise ValueError(f"zernike_um has {shape[0]:,} coefficients; an eye has at most {MAX_MODES} (radial "
+                             f"order {MAX_RADIAL_ORDER}: aberrometers report 6 to 10)")
         if not isinstance(self.zernike_um, jax.core.Tracer):
             values = np.asarray(self.zernike_um)
             if not np.all(np.isfinite(values)):

@@ -20,7 +20,7 @@ import numpy as np
 __all__ = ["read_slopes_csv", "write_slopes_csv", "read_sensor_image", "write_sensor_image", "srgb_to_linear",
            "linear_to_srgb", "read_image", "read_depth", "read_rgbd", "check_depth", "write_png", "write_exr",
            "read_population_statistics", "check_covariance", "read_weights", "atomic_output", "write_text",
-           "write_json"]
+           "write_json", "image_shape", "MAX_IMAGE_PIXELS", "MAX_LINEAR_VALUE"]
 
 SLOPE_COLUMNS = ("x_mm", "y_mm", "slope_x_mrad", "slope_y_mrad")
 
@@ -183,8 +183,13 @@ def check_covariance(mean, cov, *, positive_from: int = 0) -> None:
 def read_sensor_image(path: str | Path) -> np.ndarray:
     """A grey sensor image as float64 counts (RGB files are refused: a sensor is monochrome)."""
     path = Path(path)
-    img = _npload(path) if path.suffix.lower() == ".npy" else _imread(path)
+    image_shape(path)
+    img = _npload(path) if path.suffix.lower() == ".npy" else _opaque(_imread(path), path)
+    if img.dtype.kind not in "fiu":
+        raise ValueError(f"{path}: a sensor image holds real counts, got dtype {img.dtype}")
     img = np.asarray(img, dtype=np.float64)
+    if not np.all(np.isfinite(img)):
+        raise ValueError(f"{path}: {int(np.sum(~np.isfinite(img)))} NaN/inf pixels")
     if img.ndim != 2:
         raise ValueError(f"{path}: expected a single-channel sensor image, got shape {img.shape}")
     return img
@@ -260,16 +265,131 @@ def _check_readable(path: Path) -> None:
         raise ValueError(f"{path}: the file is empty")
 
 
-def _imread(path: Path) -> np.ndarray:
-    """skimage.io.imread with a clear error for damaged or unsupported files."""
-    import skimage.io
+MAX_IMAGE_PIXELS = 100_000_000  # an input image is at most 100 Mpx (10,000²), checked from its header
+MAX_LINEAR_VALUE = 1e12  # linear light above this overflows a float32 render (sums of 10⁷ pixels × PSF)
 
+
+def image_shape(path: str | Path) -> tuple[int, int]:
+    """``(rows, cols)`` of an image file read from its header alone (EXR, .npy, TIFF, PNG/JPEG/…),
+    refused above :data:`MAX_IMAGE_PIXELS` — before any pixel is decoded."""
+    path = Path(path)
     _check_readable(path)
+    suffix = path.suffix.lower()
     try:
-        return np.asarray(skimage.io.imread(path))
-    except Exception as err:  # Pillow / imageio / tifffile each raise their own types
+        if suffix == ".exr":
+            import OpenEXR
+
+            with OpenEXR.File(str(path), header_only=True) as f:
+                lo, hi = (np.asarray(v) for v in f.header()["dataWindow"])
+            shape = (int(hi[1] - lo[1] + 1), int(hi[0] - lo[0] + 1))
+        elif suffix == ".npy":
+            shape = tuple(int(n) for n in np.load(path, mmap_mode="r", allow_pickle=False).shape[:2])
+        elif suffix in (".tif", ".tiff"):
+            import tifffile
+
+            with tifffile.TiffFile(path) as tf:
+                page = tf.pages[0]
+                shape = (int(page.imagelength), int(page.imagewidth))
+        else:
+            import warnings
+
+            from PIL import Image
+
+            with warnings.catch_warnings():  # Pillow's own bomb warning: the bound here is MAX_IMAGE_PIXELS
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                with Image.open(path) as im:  # lazy: the header only
+                    shape = (int(im.size[1]), int(im.size[0]))
+    except Exception as err:  # each codec raises its own types on a damaged header
         raise ValueError(f"{path}: not a readable image ({' '.join(str(err).split()) or type(err).__name__})"
                          ) from None
+    if len(shape) < 2 or shape[0] * shape[1] > MAX_IMAGE_PIXELS:
+        raise ValueError(f"{path}: {shape[1] if len(shape) > 1 else '?'} x {shape[0]} px is larger than "
+                         f"{MAX_IMAGE_PIXELS:,} pixels; downsample it first")
+    return shape
+
+
+def _imread(path: Path) -> np.ndarray:
+    """The pixels of an 8/16-bit image file as what they are: ``[H, W]`` grey, ``[H, W, 3]`` RGB or
+    ``[H, W, 4]`` RGB + alpha (uint8 or uint16). Grey + alpha, palettes (with their transparency),
+    CMYK (converted to RGB), bilevel and 16-bit grey are decoded by their mode, not by their channel
+    count; the size is checked from the header first (:func:`image_shape`)."""
+    image_shape(path)
+    try:
+        if path.suffix.lower() in (".tif", ".tiff"):
+            return _tiff_pixels(path)
+        return _pillow_pixels(path)
+    except ValueError:
+        raise
+    except Exception as err:  # Pillow / tifffile each raise their own types
+        raise ValueError(f"{path}: not a readable image ({' '.join(str(err).split()) or type(err).__name__})"
+                         ) from None
+
+
+def _pillow_pixels(path: Path) -> np.ndarray:
+    import warnings
+
+    from PIL import Image
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # bounded by image_shape already
+        im = Image.open(path)
+    with im:
+        mode = im.mode
+        if mode in ("L", "RGB", "RGBA", "I;16", "I;16L", "I;16B"):
+            out = np.asarray(im)
+        elif mode == "LA":
+            grey_alpha = np.asarray(im)
+            out = np.concatenate([np.repeat(grey_alpha[..., :1], 3, axis=-1), grey_alpha[..., 1:]], axis=-1)
+        elif mode in ("P", "PA"):
+            out = np.asarray(im.convert("RGBA") if ("transparency" in im.info or mode == "PA") else im.convert("RGB"))
+        elif mode == "1":
+            out = np.asarray(im.convert("L"))
+        elif mode == "I":  # 16-bit grey in some Pillow versions; refuse wider values
+            out = np.asarray(im)
+            if out.min() < 0 or out.max() > 65535:
+                raise ValueError(f"{path}: 32-bit integer pixels (range {out.min()}…{out.max()}); use 8/16-bit or EXR")
+            out = out.astype(np.uint16)
+        elif mode in ("CMYK", "YCbCr", "LAB", "HSV", "RGBX", "RGBa", "La"):
+            out = np.asarray(im.convert("RGBA" if mode in ("RGBa", "La") else "RGB"))
+        else:
+            raise ValueError(f"{path}: unsupported image mode {mode!r} (use 8/16-bit grey or RGB PNG/TIFF, or EXR)")
+    return out
+
+
+def _tiff_pixels(path: Path) -> np.ndarray:
+    import tifffile
+
+    with tifffile.TiffFile(path) as tf:
+        page = tf.pages[0]
+        photometric = int(page.photometric) if page.photometric is not None else 1
+        extra = len(page.extrasamples or ())
+        raw = page.asarray()
+    if raw.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"{path}: unsupported pixel type {raw.dtype} (use 8/16-bit PNG/TIFF or EXR)")
+    if photometric == 5:  # SEPARATED: CMYK ink, not light
+        raise ValueError(f"{path}: a CMYK TIFF holds ink amounts, not light; convert it to RGB first")
+    if photometric == 3:  # PALETTE
+        raise ValueError(f"{path}: a palette TIFF; convert it to RGB first")
+    if raw.ndim == 2:
+        return raw
+    if raw.ndim == 3 and raw.shape[-1] == 2:  # grey + alpha
+        return np.concatenate([np.repeat(raw[..., :1], 3, axis=-1), raw[..., 1:]], axis=-1)
+    if raw.ndim == 3 and raw.shape[-1] == 3 + extra and raw.shape[-1] in (3, 4):
+        return raw
+    if raw.ndim == 3 and raw.shape[-1] == 1:
+        return raw[..., 0]
+    raise ValueError(f"{path}: expected grey or RGB(A) pixels, got shape {raw.shape}")
+
+
+def _opaque(pixels: np.ndarray, path: Path) -> np.ndarray:
+    """Drop an all-opaque alpha channel; refuse transparency (an opaque scene is what is rendered)."""
+    if pixels.ndim == 3 and pixels.shape[-1] == 4:
+        top = np.iinfo(pixels.dtype).max
+        if np.any(pixels[..., 3] != top):
+            raise ValueError(f"{path}: {int(np.sum(pixels[..., 3] != top))} pixels are transparent (alpha < 1); the "
+                             f"renderer needs opaque light — flatten the image onto a background first")
+        return pixels[..., :3]
+    return pixels
 
 
 def _npload(path: Path) -> np.ndarray:
@@ -316,7 +436,9 @@ def read_image(path: str | Path) -> np.ndarray:
     """Linear-light RGB ``[H, W, 3]`` float64. PNG/TIFF/JPEG (8 or 16 bit) are sRGB-decoded; EXR is linear."""
     path = Path(path)
     if path.suffix.lower() == ".exr":
+        image_shape(path)
         return _check_linear(_exr_rgb(_read_exr(path), path), path)
+    image_shape(path)  # the header first: size bounded before decoding
     if path.suffix.lower() == ".npy":
         raw = _npload(path)
         if not np.issubdtype(raw.dtype, np.floating):
@@ -328,16 +450,16 @@ def read_image(path: str | Path) -> np.ndarray:
         if img.ndim != 3:
             raise ValueError(f"{path}: expected an H x W or H x W x C image, got shape {img.shape}")
         return _check_linear(img, path)
-    raw = _imread(path)
+    raw = _opaque(_imread(path), path)
     scale = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(raw.dtype)
     if scale is None:
         raise ValueError(f"{path}: unsupported pixel type {raw.dtype} (use 8/16-bit PNG/TIFF or EXR)")
     img = raw.astype(np.float64) / scale
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=-1)
-    if img.ndim != 3:
+    if img.ndim != 3 or img.shape[-1] != 3:
         raise ValueError(f"{path}: expected a grey or RGB image, got shape {raw.shape}")
-    return srgb_to_linear(img[..., :3])
+    return srgb_to_linear(img)
 
 
 def _check_linear(img: np.ndarray, path: Path) -> np.ndarray:
@@ -345,6 +467,9 @@ def _check_linear(img: np.ndarray, path: Path) -> np.ndarray:
         raise ValueError(f"{path}: {int(np.sum(~np.isfinite(img)))} NaN/inf colour values")
     if np.any(img < 0):
         raise ValueError(f"{path}: negative colour values (min {img.min():g}); linear light is >= 0")
+    if np.any(img > MAX_LINEAR_VALUE):
+        raise ValueError(f"{path}: colour values up to {img.max():.3g}; linear light above {MAX_LINEAR_VALUE:.0e} "
+                         f"overflows the render — rescale the image (exposure is linear)")
     return img
 
 
@@ -364,7 +489,10 @@ def read_depth(path: str | Path, *, scale_m: float | None = None) -> np.ndarray:
             raise ValueError(f"{path}: an integer depth image needs scale_m (metres per count, --depth-scale-m)")
         if not (scale_m > 0 and np.isfinite(scale_m)):
             raise ValueError(f"depth scale must be a positive number of metres per count, got {scale_m}")
-        d = _imread(path).astype(np.float64) * scale_m
+        raw = _imread(path)
+        if raw.ndim != 2:
+            raise ValueError(f"{path}: a depth image is one grey channel, got {raw.shape[-1]} channels")
+        d = raw.astype(np.float64) * scale_m
     return check_depth(d, str(path))
 
 
@@ -375,10 +503,15 @@ def read_rgbd(image_path: str | Path, depth_path: str | Path | None = None, *, d
         _check_readable(image_path)
         if image_path.suffix.lower() != ".exr":
             raise ValueError(f"{image_path}: only EXR files carry depth; give the depth separately (--depth)")
+        image_shape(image_path)
         channels = _read_exr(image_path)
         image = _check_linear(_exr_rgb(channels, image_path), image_path)
         depth = check_depth(_exr_depth(channels, image_path), str(image_path))
     else:
+        shapes = image_shape(image_path), image_shape(depth_path)  # compared before either is decoded
+        if shapes[0] != shapes[1]:
+            raise ValueError(f"image {image_path} ({shapes[0][1]} x {shapes[0][0]} px) and depth {depth_path} "
+                             f"({shapes[1][1]} x {shapes[1][0]} px) differ in size")
         image, depth = read_image(image_path), read_depth(depth_path, scale_m=depth_scale_m)
     if image.shape[:2] != depth.shape:
         raise ValueError(f"image {image.shape[:2]} and depth {depth.shape} differ in size")
@@ -419,6 +552,11 @@ def write_exr(path: str | Path, linear_image, depth_m=None) -> Path:
 
     path = Path(path)
     img = np.asarray(linear_image, dtype=np.float32)
+    if not np.all(np.isfinite(img)):
+        raise ValueError(f"{path}: the image has {int(np.sum(~np.isfinite(img)))} NaN/inf values (after float32 "
+                         f"conversion); nothing written")
+    if img.ndim != 3 or img.shape[-1] != 3:
+        raise ValueError(f"{path}: expected an H x W x 3 linear image, got shape {img.shape}")
     channels = {"R": img[..., 0].copy(), "G": img[..., 1].copy(), "B": img[..., 2].copy()}
     if depth_m is not None:
         d = np.asarray(depth_m, dtype=np.float32)
@@ -442,6 +580,10 @@ def read_weights(path: str | Path) -> np.ndarray:
         scale = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(raw.dtype)
         if scale is None:
             raise ValueError(f"{path}: a weight image must be 8 or 16 bit, got {raw.dtype}")
+        if raw.ndim == 3 and raw.shape[-1] == 4:
+            raw = raw[..., :3]  # a weight map's alpha is not a weight
+        if raw.ndim == 3 and not np.all(raw == raw[..., :1]):
+            raise ValueError(f"{path}: a weight map is grey; this image has colour (give one channel)")
         w = raw.astype(np.float64) / scale
         w = w if w.ndim == 2 else w[..., 0]
     if w.ndim != 2 or not np.all(np.isfinite(w)) or np.any(w < 0):

@@ -31,11 +31,13 @@ import dataclasses
 import difflib
 import functools
 import math
+import numbers
 import typing
 from typing import Literal
 
 __all__ = ["AUTO", "Auto", "is_auto", "SettingsError", "PSFSettings", "RenderSettings", "FitSettings",
-           "DEFAULT_RAYS", "FIT_RAYS", "MAX_LAYERS", "PSF_FLAT_NAMES", "POSTERIOR_MOVES"]
+           "DEFAULT_RAYS", "FIT_RAYS", "MAX_LAYERS", "PSF_FLAT_NAMES", "POSTERIOR_MOVES", "LIMITS", "MAX_CHAIN_STEPS",
+           "MAX_WALKERS", "MAX_POPULATION"]
 
 
 class Auto:
@@ -80,6 +82,16 @@ PSF_METHODS = ("histogram", "splat", "wave")
 FIT_PSF_METHODS = ("wave", "splat")  # differentiable; or AUTO
 POSTERIOR_MOVES = ("laplace", "de", "stretch")  # vrr_jax.posterior.sample_posterior's named moves (default first)
 PSF_FLAT_NAMES = {"method": "psf_method", "size": "psf_size"}  # PSFSettings field -> flat name
+
+# Upper bounds of every count (flat names), so that no setting asks for unbounded work or memory: a
+# 2047-pixel PSF spans 34° at 1 arcmin/pixel, 10⁸ rays per PSF take minutes, 4096² pupil samples a
+# 128 MiB complex field, 10⁴ solver steps hours.
+LIMITS = {"n_rays": 100_000_000, "psf_size": 2047, "pupil_samples": 4096, "oversample": 16, "splat_supersample": 16,
+          "max_layers": 512, "fill_downsample": 64, "size_classes": 64, "layer_chunk": 1024, "n_max": 10,
+          "max_steps": 10_000, "tile_px": 4096, "refine_supersample": 16}
+MAX_CHAIN_STEPS = 1_000_000  # a posterior's step budget (sampling.n_steps, vrr sample --steps)
+MAX_WALKERS = 4096  # emcee walkers (sampling.n_walkers, vrr sample --walkers)
+MAX_POPULATION = 10_000  # eyes of one population run (eye.population_size)
 
 
 def _unknown(owner: str, names, allowed) -> None:
@@ -186,18 +198,24 @@ class _Base:
         return True
 
     def _int(self, name: str, minimum: int, *, optional: bool = True) -> None:
+        """An integer (Python's or NumPy's, or an integral float) in ``[minimum, LIMITS[name]]``: every
+        count has an upper bound that keeps the work finite (:data:`LIMITS`)."""
         v = getattr(self, name)
         if v is None and optional:
             return
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or int(v) != v or v < minimum:
-            self._fail(name, f"an integer >= {minimum}" + (" (or None)" if optional else ""))
+        top = LIMITS.get(self._flat(name))
+        ok = (not isinstance(v, bool) and isinstance(v, numbers.Real) and math.isfinite(v) and int(v) == v
+              and v >= minimum and (top is None or v <= top))
+        if not ok:
+            span = f"an integer >= {minimum}" if top is None else f"an integer in [{minimum}, {top:,}]"
+            self._fail(name, span + (" (or None)" if optional else ""))
         self._set(name, int(v))
 
     def _number(self, name: str, *, optional: bool = False, allow_zero: bool = False, allow_inf: bool = False) -> None:
         v = getattr(self, name)
         if v is None and optional:
             return
-        ok = (not isinstance(v, bool) and isinstance(v, (int, float))
+        ok = (not isinstance(v, bool) and isinstance(v, numbers.Real)
               and (v >= 0 if allow_zero else v > 0) and (math.isfinite(v) or (allow_inf and v == math.inf)))
         if not ok:
             self._fail(name, ("a non-negative" if allow_zero else "a positive") + " number"
@@ -421,8 +439,6 @@ class FitSettings(_Base):
 
     def __post_init__(self):
         self._int("n_max", 2, optional=False)
-        if self.n_max > 10:
-            self._fail("n_max", "an integer in [2, 10] (piston and tilt are not fitted)")
         if not isinstance(self.render, RenderSettings):
             self._fail("render", "a RenderSettings")
         psf = self.render.psf
