@@ -662,19 +662,29 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _dispatch(args) -> int:
+    """Run the command; its exit code does not depend on ``--debug`` (which adds the traceback)."""
+    import traceback
+
+    from .safe_files import is_environment_error
+
     try:
         return args.func(args)
     except USER_ERRORS as err:
         if args.debug:
-            raise
+            traceback.print_exc()
         print(f"vrr {args.command}: error: {_one_line(err)}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print(f"vrr {args.command}: interrupted", file=sys.stderr)
         return 130
-    except Exception as err:  # a bug in vrr, not in the input: say so, without a wall of traceback
+    except Exception as err:
         if args.debug:
-            raise
+            traceback.print_exc()
+        if is_environment_error(err):  # the machine's, not ours: a full disk, a read-only folder, memory
+            what = "out of memory" if isinstance(err, MemoryError) else _one_line(err)
+            print(f"vrr {args.command}: error: {what}", file=sys.stderr)
+            return EXIT_USAGE
+        # a bug in vrr, not in the input: say so, without a wall of traceback
         print(f"vrr {args.command}: internal error: {type(err).__name__}: {_one_line(err)} "
               f"(rerun with 'vrr --debug {args.command} …' for the traceback)", file=sys.stderr)
         return EXIT_FAILURE

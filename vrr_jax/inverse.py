@@ -734,7 +734,7 @@ class ImageFitter:
             def render_eye(c_fit, scene):
                 c = jnp.concatenate([jnp.zeros(3, c_fit.dtype), c_fit])
                 return render_planned(scene[0], scene[1], base.with_zernike(c), setup, settings=render_settings,
-                                      key=key)[0]
+                                      key=key, check_inputs=False)[0]  # checked once in __init__ / fit
 
             def predict(theta, scene):
                 return camera(render_eye(theta[:n_fit], scene), theta[n_fit:])

@@ -36,6 +36,7 @@ import dataclasses
 import math
 from functools import partial
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -416,17 +417,52 @@ def _setup_on_grid(plan: LayerPlan, vergence: np.ndarray, fov_deg: float, width_
 
 def render_planned(image: Float[Array, "H W C"], vergence_D: Float[Array, "H W"], eye: Eye, setup: LayerSetup, *,
                    settings: RenderSettings | None = None, key: PRNGKeyArray | None = None,
-                   pupil_diameter_mm: float | None = None, progress: bool = False,
+                   pupil_diameter_mm: float | None = None, progress: bool = False, check_inputs: bool = True,
                    **changes) -> tuple[Float[Array, "H W C"], PSFStack]:
     """Steps 2–4 of the pipeline for a planned scene; traceable (give ``psf_size`` under jit).
 
     With ``settings.channel_wavelengths_nm`` each channel is rendered on its own with its own PSFs
     (the eye's longitudinal chromatic aberration added to every layer's defocus; wave optics also
     diffracts at the channel's wavelength); the PSF stack returned is then the channel nearest the
-    eye's measurement wavelength."""
+    eye's measurement wavelength.
+
+    ``check_inputs`` (default on) checks the inputs as :func:`render` does — an H×W×C image of the
+    planned shape, finite and non-negative, a finite vergence map of that shape and finite Zernike
+    coefficients — on the host for concrete arrays, and under ``jax.jit`` / ``grad`` / ``vmap``
+    through ``eqx.error_if`` (the call raises instead of returning NaN). A solver that handles its
+    own trial points (the fitter) switches it off."""
     s = RenderSettings.of(settings, **changes)
+    if check_inputs:
+        image, vergence_D, eye = _checked_planned_inputs(image, vergence_D, eye, setup)
     return _render_planned(image, vergence_D, eye, setup, s, jax.random.key(0) if key is None else key,
                            pupil_diameter_mm, progress)
+
+
+def _checked_planned_inputs(image, vergence_D, eye: Eye, setup: LayerSetup):
+    """:func:`render_planned`'s inputs, checked: shapes always; values on the host when concrete, else
+    by ``eqx.error_if`` inside the traced program."""
+    shape = tuple(int(n) for n in setup.frame_hw)
+    if jnp.ndim(image) != 3 or tuple(jnp.shape(image)[:2]) != shape:
+        raise ValueError(f"image must be H x W x C of the planned {shape[0]} x {shape[1]}, got shape "
+                         f"{jnp.shape(image)}")
+    if tuple(jnp.shape(vergence_D)) != shape:
+        raise ValueError(f"vergence_D must be the planned {shape}, got shape {jnp.shape(vergence_D)}")
+    traced = any(isinstance(x, jax.core.Tracer) for x in (image, vergence_D, eye.zernike_um))
+    if not traced:
+        img = np.asarray(image)
+        if not np.all(np.isfinite(img)):
+            raise ValueError(f"image has {int(np.sum(~np.isfinite(img)))} NaN/inf pixels")
+        if np.any(img < 0):
+            raise ValueError("image has negative values: pass linear light (decode sRGB with vrr_jax.io.srgb_to_linear)")
+        if not np.all(np.isfinite(np.asarray(vergence_D))):
+            raise ValueError("vergence_D has NaN/inf pixels (a depth of 0 m?)")
+        return image, vergence_D, eye  # the Eye checks its own coefficients when built
+    image = eqx.error_if(image, ~jnp.all(jnp.isfinite(image)), "render_planned: the image has NaN/inf pixels")
+    image = eqx.error_if(image, jnp.any(image < 0), "render_planned: the image has negative values (linear light)")
+    vergence_D = eqx.error_if(vergence_D, ~jnp.all(jnp.isfinite(vergence_D)), "render_planned: vergence_D has NaN/inf")
+    z = eqx.error_if(eye.zernike_um, ~jnp.all(jnp.isfinite(eye.zernike_um)),
+                     "render_planned: the eye's Zernike coefficients hold NaN/inf")
+    return image, vergence_D, eye.with_zernike(z)
 
 
 def _render_planned(image, vergence_D, eye: Eye, setup: LayerSetup, s: RenderSettings, key: PRNGKeyArray,
@@ -539,6 +575,9 @@ def render_layers(image: ArrayLike, depth_m: ArrayLike, eye: Eye, *, fov_deg: fl
                                     pixel_arcmin=pixel_arcmin(fov_deg, img.shape[1]),
                                     pupil_diameter_mm=pupil_diameter_mm)
     setup = _setup_on_grid(plan, vergence, fov_deg, img.shape[1], focus_m, s)
+    if isinstance(eye.zernike_um, jax.core.Tracer):  # under jit / grad: a NaN coefficient raises, not NaN pixels
+        eye = eye.with_zernike(eqx.error_if(eye.zernike_um, ~jnp.all(jnp.isfinite(eye.zernike_um)),
+                                            "render: the eye's Zernike coefficients hold NaN/inf"))
     out, stack = _render_planned(img, vergence, eye, setup, s, key, pupil_diameter_mm, progress, queued)
     return out, RenderInfo(setup.plan, setup.used_layers, setup.defocus_D, setup.pixel_arcmin, stack, auto, s)
 

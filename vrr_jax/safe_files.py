@@ -239,6 +239,6 @@ ENVIRONMENT_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.E
 
 def is_environment_error(err: BaseException) -> bool:
     """Whether ``err`` comes from the environment (disk, permissions, memory), not from a bug."""
-    if isinstance(err, MemoryError):
+    if isinstance(err, MemoryError) or "RESOURCE_EXHAUSTED" in str(err)[:200]:  # XLA's out-of-memory
         return True
     return isinstance(err, OSError) and err.errno in ENVIRONMENT_ERRNOS
