@@ -139,13 +139,13 @@ def test_writers_are_atomic(tmp_path, monkeypatch):
     path = tmp_path / "seen.png"
     io.write_png(path, np.full((4, 5, 3), 0.5))
     before = path.read_bytes()
-    import skimage.io
+    from PIL import Image
 
-    def broken(*args, **kwargs):
-        Path(args[0]).write_bytes(b"half an image")
+    def broken(self, fp, *args, **kwargs):
+        Path(fp).write_bytes(b"half an image")
         raise OSError("disk full")
 
-    monkeypatch.setattr(skimage.io, "imsave", broken)
+    monkeypatch.setattr(Image.Image, "save", broken)
     with pytest.raises(OSError, match="disk full"):
         io.write_png(path, np.full((4, 5, 3), 0.1))
     assert path.read_bytes() == before

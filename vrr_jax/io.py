@@ -206,11 +206,14 @@ def write_sensor_image(path: str | Path, image) -> Path:
         if suffix == ".npy":
             np.save(tmp, img)
         else:
-            import skimage.io
-
             peak = img.max() if img.max() > 0 else 1.0
-            skimage.io.imsave(tmp, np.clip(np.round(img / peak * 65535), 0, 65535).astype(np.uint16),
-                              check_contrast=False)
+            counts = np.clip(np.round(img / peak * 65535), 0, 65535).astype(np.uint16)
+            if suffix == ".png":
+                _pillow_save(tmp, counts)
+            else:
+                import tifffile
+
+                tifffile.imwrite(tmp, counts)
     return path
 
 
@@ -300,7 +303,8 @@ def image_shape(path: str | Path) -> tuple[int, int]:
                 with Image.open(path) as im:  # lazy: the header only
                     shape = (int(im.size[1]), int(im.size[0]))
     except Exception as err:  # each codec raises its own types on a damaged header
-        raise ValueError(f"{path}: not a readable image ({' '.join(str(err).split()) or type(err).__name__})"
+        kind = {".exr": "OpenEXR file", ".npy": ".npy array"}.get(suffix, "image")
+        raise ValueError(f"{path}: not a readable {kind} ({' '.join(str(err).split()) or type(err).__name__})"
                          ) from None
     if len(shape) < 2 or shape[0] * shape[1] > MAX_IMAGE_PIXELS:
         raise ValueError(f"{path}: {shape[1] if len(shape) > 1 else '?'} x {shape[0]} px is larger than "
@@ -540,10 +544,15 @@ def write_png(path: str | Path, linear_image, *, bits: int = 8) -> Path:
 
             tifffile.imwrite(tmp, out)
         else:
-            import skimage.io
-
-            skimage.io.imsave(tmp, out, check_contrast=False)
+            _pillow_save(tmp, out)
     return path
+
+
+def _pillow_save(path: Path, pixels: np.ndarray) -> None:
+    """A PNG of uint8 grey / RGB or uint16 grey pixels, through Pillow (errors raised, not swallowed)."""
+    from PIL import Image
+
+    Image.fromarray(pixels).save(path, format="PNG")
 
 
 def write_exr(path: str | Path, linear_image, depth_m=None) -> Path:
@@ -565,8 +574,22 @@ def write_exr(path: str | Path, linear_image, depth_m=None) -> Path:
         channels["Z"] = d.copy()
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     with atomic_output(path) as tmp, OpenEXR.File(header, channels) as f:
-        f.write(str(tmp))
+        try:
+            f.write(str(tmp))
+        except RuntimeError as err:  # OpenEXR reports the OS's errors as RuntimeError: give them back their errno
+            raise _os_error_in(err) from None
     return path
+
+
+def _os_error_in(err: RuntimeError) -> Exception:
+    """An ``OSError`` with the errno whose text a C++ library's ``RuntimeError`` quotes, else ``err``."""
+    import errno as errnos
+
+    text = str(err)
+    for code in (errnos.ENOSPC, errnos.EDQUOT, errnos.EROFS, errnos.EACCES, errnos.EIO, errnos.EFBIG):
+        if os.strerror(code) in text:
+            return OSError(code, " ".join(text.split()))
+    return err
 
 
 def read_weights(path: str | Path) -> np.ndarray:

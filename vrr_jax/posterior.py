@@ -488,7 +488,8 @@ def claim_chain(path: Path):
 
     if not path.parent.is_dir():
         raise FileNotFoundError(f"{path}: folder {str(path.parent)!r} does not exist")
-    claim = Claim(path.with_name(f".{path.name}.lock"), what=f"another sampler of {path.name}").acquire()
+    claim = Claim(path.with_name(f".{path.name}.lock"), what=f"another sampler of {path.name}",
+                  subject=f"the chain {path}").acquire()
     for stale in path.parent.glob(f".{path.name}.partial-*"):  # left by a killed sampler (ours is not made yet)
         stale.unlink(missing_ok=True)
     return claim

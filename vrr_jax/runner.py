@@ -610,7 +610,8 @@ def run_config(config: RunConfig, *, overwrite: bool = False, progress: bool = F
     name = config.name
     _destination(output_dir, name, overwrite)  # refused before anything is written
     output_dir.mkdir(parents=True, exist_ok=True)
-    with Claim(output_dir / f".{name}.lock", what=f"another 'vrr run' of {name!r}"):
+    with Claim(output_dir / f".{name}.lock", what=f"another 'vrr run' of {name!r}",
+               subject=f"the run name {name!r} in {output_dir}"):
         for line in _recover(output_dir, name):
             logging.getLogger("vrr_jax").info("vrr run %s: %s", name, line)
         root = _destination(output_dir, name, overwrite)  # again, under the claim

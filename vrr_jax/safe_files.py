@@ -96,9 +96,10 @@ class Claim:
     processes taking over only one wins). Released (removed) on exit, only if still ours.
     """
 
-    def __init__(self, path: str | Path, *, what: str):
+    def __init__(self, path: str | Path, *, what: str, subject: str | None = None):
         self.path = Path(path)
-        self.what = what
+        self.what = what  # who claims, as the refusal of a second claimant names it
+        self.subject = subject or str(self.path)  # what is claimed, in words
         self._token = f"{os.getpid()}-{time.time_ns()}"
 
     def _record(self) -> dict:
@@ -141,9 +142,8 @@ class Claim:
                 return self  # this process holds it already (claims are per process); released by the outer one
             if held is not None:
                 raise ClaimError(f"{held.get('what', 'another process')} (pid {held.get('pid')}) is using "
-                                 f"{self.path.name[:-5] if self.path.name.endswith('.lock') else self.path}; "
-                                 f"wait for it to finish or choose another name (a claim left by a killed "
-                                 f"process is taken over automatically)")
+                                 f"{self.subject}; wait for it to finish or choose another name (a claim left by "
+                                 f"a killed process is taken over automatically)")
             stale = self.path.with_name(f"{self.path.name}.stale-{self._token}")
             try:
                 os.rename(self.path, stale)  # only one taker moves this file; the others find it gone
