@@ -1,6 +1,8 @@
 """Reliability table: the fuzzed public entry points (tests/test_fuzz.py's strategies, a larger
 budget) and the hand-written bad-input cases of tests/test_reliability.py, each call classified as
-ok (finite result), clear error, crash or silent wrong result.
+ok (finite result), clear error, crash or silent wrong result; and the fault-injection cases of
+tests/test_data_races.py and tests/test_data_safety.py (real SIGKILLs, two racing processes, a full
+and a read-only tmpfs, fake markers, damaged fit files), each ok or a defect.
 
     .venv/bin/python experiments/reliability.py [--examples 300]
 
@@ -72,12 +74,36 @@ def cli_cases() -> dict:
     return {"counts": dict(counts)}
 
 
+def fault_cases() -> dict:
+    """The data-safety and fault-injection tests, run by pytest: a pass is a case handled, a failure a
+    defect (its test id listed)."""
+    import pytest
+
+    class Tally:
+        def __init__(self):
+            self.counts, self.defects = collections.Counter(), []
+
+        def pytest_runtest_logreport(self, report):
+            if report.when == "call" or (report.when == "setup" and report.outcome != "passed"):
+                outcome = {"passed": "ok", "failed": "defect"}.get(report.outcome, report.outcome)
+                self.counts[outcome] += 1
+                if outcome == "defect":
+                    self.defects.append(report.nodeid)
+
+    tally = Tally()
+    tests = HERE.parent / "tests"
+    pytest.main(["-q", "-p", "no:cacheprovider", str(tests / "test_data_races.py"), str(tests / "test_data_safety.py")],
+                plugins=[tally])
+    return {"counts": dict(tally.counts), "defects": tally.defects}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--examples", type=int, default=300)
     args = p.parse_args()
     table = fuzz(args.examples)
     table["CLI bad-input cases"] = cli_cases()
+    faults = fault_cases()
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "reliability.json").write_text(json.dumps(table, indent=2))
     lines = [f"Machine: {machine()}", "", f"hypothesis, {args.examples} examples per entry point (derandomized)", "",
@@ -87,6 +113,13 @@ def main() -> None:
         total = sum(c.values())
         lines.append(f"| {name} | {total} | {c.get('ok', 0)} | {c.get('clear error', 0)} | {c.get('crash', 0)} | "
                      f"{c.get('silent wrong', 0) + c.get('unclear', 0)} |")
+    c = faults["counts"]
+    lines += ["", "Fault injection and data safety (tests/test_data_races.py, tests/test_data_safety.py)", "",
+              "| cases | ok | defects | skipped |", "|---|---|---|---|",
+              f"| {sum(c.values())} | {c.get('ok', 0)} | {c.get('defect', 0)} | {c.get('skipped', 0)} |"]
+    lines += [f"- defect: {d}" for d in faults["defects"]]
+    table["fault injection"] = faults
+    (RESULTS / "reliability.json").write_text(json.dumps(table, indent=2))
     (RESULTS / "reliability.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -254,9 +254,110 @@ def acuity_calls(draw):
     return call
 
 
+IMAGE_MODES = ["L", "LA", "RGB", "RGBA", "P", "PA", "1", "I;16", "CMYK", "YCbCr"]
+
+
+@st.composite
+def image_file_reads(draw):
+    """An image of a random Pillow mode (opaque or not), format and size — or its bytes cut short —
+    read by :func:`vrr_jax.io.read_image`: linear RGB [H, W, 3] in [0, 1], or a clear error."""
+    from PIL import Image
+
+    mode = draw(st.sampled_from(IMAGE_MODES))
+    fmt = draw(st.sampled_from(["PNG", "TIFF", "JPEG"]))
+    h, w = draw(st.sampled_from([(1, 1), (3, 5), (8, 4)]))
+    alpha = draw(st.sampled_from([255, 255, 0, 128]))
+    cut = draw(st.sampled_from([None, None, None, 10, 40]))
+
+    def call():
+        rng = np.random.default_rng(h * w)
+        im = Image.fromarray(rng.integers(0, 256, (h, w, 4), dtype=np.uint8), "RGBA")
+        if "A" in mode:
+            im.putalpha(alpha)
+        if mode == "P" or mode == "PA":
+            im = im.convert("RGB").convert("P")
+            if mode == "PA":
+                im = im.convert("PA")
+        elif mode == "I;16":
+            im = Image.fromarray((rng.integers(0, 65536, (h, w))).astype(np.uint16))
+        else:
+            im = im.convert(mode)
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / f"f.{fmt.lower()}"
+            try:
+                im.save(path, format=fmt)
+            except (OSError, ValueError, KeyError):
+                return None  # this format cannot hold this mode: nothing to read
+            if cut:
+                path.write_bytes(path.read_bytes()[:cut])
+            out = io.read_image(path)
+        if out.shape != (h, w, 3) or out.min() < 0 or out.max() > 1:
+            return np.array([math.nan])  # the wrong shape or range: a silent wrong result
+        return out
+
+    return call
+
+
+@st.composite
+def settings_calls(draw):
+    """Any flat setting with a good value or a bad one: huge, NumPy-typed, fractional, negative."""
+    from vrr_jax.settings import FitSettings
+
+    fields = ["n_rays", "psf_size", "pupil_samples", "oversample", "splat_supersample", "max_layers",
+              "fill_downsample", "size_classes", "layer_chunk", "n_max", "max_steps", "tile_px", "refine_supersample"]
+    field = draw(st.sampled_from(fields))
+    value = draw(st.one_of(st.integers(-5, 10**15), st.sampled_from([1e9, 1e300, 2.5, math.nan, math.inf]),
+                           st.integers(1, 40).map(np.int64), st.integers(1, 40).map(np.int32)))
+    return lambda: (FitSettings().replace_flat(**{field: value}), None)[1]
+
+
+def _fit_files():
+    """A small saved fit (tests/test_data_races.py's synthetic one), as {name: bytes}."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_data_races import _synthetic_fit
+
+    with tempfile.TemporaryDirectory() as tmp:
+        _synthetic_fit().save(Path(tmp) / "fit.json")
+        return {p.name: p.read_bytes() for p in Path(tmp).iterdir()}
+
+
+@st.composite
+def fit_file_loads(draw):
+    """A saved fit with one JSON field replaced by junk, or its data file cut or swapped: loads
+    finite and whole, or a clear error."""
+    from vrr_jax.inverse import ImageFit
+
+    fields = ["covariance", "fisher_covariance", "theta", "zernike_um", "noise_sigma", "settings", "geometry", "eye",
+              "parameter_names", "data", "fit_id", None]
+    field = draw(st.sampled_from(fields))
+    junk = draw(st.one_of(BAD, st.none(), st.text(max_size=4), st.lists(numbers(-1, 1), max_size=3),
+                          st.just([[1.0, 2.0], [2.0, 1.0]]), st.just({})))
+    cut = draw(st.sampled_from([None, None, 0.5, 0.9]))
+
+    def call():
+        files = dict(FIT_FILES)
+        with tempfile.TemporaryDirectory() as tmp:
+            d = Path(tmp)
+            data = json.loads(files["fit.json"])
+            if field is not None:
+                data[field] = junk
+            (d / "fit.json").write_text(json.dumps(data))
+            raw = files["fit.data.npz"]
+            (d / "fit.data.npz").write_bytes(raw[: int(len(raw) * cut)] if cut else raw)
+            fit = ImageFit.load(d / "fit.json")
+        return fit.theta, fit.covariance, fit.data.observed
+
+    return call
+
+
+FIT_FILES = _fit_files()
+
 ENTRY_POINTS = {"render": render_calls(), "psf_stack": psf_calls(), "Eye.from_dict": eye_dicts(),
                 "fit_slopes": slope_fit_calls(), "file readers": file_reads(), "load_config": config_calls(),
-                "predicted_acuity": acuity_calls()}
+                "predicted_acuity": acuity_calls(), "image files (modes)": image_file_reads(),
+                "settings (bounds)": settings_calls(), "fit files": fit_file_loads()}
 
 
 @pytest.mark.parametrize("name", list(ENTRY_POINTS))
