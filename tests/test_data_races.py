@@ -142,6 +142,15 @@ def test_a_mocked_enospc_in_any_writer_exits_2(tmp_path, monkeypatch, capsys):
     assert main(["--debug", "simulate-slopes", "-o", str(tmp_path / "s.csv")]) == 2  # --debug: same code
 
 
+def test_a_killed_writer_leaves_no_temporary_past_the_next_write(tmp_path):
+    stale = tmp_path / f".seen.png.{_dead_pid()}-abc123.partial.png"  # what a SIGKILL mid-write leaves
+    stale.write_bytes(b"half an image")
+    live = tmp_path / f".seen.png.{os.getpid()}-def456.partial.png"  # another writer, still running
+    live.write_bytes(b"being written")
+    io.write_png(tmp_path / "seen.png", np.full((2, 2, 3), 0.5))
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([live.name, "seen.png"])
+
+
 # --- vrr run: races, fake markers, kills ------------------------------------------------------
 def test_two_same_name_runs_at_once_one_is_refused_and_nothing_is_lost(tmp_path):
     runs = tmp_path / "runs"

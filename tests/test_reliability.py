@@ -109,10 +109,11 @@ def test_user_errors_are_one_clear_line_with_exit_code_2(files, capsys, case, ar
     assert sorted(p.name for p in files.iterdir()) == before  # nothing written
 
 
-def test_debug_shows_the_traceback(files, capsys):
-    with pytest.raises(FileNotFoundError):
-        main(["--debug", "render", "--eye", "lasik-post", "--fov-deg", "1.6", "--image", str(files / "nope.exr"),
-              "-o", str(files / "o.png")])
+def test_debug_shows_the_traceback_and_keeps_the_exit_code(files, capsys):
+    assert main(["--debug", "render", "--eye", "lasik-post", "--fov-deg", "1.6", "--image", str(files / "nope.exr"),
+                 "-o", str(files / "o.png")]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" in err and "FileNotFoundError" in err and err.strip().endswith("no such file")
 
 
 def test_kernels_larger_than_the_image_render_correctly():

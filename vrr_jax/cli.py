@@ -404,6 +404,11 @@ def _cmd_run(args) -> int:
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    _check_outputs({"--out": out / "contact_sheet.png"})  # a read-only folder is found now, not after the renders
     for path in run_demo(Path(args.out), seed=args.seed):
         print(f"wrote {path}")
     return 0

@@ -242,7 +242,7 @@ def load_config(source: str | Path | dict, overrides: list[str] | tuple[str, ...
         if path.stat().st_size > MAX_CONFIG_BYTES:
             raise ConfigError(f"{path}: {path.stat().st_size:,} bytes; a config is at most {MAX_CONFIG_BYTES:,}")
         try:
-            data = _load_yaml(path.read_text(), str(path)) or {}
+            data = _load_yaml(path.read_text(), str(path), "not a YAML config") or {}
         except UnicodeDecodeError as err:
             raise ConfigError(f"{path}: not a YAML config ({str(err).splitlines()[0]})") from None
         if not isinstance(data, dict):
@@ -282,7 +282,7 @@ MAX_CONFIG_VALUES = 100_000  # ... and expands to at most this many values (YAML
 MAX_SWEEP_POINTS = 1000  # runs of one sweep (the product of its lists' lengths)
 
 
-def _load_yaml(text: str, source: str):
+def _load_yaml(text: str, source: str, bad: str = "not valid YAML"):
     """``yaml.safe_load`` with its errors as :class:`ConfigError` and the expansion bounded: aliases
     are references, so a kilobyte of nested aliases stands for billions of values; every value is
     counted each time it is reachable, and the walk stops at :data:`MAX_CONFIG_VALUES`."""
@@ -291,7 +291,7 @@ def _load_yaml(text: str, source: str):
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as err:
-        raise ConfigError(f"{source}: not valid YAML ({' '.join(str(err).split())[:200]})") from None
+        raise ConfigError(f"{source}: {bad} ({' '.join(str(err).split())[:200]})") from None
     count = 0
     stack = [data]
     while stack:

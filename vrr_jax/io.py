@@ -17,6 +17,9 @@ from typing import Iterator
 
 import numpy as np
 
+from .safe_files import pid_alive
+from .units import MAX_LINEAR_VALUE
+
 __all__ = ["read_slopes_csv", "write_slopes_csv", "read_sensor_image", "write_sensor_image", "srgb_to_linear",
            "linear_to_srgb", "read_image", "read_depth", "read_rgbd", "check_depth", "write_png", "write_exr",
            "read_population_statistics", "check_covariance", "read_weights", "atomic_output", "write_text",
@@ -40,7 +43,8 @@ def atomic_output(path: str | Path) -> Iterator[Path]:
     folder = path.parent
     if not folder.is_dir():
         raise FileNotFoundError(f"{path}: folder {str(folder) or '.'!r} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=f".partial{path.suffix}")
+    _remove_stale_temporaries(path)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.{os.getpid()}-", suffix=f".partial{path.suffix}")
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -52,6 +56,18 @@ def atomic_output(path: str | Path) -> Iterator[Path]:
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
+
+
+def _remove_stale_temporaries(path: Path) -> None:
+    """Remove the temporaries of ``path`` that a killed writer left (``.NAME.PID-XXXX.partial.EXT``,
+    the PID's process gone): a kill leaves no file behind for longer than the next write."""
+    prefix = f".{path.name}."
+    import glob
+
+    for tmp in path.parent.glob(f"{glob.escape(prefix)}*-*.partial{glob.escape(path.suffix)}"):
+        pid = tmp.name[len(prefix):].split("-", 1)[0]
+        if pid.isdigit() and not pid_alive(int(pid)) and tmp.is_file() and not tmp.is_symlink():
+            tmp.unlink(missing_ok=True)
 
 
 def read_json_object(path: str | Path, what: str = "JSON") -> dict:
@@ -269,7 +285,6 @@ def _check_readable(path: Path) -> None:
 
 
 MAX_IMAGE_PIXELS = 100_000_000  # an input image is at most 100 Mpx (10,000²), checked from its header
-MAX_LINEAR_VALUE = 1e12  # linear light above this overflows a float32 render (sums of 10⁷ pixels × PSF)
 
 
 def image_shape(path: str | Path) -> tuple[int, int]:

@@ -63,7 +63,7 @@ import numpy as np
 
 from .inverse import ImageFit
 from .io import read_population_statistics
-from .settings import POSTERIOR_MOVES
+from .settings import MAX_CHAIN_STEPS, MAX_WALKERS, POSTERIOR_MOVES
 
 TARGET_TAU = 50.0  # a chain this many τ_max long is converged (the stopping rule and the result's flag)
 LAPLACE_DF = 5.0  # Student-t degrees of freedom of the Laplace proposal (module docstring)
@@ -322,8 +322,10 @@ def sample_posterior(
     n_par = fit.theta.size
     if n_walkers < 2 * n_par:
         raise ValueError(f"emcee needs at least 2 x {n_par} walkers for {n_par} parameters, got {n_walkers}")
-    if int(n_steps) != n_steps or n_steps < 1:
-        raise ValueError(f"n_steps must be a positive integer, got {n_steps}")
+    if int(n_steps) != n_steps or not 1 <= n_steps <= MAX_CHAIN_STEPS:
+        raise ValueError(f"n_steps must be an integer in [1, {MAX_CHAIN_STEPS:,}], got {n_steps}")
+    if n_walkers > MAX_WALKERS:
+        raise ValueError(f"n_walkers must be at most {MAX_WALKERS:,}, got {n_walkers}")
     if resume and overwrite:
         raise ValueError("resume and overwrite exclude each other")
     if getattr(fit, "misfit", False):

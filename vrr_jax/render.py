@@ -48,7 +48,7 @@ from .layers import LayerPlan, default_spacing_D, plan_layers, pull_push_fill, v
 from .psf import PSFStack, dispatch_psf_stack, psf_stack
 from .pupil import chromatic_defocus_D
 from .settings import AUTO, MAX_LAYERS, RenderSettings
-from .units import ARCMIN_IN_MRAD, pixel_arcmin
+from .units import ARCMIN_IN_MRAD, MAX_LINEAR_VALUE, pixel_arcmin
 
 __all__ = ["render", "render_layers", "render_planned", "plan_render", "check_scene", "tilt_for_image_shift",
            "LayerSetup", "RenderInfo", "layer_crops", "fast_fft_size", "fft_shape", "layer_bytes", "default_layer_chunk",
@@ -321,6 +321,9 @@ def check_scene(image, depth_m, fov_deg) -> np.ndarray:
         raise ValueError("image has NaN/inf pixels")
     if np.any(img < 0):
         raise ValueError("image has negative values: pass linear light (decode sRGB with vrr_jax.io.srgb_to_linear)")
+    if np.any(img > MAX_LINEAR_VALUE):
+        raise ValueError(f"image has values up to {img.max():.3g}; linear light above {MAX_LINEAR_VALUE:.0e} overflows "
+                         f"the render — rescale it (exposure is linear)")
     d = np.asarray(depth_m)
     if d.shape != img.shape[:2]:
         raise ValueError(f"depth_m shape {d.shape} does not match the image's {img.shape[:2]}")

@@ -60,6 +60,9 @@ __all__ = [
 ]
 
 
+MAX_SENSOR_PIXELS = 8192  # a simulated sensor's side (an 8192² float64 frame is 512 MiB)
+
+
 class LensletArray(eqx.Module):
     """A square lenslet lattice in front of a sensor. Lenslet centres at ``(i + lattice_offset) * pitch_mm``."""
 
@@ -73,6 +76,8 @@ class LensletArray(eqx.Module):
         for name in ("pitch_mm", "focal_length_mm", "pixel_size_um"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not (isinstance(self.sensor_pixels, (int, np.integer)) and 16 <= self.sensor_pixels <= MAX_SENSOR_PIXELS):
+            raise ValueError(f"sensor_pixels must be an integer in [16, {MAX_SENSOR_PIXELS}], got {self.sensor_pixels!r}")
         if self.pitch_mm * 1000 / self.pixel_size_um < 6:
             raise ValueError("a lenslet must span at least 6 pixels (pitch_mm*1000/pixel_size_um >= 6)")
 
