@@ -38,11 +38,15 @@ downward). Spatial frequency is in cycles/degree: DFT bin ``k`` of an ``n``-pixe
   (an image-coding CSF, optics included), is an alternative; pass a measured curve — the subject's
   own — as a :class:`NeuralCSF` table.
 
-:func:`image_quality` evaluates them for an eye from wave-optics PSFs sampled finely enough for
-its MTF (at most λ/4D per pixel, coarser only when the blur needs a wider field), and falls back to
-geometric PSFs — reported as such — when the wavefront is too steep for wave optics; with them the
-predicted high-contrast acuity (logMAR) of :mod:`vrr_jax.acuity` (its method, calibration and checks
-are stated there).
+:func:`image_quality` evaluates them for an eye. The Strehl ratio, the MTF and the visual Strehl
+ratios come from the pupil function itself (:func:`pupil_metrics`): its autocorrelation is the OTF
+at every frequency up to the cutoff, on a pupil grid with at most λ/8 of wavefront between samples,
+so no PSF grid can be too small or too coarse for the blur (a coarsened grid once put keratoconus's
+Strehl at 0.0166 for 0.0025); the sampling is reported with them and tested against an independent
+fine FFT of every preset (Strehl within 2%, MTF within 0.01). The encircled energy and the predicted
+high-contrast acuity (logMAR) of :mod:`vrr_jax.acuity` (its method, calibration and checks are stated
+there) use a wave-optics PSF of at most 129 pixels (λ/4D, coarser only when the blur needs a wider
+field), geometric — reported as such — when the wavefront is too steep for wave optics.
 
 :func:`metric_refraction` is the sphere that maximises one of these metrics (the MTF area by
 default) for a distant object, J0 / J45 kept from the second-order terms: a refraction that
@@ -66,7 +70,7 @@ from .eye import Eye
 from .psf import max_ray_angle_mrad, psf_stack
 from .units import ARCMIN_IN_MRAD
 
-__all__ = ["strehl_ratio", "otf", "radial_mtf", "encircled_energy", "diffraction_limited_mtf",
+__all__ = ["strehl_ratio", "otf", "radial_mtf", "pupil_metrics", "PupilMetrics", "encircled_energy", "diffraction_limited_mtf",
            "airy_encircled_energy", "cutoff_cpd", "wavefront_peak_to_valley_um", "CAMPBELL_GREEN_LOG10_POLY",
            "NeuralCSF", "VisualStrehl",
            "visual_strehl", "ImageQuality", "image_quality", "metric_refraction"]
@@ -257,8 +261,12 @@ class ImageQuality:
     rms_um: float
     peak_to_valley_um: float
     defocus_D: float
-    pixel_arcmin: float
-    psf_method: str  # "wave", or "histogram" when the wavefront is too steep for wave optics
+    pixel_arcmin: float  # the PSF grid of the encircled energy and the acuity
+    psf_method: str  # that PSF's: "wave", or "histogram" when the wavefront is too steep for wave optics
+    metric_pupil_samples: int = 0  # Strehl, MTF and visual Strehl: the pupil grid (pupil_metrics) ...
+    metric_frequency_step_cpd: float = float("nan")  # ... its OTF's frequency bin ...
+    cutoff_cpd: float = float("nan")  # ... which runs to the optical cutoff D/λ ...
+    metric_waves_per_sample: float = float("nan")  # ... with at most this much wavefront between samples
     curves: dict = dataclasses.field(default_factory=dict, repr=False)  # mtf_cpd, mtf, mtf_dl; ee_arcmin, ee
 
     def as_dict(self, curves: bool = False) -> dict:
@@ -273,12 +281,18 @@ class ImageQuality:
 
     def summary(self) -> str:
         mtf = ", ".join(f"{m:.3f} at {f:g}" for f, m in zip(self.mtf_cpd, self.mtf))
-        geometric = "" if self.psf_method == "wave" else " (geometric PSFs: the wavefront is too steep for wave optics)"
-        return (f"image quality at {self.defocus_D:+g} D{geometric}: Strehl {self.strehl:.4f}; MTF {mtf} c/deg; "
+        geometric = "" if self.psf_method == "wave" else (" (encircled energy and acuity from geometric PSFs: the "
+                                                          "wavefront is too steep for wave optics)")
+        coarse = (f" — coarse: {self.metric_waves_per_sample:.2f} waves between pupil samples"
+                  if self.metric_waves_per_sample > METRIC_WAVES_PER_SAMPLE * 1.01 else "")
+        sampling = (f" (Strehl, MTF, visual Strehl from the pupil function on {self.metric_pupil_samples} samples "
+                    f"across, MTF bins {self.metric_frequency_step_cpd:.2f} c/deg up to the {self.cutoff_cpd:.0f} c/deg "
+                    f"cutoff{coarse})")
+        return (f"image quality at {self.defocus_D:+g} D{geometric}: Strehl {self.strehl:.4g}; MTF {mtf} c/deg; "
                 f"MTF area / diffraction-limited {self.mtf_area_ratio:.3f}; visual Strehl VSX {self.vsx:.3f}, "
                 f"VSOTF {self.vsotf:.3f}, VSMTF {self.vsmtf:.3f}; 50% encircled-energy radius "
                 f"{self.ee50_radius_arcmin:.3f} arcmin; wavefront RMS {self.rms_um:.4f} µm, PV {self.peak_to_valley_um:.4f} µm; "
-                f"{self.acuity_text()}")
+                f"{self.acuity_text()}{sampling}")
 
     def acuity_text(self) -> str:
         """``"predicted acuity logMAR +0.28 (20/38), best-corrected logMAR +0.26 (20/36)"``."""
@@ -297,12 +311,10 @@ def image_quality(eye: Eye, *, defocus_D: float = 0.0, mtf_cpd=(5.0, 10.0, 20.0,
     second-order refraction under-corrects an eye with spherical aberration), on its own PSF grid, or
     without a lens where that reads better."""
     csf = NeuralCSF.or_default(neural_csf)
-    # λ/4D pixels; the blur plus 16 λ/D of diffraction rings (≈1% of an Airy pattern's light beyond)
+    # The PSF of the encircled energy and the acuity: λ/4D pixels unless the blur plus 16 λ/D of
+    # diffraction rings needs more than 129 of them (the acuity model is calibrated on this grid).
     pixel, size = _sampling(eye, np.array([defocus_D]))
-    reference = psf_stack(_diffraction_limited(eye), [0.0], method="wave", pixel_arcmin=pixel, size=size,
-                          on_clip="ignore")
     psf, method = _quality_psf(eye, defocus_D, pixel, size, key)
-    ref = np.asarray(reference.psfs[0], np.float64)
     logmar = predicted_acuity(psf, pixel, acuity).logmar
     # Best-corrected: the cylinder removed, the sphere that reads best in 0.25 D steps, as a subjective
     # refraction finds it (metric_refraction's convention: the PSF at defocus d adds d diopters of
@@ -313,23 +325,153 @@ def image_quality(eye: Eye, *, defocus_D: float = 0.0, mtf_cpd=(5.0, 10.0, 20.0,
     through_lens = predicted_acuity(_quality_psf(corrected, defocus_D + sphere, c_pixel, c_size, key)[0], c_pixel,
                                     acuity).logmar
     logmar_corrected = min(through_lens, logmar)  # no lens is one of the corrections
-    f, m = radial_mtf(psf, pixel)
-    _, m_dl = radial_mtf(ref, pixel)
+    # Strehl, MTF and the visual Strehl ratios from the pupil function on a grid fine enough for this
+    # wavefront (pupil_metrics): no PSF grid to be too small or too coarse for the blur.
+    pm = pupil_metrics(eye, defocus_D, csf, at_cpd=mtf_cpd)
+    f, m, m_dl = pm.mtf_cpd, pm.mtf, pm.mtf_dl
     area_ratio = _mtf_area_ratio(f, m, m_dl, eye)
-    at = tuple(float(v) for v in mtf_cpd if v <= f[-1])
     radii = np.linspace(0.0, psf.shape[0] // 2 * pixel, 400)
     ee = encircled_energy(psf, pixel, radii)
     ee50 = float(np.interp(0.5, ee, radii))
-    visual = visual_strehl(psf, ref, pixel, csf)
-    return ImageQuality(strehl=strehl_ratio(psf, ref), mtf_cpd=at, mtf=tuple(float(np.interp(v, f, m)) for v in at),
+    visual = pm.visual
+    thin = max(1, len(f) // 256)  # the curves kept for charts and files: about 256 points
+    return ImageQuality(strehl=pm.strehl, mtf_cpd=pm.at_cpd, mtf=pm.mtf_at,
                         mtf_area_ratio=area_ratio, ee50_radius_arcmin=ee50, vsx=visual.vsx, vsotf=visual.vsotf,
                         vsmtf=visual.vsmtf, neural_csf=csf.source, logmar=logmar,
                         logmar_corrected=logmar_corrected,
                         rms_um=float(rms(np.asarray(eye.zernike_um)).total_um),
                         peak_to_valley_um=wavefront_peak_to_valley_um(eye), defocus_D=float(defocus_D),
-                        pixel_arcmin=float(pixel), psf_method=method,
-                        curves={"mtf_cpd": f.tolist(), "mtf": m.tolist(), "mtf_dl": m_dl.tolist(),
+                        pixel_arcmin=float(pixel), psf_method=method, metric_pupil_samples=pm.pupil_samples,
+                        metric_frequency_step_cpd=pm.frequency_step_cpd, cutoff_cpd=pm.cutoff_cpd,
+                        metric_waves_per_sample=pm.waves_per_sample,
+                        curves={"mtf_cpd": f[::thin].tolist(), "mtf": m[::thin].tolist(), "mtf_dl": m_dl[::thin].tolist(),
                                 "ee_arcmin": radii[::4].tolist(), "ee": ee[::4].tolist()})
+
+
+METRIC_WAVES_PER_SAMPLE = 1 / 8  # the pupil grid of the metrics: at most λ/8 of wavefront between samples
+METRIC_MIN_PUPIL_SAMPLES, METRIC_MAX_PUPIL_SAMPLES = 512, 2048
+
+
+@dataclasses.dataclass(frozen=True)
+class PupilMetrics:
+    """Strehl ratio, radial MTF and visual Strehl ratios from the pupil function itself (see
+    :func:`pupil_metrics`), with the sampling they were computed on."""
+
+    strehl: float
+    mtf_cpd: np.ndarray  # the radial MTF's frequencies (cycles/degree, one bin apart, 0 … cutoff)
+    mtf: np.ndarray
+    mtf_dl: np.ndarray
+    at_cpd: tuple[float, ...]  # the frequencies of mtf_at (those up to the cutoff)
+    mtf_at: tuple[float, ...]  # the MTF there, averaged around the ring
+    visual: VisualStrehl
+    pupil_samples: int
+    frequency_step_cpd: float
+    cutoff_cpd: float
+    waves_per_sample: float  # the steepest wavefront step between pupil samples (waves)
+
+
+def _pupil_field(eye: Eye, defocus_D: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pupil's amplitude (1 inside the disk) and phase (radians) on an ``n``² cell-centred grid."""
+    from . import zernike as zk
+    from .clinical import defocus_um_from_diopters
+
+    r = eye.pupil_radius_mm
+    c = np.array(eye.zernike_um, np.float64)
+    c = np.pad(c, (0, max(0, 5 - c.size)))
+    c[4] += float(defocus_um_from_diopters(defocus_D, eye.pupil_diameter_mm))
+    u = ((np.arange(n) + 0.5) / n * 2 - 1) * r
+    amplitude = (u[None, :] ** 2 + u[:, None] ** 2 <= r * r).astype(np.float64)
+    phase = np.zeros((n, n))
+    rows = max(1, (1 << 19) // n)  # the basis is evaluated a block of rows at a time (bounded memory)
+    for a in range(0, n, rows):
+        y = np.repeat(-u[a:a + rows], n)  # rows grow downward: row → −y (README)
+        x = np.tile(u, min(rows, n - a))
+        phase[a:a + rows] = np.asarray(zk.wavefront_um(c, x, y, r), np.float64).reshape(-1, n)
+    return amplitude, 2 * np.pi * phase * amplitude / (eye.wavelength_nm * 1e-3)
+
+
+def _refined_peak(field: np.ndarray, coarse: np.ndarray, m: int, zoom: int = 8, candidates: int = 5) -> float:
+    """The PSF's highest value: ``|Σ_u P(u) e^{−2πi u·x}|²`` evaluated ``zoom`` times finer than the FFT
+    grid (``m`` points per period) around its ``candidates`` highest samples (a matrix Fourier
+    transform of the pupil on a small patch)."""
+    n = field.shape[0]
+    idx = np.argsort(coarse.ravel())[-candidates:]
+    k = np.arange(n)
+    best = float(coarse.max())
+    offsets = np.arange(-zoom, zoom + 1) / zoom
+    for flat in idx:
+        i, j = divmod(int(flat), coarse.shape[1])
+        ey = np.exp(-2j * np.pi * np.outer(i + offsets, k) / m)
+        ex = np.exp(-2j * np.pi * np.outer(j + offsets, k) / m)
+        best = max(best, float(np.max(np.abs(ey @ field @ ex.T) ** 2)))
+    return best
+
+
+def pupil_metrics(eye: Eye, defocus_D: float = 0.0, neural_csf: NeuralCSF | None = None,
+                  at_cpd=(5.0, 10.0, 20.0, 30.0)) -> PupilMetrics:
+    """Strehl ratio, radial MTF and the visual Strehl ratios of ``eye`` at ``defocus_D``, from its pupil
+    function ``P = A exp(2πi W / λ)`` on a grid fine enough for its wavefront: at most λ/8 between
+    samples (``METRIC_WAVES_PER_SAMPLE``; 512 … 2048 samples across, the error then stated by
+    ``waves_per_sample``).
+
+    * OTF = the pupil's autocorrelation, ``IFFT |FFT P|²`` with P zero-padded to twice its size (exact:
+      the circular correlation of the padded pupil is the linear one), every frequency up to the
+      cutoff D/λ one bin ``D / (N λ)`` apart — no PSF grid, so nothing is lost to a grid too small
+      or too coarse for the blur.
+    * Strehl = the PSF's highest value over the diffraction-limited peak ``(Σ A)²``: the PSF's samples
+      at λ/2D (``|FFT P|²``), the highest refined 8× finer by a matrix Fourier transform.
+    * The MTF at each of ``at_cpd``: the mean of ``|OTF|`` around the circle of that radius (cubic
+      interpolation between bins; an astigmatic MTF varies around the ring); the radial curve: the
+      mean over annuli one bin wide.
+    * VSOTF / VSMTF / VSX (Thibos et al. 2004): the module docstring's sums, over this OTF.
+    """
+    import scipy.fft as sfft
+
+    csf = NeuralCSF.or_default(neural_csf)
+    d = eye.pupil_diameter_mm
+    g = float(max_ray_angle_mrad(eye, np.array([defocus_D])))  # max |∇W| (µm/mm)
+    wanted = int(math.ceil(d * g / (eye.wavelength_nm * 1e-3) / METRIC_WAVES_PER_SAMPLE))
+    n = int(np.clip(wanted, METRIC_MIN_PUPIL_SAMPLES, METRIC_MAX_PUPIL_SAMPLES))
+    n += n % 2
+    amplitude, phase = _pupil_field(eye, defocus_D, n)
+    m = 2 * n
+    cutoff = cutoff_cpd(d, eye.wavelength_nm)
+    step = cutoff / n  # the OTF's frequency bin (dx / λ cycles per radian, in c/deg)
+    field = (amplitude * np.exp(1j * phase)).astype(np.complex64)
+    psf = np.abs(sfft.fft2(field, s=(m, m), workers=-1)) ** 2  # the PSF at λ/2D, peak (Σ A)² when unaberrated
+    peak_dl = float(amplitude.sum()) ** 2
+    strehl = _refined_peak(field.astype(np.complex128), psf, m) / peak_dl
+    o = sfft.rfft2(psf, workers=-1)  # the OTF's half plane (the PSF is real: o(−f) = o(f)*)
+    o = o / o[0, 0].real
+    ky = np.fft.fftfreq(m, d=1.0 / m)[:, None]
+    kx = np.arange(m // 2 + 1)[None, :]
+    radius = np.hypot(kx, ky)  # in bins
+    half = np.broadcast_to(np.where((kx == 0) | (kx == m // 2), 1.0, 2.0), radius.shape)  # each column's weight in full-plane sums
+    o_dl = diffraction_limited_mtf(radius * step, d, eye.wavelength_nm)  # real, radially symmetric
+    bins = np.rint(radius).astype(int)
+    n_bins = n + 1
+    keep = bins < n_bins
+    counts = np.maximum(np.bincount(bins[keep], weights=half[keep], minlength=n_bins), 1e-300)
+
+    def radial(x):
+        return np.bincount(bins[keep], weights=(half * np.abs(x))[keep], minlength=n_bins) / counts
+
+    w = csf(radius * step) * half
+    vsx = float(np.max(sfft.irfft2(o * csf(radius * step), s=(m, m), workers=-1))) / (float(np.sum(w * o_dl)) / m**2)
+    visual = VisualStrehl(vsx=vsx, vsotf=float(np.sum(w * o.real) / np.sum(w * o_dl)),
+                          vsmtf=float(np.sum(w * np.abs(o)) / np.sum(w * o_dl)))
+    at = tuple(float(f) for f in at_cpd if f <= cutoff)
+    from scipy.ndimage import map_coordinates
+
+    mag = np.fft.fftshift(np.abs(o), axes=0)  # rows: ky from −n to n − 1; columns: kx from 0 to n
+    mtf_at = []
+    for f in at:  # |OTF| interpolated (cubic) on the circle of radius f, averaged over its half
+        t = np.linspace(-np.pi / 2, np.pi / 2, 721)
+        r = f / step
+        mtf_at.append(float(np.mean(map_coordinates(mag, [r * np.sin(t) + n, r * np.cos(t)], order=3, mode="nearest"))))
+    return PupilMetrics(strehl=float(strehl), mtf_cpd=np.arange(n_bins) * step, mtf=radial(o), mtf_dl=radial(o_dl),
+                        at_cpd=at, mtf_at=tuple(mtf_at), visual=visual, pupil_samples=n, frequency_step_cpd=float(step), cutoff_cpd=float(cutoff),
+                        waves_per_sample=float(d * g / (eye.wavelength_nm * 1e-3) / n))
 
 
 def _quality_psf(eye: Eye, defocus_D: float, pixel: float, size: int, key) -> tuple[np.ndarray, str]:
