@@ -441,13 +441,18 @@ def pupil_metrics(eye: Eye, defocus_D: float = 0.0, neural_csf: NeuralCSF | None
     psf = np.abs(sfft.fft2(field, s=(m, m), workers=-1)) ** 2  # the PSF at λ/2D, peak (Σ A)² when unaberrated
     peak_dl = float(amplitude.sum()) ** 2
     strehl = _refined_peak(field.astype(np.complex128), psf, m) / peak_dl
-    o = sfft.rfft2(psf, workers=-1)  # the OTF's half plane (the PSF is real: o(−f) = o(f)*)
-    o = o / o[0, 0].real
+    def half_plane_otf(intensity):  # the OTF's half plane (the PSF is real: o(−f) = o(f)*), 1 at f = 0
+        spectrum = sfft.rfft2(intensity, workers=-1)
+        return spectrum / spectrum[0, 0].real
+
+    o = half_plane_otf(psf)
+    # The diffraction-limited OTF by the same route (an aberration-free eye scores exactly 1; the
+    # analytic (2/π)(acos ν − ν√(1 − ν²)) differs from this discretised pupil's by < 1e-5).
+    o_dl = half_plane_otf(np.abs(sfft.fft2(amplitude.astype(np.complex64), s=(m, m), workers=-1)) ** 2).real
     ky = np.fft.fftfreq(m, d=1.0 / m)[:, None]
     kx = np.arange(m // 2 + 1)[None, :]
     radius = np.hypot(kx, ky)  # in bins
     half = np.broadcast_to(np.where((kx == 0) | (kx == m // 2), 1.0, 2.0), radius.shape)  # each column's weight in full-plane sums
-    o_dl = diffraction_limited_mtf(radius * step, d, eye.wavelength_nm)  # real, radially symmetric
     bins = np.rint(radius).astype(int)
     n_bins = n + 1
     keep = bins < n_bins
