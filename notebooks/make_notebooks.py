@@ -123,8 +123,10 @@ FIT = [
                   "print('tau', post.tau.round(1), 'acceptance', round(post.acceptance_fraction, 2), "
                   "'steps', post.n_steps, 'converged', post.converged)\n"
                   "print('68% intervals (µm):', post.interval(0.68)[:3].round(4).tolist())\n"
-                  "corner_plot(post, 'corner.png', truths=list(truth[3:]))\n"
-                  "plt.imshow(plt.imread('corner.png')); plt.axis('off')"),
+                  "import tempfile, pathlib\n"
+                  "corner_png = pathlib.Path(tempfile.mkdtemp(prefix='vrr-notebook-')) / 'corner.png'  # not beside the notebook\n"
+                  "corner_plot(post, corner_png, truths=list(truth[3:]))\n"
+                  "plt.imshow(plt.imread(corner_png)); plt.axis('off')"),
     new_code_cell("assert np.abs(fit.zernike_um - truth)[3:].max() < 0.03 and not fit.ambiguous"),
 ]
 
@@ -189,19 +191,21 @@ RGBD = [
     new_code_cell("SMALL = False  # the test suite sets True"),
     new_code_cell("import jax\nimport matplotlib.pyplot as plt\nimport numpy as np\nimport skimage.io\n"
                   "from skimage.transform import resize\n\nimport vrr_jax as vrr\nfrom vrr_jax import io\n"
-                  "from vrr_jax.scenes import motorcycle\n\nkey = jax.random.key(0)"),
+                  "from vrr_jax.scenes import motorcycle\n\nkey = jax.random.key(0)\n"
+                  "import pathlib, tempfile\n"
+                  "work = pathlib.Path(tempfile.mkdtemp(prefix='vrr-notebook-'))  # this notebook's files: not beside it"),
     new_markdown_cell("## Your files\nAn 8-bit sRGB PNG and a 16-bit depth PNG in millimetres (scale 0.001 m per "
                       "count) — what a depth camera typically writes."),
     new_code_cell("image, depth_m, fov_deg = motorcycle(near_m=0.5)\n"
                   "if SMALL:\n    image, depth_m = resize(image, (100, 148), order=1), resize(depth_m, (100, 148), order=0)\n"
-                  "io.write_png('photo.png', image)\n"
-                  "skimage.io.imsave('depth_mm.png', np.round(depth_m * 1000).astype(np.uint16), check_contrast=False)\n"
+                  "io.write_png(work / 'photo.png', image)\n"
+                  "skimage.io.imsave(work / 'depth_mm.png', np.round(depth_m * 1000).astype(np.uint16), check_contrast=False)\n"
                   "print(image.shape, 'depth', depth_m.min().round(2), '…', depth_m.max().round(2), 'm')"),
     new_markdown_cell("## Read and check\n`read_rgbd` decodes sRGB to linear light and checks the depth: NaN, zero "
                       "or negative depth, a size mismatch, a PNG without a scale — each is a clear error, never a "
                       "silent wrong image."),
-    new_code_cell("photo, depth = io.read_rgbd('photo.png', 'depth_mm.png', depth_scale_m=0.001)\n"
-                  "try:\n    io.read_rgbd('photo.png', 'depth_mm.png')\nexcept ValueError as err:\n"
+    new_code_cell("photo, depth = io.read_rgbd(work / 'photo.png', work / 'depth_mm.png', depth_scale_m=0.001)\n"
+                  "try:\n    io.read_rgbd(work / 'photo.png', work / 'depth_mm.png')\nexcept ValueError as err:\n"
                   "    print('refused:', err)\n"
                   "fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))\n"
                   "axes[0].imshow(io.linear_to_srgb(photo)); axes[0].set_title('photo (linear → sRGB)')\n"
@@ -215,11 +219,11 @@ RGBD = [
                   "                               psf_method='histogram', n_rays='auto', layer_spacing_D='auto',\n"
                   "                               channel_wavelengths_nm=(610, 550, 465))\n"
                   "print('; '.join(info.auto.reasons))\n"
-                  "io.write_exr('seen.exr', np.asarray(seen), depth)\n"
+                  "io.write_exr(work / 'seen.exr', np.asarray(seen), depth)\n"
                   "fig, ax = plt.subplots(figsize=(7, 5))\n"
                   "ax.imshow(io.linear_to_srgb(np.clip(np.asarray(seen), 0, 1))); ax.set_title('as this eye sees it, "
                   "focused at 1 m'); ax.axis('off')"),
-    new_code_cell("back, z = io.read_rgbd('seen.exr')\n"
+    new_code_cell("back, z = io.read_rgbd(work / 'seen.exr')\n"
                   "assert np.allclose(back, np.asarray(seen), atol=1e-3) and np.allclose(z, depth)\n"
                   "assert info.auto.predicted_error['total'] <= 0.005"),
 ]

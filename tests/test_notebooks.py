@@ -23,3 +23,4 @@ def test_notebook_is_stripped_and_runs(path, tmp_path):
     NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
     assert not errors
+    assert list(tmp_path.iterdir()) == [], "a notebook leaves no files beside itself"

@@ -75,22 +75,22 @@ class Focus:
 
     def __str__(self) -> str:
         why = "" if self.limited_by is None else f", limited by the {self.limited_by}"
-        return (f"target {self.target_m:g} m: accommodation {self.accommodation_D:.2f} D of {self.amplitude_D:.2f} "
-                f"D (demand {self.demand_D:.2f} D{why}); residual defocus {self.residual_defocus_D:+.2f} D")
+        of = "" if math.isinf(self.amplitude_D) else f" of {self.amplitude_D:.2f} D"
+        return (f"target {self.target_m:g} m: accommodation {self.accommodation_D:.2f} D{of} (demand {self.demand_D:.2f} D{why}); residual defocus {self.residual_defocus_D:+.2f} D")
 
 
 def focus_for(eye: Eye, target_m: float, *, age_years: float | None = None, amplitude_D: float | None = None,
               lag_per_D: float = 0.0) -> Focus:
-    """The accommodation ``eye`` brings to a target at ``target_m`` (module docstring): give
-    ``age_years`` (Hofstetter's average amplitude) or ``amplitude_D``; ``lag_per_D`` the lag."""
+    """The accommodation ``eye`` brings to a target at ``target_m`` (module docstring): ``age_years``
+    (Hofstetter's average amplitude) or ``amplitude_D`` bound it; with neither, only the far point
+    does (an eye of unknown age focuses any target it can reach by accommodating: a myope's far
+    point still limits it). ``lag_per_D`` the lag."""
     if not (target_m > 0):
         raise ValueError(f"target_m must be a positive distance (inf allowed), got {target_m}")
     if amplitude_D is None:
-        if age_years is None:
-            raise ValueError("give age_years (Hofstetter's amplitude for that age) or amplitude_D")
-        amplitude_D = hofstetter_amplitude_D(age_years)
-    if not (math.isfinite(amplitude_D) and amplitude_D >= 0):
-        raise ValueError(f"amplitude_D must be a finite number >= 0, got {amplitude_D}")
+        amplitude_D = math.inf if age_years is None else hofstetter_amplitude_D(age_years)
+    if not (amplitude_D >= 0):
+        raise ValueError(f"amplitude_D must be a number >= 0 (inf: unlimited), got {amplitude_D}")
     if not (0.0 <= lag_per_D < 1.0):
         raise ValueError(f"lag_per_D must be in [0, 1), got {lag_per_D}")
     m = refraction(np.asarray(eye.zernike_um), eye.pupil_diameter_mm).M

@@ -60,10 +60,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import warnings
 
 import numpy as np
 from jaxtyping import ArrayLike
+
+from .messages import warn
 
 __all__ = ["AcuitySettings", "Acuity", "predicted_acuity", "describe", "equivalent_blur_mar_arcmin"]
 
@@ -239,10 +240,10 @@ def predicted_acuity(psf: ArrayLike, pixel_arcmin: float, settings: AcuitySettin
     if math.isfinite(logmar):
         cut = _content_beyond_nyquist(10.0**logmar, float(pixel_arcmin), s)
         if cut > 0.01:
-            warnings.warn(f"the PSF's {pixel_arcmin:g} arcmin pixels (Nyquist {30 / pixel_arcmin:.0f} c/deg) drop "
+            warn(f"the PSF's {pixel_arcmin:g} arcmin pixels (Nyquist {30 / pixel_arcmin:.0f} c/deg) drop "
                           f"{cut:.0%} of the neurally weighted letter content at the predicted acuity (logMAR "
                           f"{logmar:+.2f}): the eye's OTF there is unknown, so the prediction is unreliable; sample "
-                          f"the PSF more finely", stacklevel=2)
+                          f"the PSF more finely")
     return _acuity(logmar)
 
 

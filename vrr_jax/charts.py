@@ -63,9 +63,11 @@ def psf_chart(path: str | Path, psfs, defocus_D, pixel_arcmin: float, *, max_pan
     fig, axes = new_figure(1, len(idx), figsize=(2.2 * len(idx), 2.4), constrained_layout=True, squeeze=False)
     half = psfs.shape[-1] * pixel_arcmin / 2
     for ax, k in zip(axes[0], idx):
-        ax.imshow(np.sqrt(psfs[k]), cmap="magma", extent=(-half, half, half, -half))
+        # Rows grow downward, row → −y (README): the top row is +y, so the vertical axis runs up.
+        ax.imshow(np.sqrt(psfs[k]), cmap="magma", extent=(-half, half, -half, half))
         ax.set_title(f"{float(np.asarray(defocus_D)[k]):+.2f} D", fontsize=8)
-        ax.set_xlabel("arcmin", fontsize=7)
+        ax.set_xlabel("arcmin (+x right)", fontsize=7)
+    axes[0][0].set_ylabel("arcmin (+y up)", fontsize=7)
     return save_figure(fig, path)
 
 

@@ -120,16 +120,15 @@ def _cmd_fit_slopes(args) -> int:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             fit = meas.fit(args.n_max, wavelength_nm=args.wavelength_nm)
-        doubts = [str(w.message) for w in caught if "do not trust" in str(w.message)]
-        for w in caught:
-            if str(w.message) not in doubts:
+        for w in caught:  # the untrustworthy flag's own warning is said once, below
+            if str(w.message) != fit.untrustworthy:
                 warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-        if doubts:
+        if fit.untrustworthy:
             import dataclasses
 
-            flagged = dataclasses.replace(fit.eye, notes=f"UNTRUSTWORTHY: {doubts[0]}")
+            flagged = dataclasses.replace(fit.eye, notes=f"UNTRUSTWORTHY: {fit.untrustworthy}")
             flagged.save(args.output)
-            print(f"vrr fit-slopes: untrustworthy: {doubts[0]} (wrote {args.output}, marked so in its notes)",
+            print(f"vrr fit-slopes: untrustworthy: {fit.untrustworthy} (wrote {args.output}, marked so in its notes)",
                   file=sys.stderr)
             return EXIT_UNTRUSTWORTHY
     elif args.slopes:
@@ -266,13 +265,13 @@ def _cmd_render(args) -> int:
         from .accommodation import corrected
 
         eye = corrected(eye)
-    focus_m, focus = args.focus_m, None
-    if args.age_years is not None:  # --focus-m is the target; the eye's far point and amplitude decide
-        from .accommodation import focus_for
+    from .accommodation import focus_for
 
-        focus = focus_for(eye, args.focus_m, age_years=args.age_years, lag_per_D=args.lag_per_d)
-        focus_m = focus.focus_m
-        print(f"accommodation: {focus}")
+    # --focus-m is the target: the eye accommodates to it as far as its far point (and, with --age-years,
+    # its amplitude) allows — a relaxed myope sees beyond its far point blurred, not its whole myopia.
+    focus = focus_for(eye, args.focus_m, age_years=args.age_years, lag_per_D=args.lag_per_d)
+    focus_m = focus.focus_m
+    print(f"accommodation: {focus}")
     image, depth = io.read_rgbd(args.image, args.depth, depth_scale_m=args.depth_scale_m)
     out, info = render_layers(image, depth, eye, fov_deg=args.fov_deg, focus_m=focus_m, settings=settings,
                               pupil_diameter_mm=args.pupil_diameter_mm, progress=not args.quiet)
@@ -285,7 +284,7 @@ def _cmd_render(args) -> int:
     io.write_json(record, {"image": Path(args.output).name, "settings": info.settings.to_dict(),
                            "eye": eye.to_dict(), "fov_deg": args.fov_deg,
                            "focus_m": "inf" if math.isinf(focus_m) else focus_m,
-                           "focus": None if focus is None else focus.as_dict(),
+                           "focus": focus.as_dict(),
                            "pupil_diameter_mm": args.pupil_diameter_mm or eye.pupil_diameter_mm,
                            "auto": None if info.auto is None else info.auto.as_dict()})
     print(f"wrote {args.output} (+ {record.name}): {len(info.used_layers)} layers of {info.plan.n_layers} at "
@@ -426,6 +425,22 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
+def _global_flags() -> argparse.ArgumentParser:
+    """``--debug`` and ``--quiet``, also accepted after the subcommand (``vrr render … --quiet``);
+    their defaults are the main parser's (SUPPRESS here, so a flag not repeated does not reset it)."""
+    flags = argparse.ArgumentParser(add_help=False)
+    flags.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                       help="show the traceback of an error (and debug log messages)")
+    flags.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS,
+                       help="no progress bars and no info messages")
+    return flags
+
+
+def _command(sub, name: str, **kwargs) -> argparse.ArgumentParser:
+    """A subcommand's parser, with the global flags."""
+    return sub.add_parser(name, parents=[_global_flags()], **kwargs)
+
+
 def _parser() -> argparse.ArgumentParser:
     from .settings import DEFAULT_RAYS, POSTERIOR_MOVES, FitSettings, RenderSettings
 
@@ -441,12 +456,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"vrr {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    e = sub.add_parser("eye", help="print an eye's refraction, RMS, coefficients and image quality (Strehl, MTF, "
+    e = _command(sub, "eye", help="print an eye's refraction, RMS, coefficients and image quality (Strehl, MTF, "
                                    "encircled energy)")
     e.add_argument("eye", help="eye JSON file or preset name")
     e.set_defaults(func=_cmd_eye)
 
-    f = sub.add_parser("fit-slopes", help="fit Zernike coefficients to Shack-Hartmann slopes or spot images")
+    f = _command(sub, "fit-slopes", help="fit Zernike coefficients to Shack-Hartmann slopes or spot images")
     f.add_argument("slopes", nargs="?", help="CSV with x_mm,y_mm,slope_x_mrad,slope_y_mrad[,weight]")
     f.add_argument("--spots", help="spot image (.npy/.png/.tif) instead of a CSV")
     f.add_argument("--reference", help="flat-wavefront reference spot image")
@@ -459,7 +474,7 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("-o", "--output", required=True, help="eye JSON to write")
     f.set_defaults(func=_cmd_fit_slopes)
 
-    s = sub.add_parser("simulate-spots", help="simulate a Shack-Hartmann spot image and its reference")
+    s = _command(sub, "simulate-spots", help="simulate a Shack-Hartmann spot image and its reference")
     s.add_argument("--eye", default="keratoconus", help="eye JSON or preset (default: keratoconus)")
     s.add_argument("--lenslet-pitch-mm", type=_POSITIVE, default=0.4, help="lenslet pitch (default: 0.4)")
     s.add_argument("--focal-length-mm", type=_POSITIVE, default=24.0, help="lenslet focal length (default: 24)")
@@ -474,12 +489,12 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--reference", required=True, help="where to write the flat reference image")
     s.set_defaults(func=_cmd_simulate_spots)
 
-    sc = sub.add_parser("scene", help="write a built-in scene (room, eye-chart, motorcycle) as EXR: RGB + depth")
+    sc = _command(sub, "scene", help="write a built-in scene (room, eye-chart, motorcycle) as EXR: RGB + depth")
     sc.add_argument("name", choices=["room", "eye-chart", "motorcycle"], help="the built-in scene")
     sc.add_argument("-o", "--output", required=True, help="scene.exr (linear RGB + Z in metres)")
     sc.set_defaults(func=_cmd_scene)
 
-    ss = sub.add_parser("simulate-slopes", help="write an eye's Shack-Hartmann slope table (CSV) for fit-slopes")
+    ss = _command(sub, "simulate-slopes", help="write an eye's Shack-Hartmann slope table (CSV) for fit-slopes")
     ss.add_argument("--eye", default="lasik-post", help="eye JSON or preset (default: lasik-post)")
     ss.add_argument("--pupil-diameter-mm", type=_POSITIVE, help="measured pupil (default: the eye's)")
     ss.add_argument("--lenslet-pitch-mm", type=_POSITIVE, default=0.4, help="lenslet pitch (default: 0.4)")
@@ -489,17 +504,18 @@ def _parser() -> argparse.ArgumentParser:
     ss.add_argument("-o", "--output", required=True, help="slopes.csv (x_mm,y_mm,slope_x_mrad,slope_y_mrad)")
     ss.set_defaults(func=_cmd_simulate_slopes)
 
-    r = sub.add_parser("render", help="render an image + depth as an eye sees it")
+    r = _command(sub, "render", help="render an image + depth as an eye sees it")
     r.add_argument("--image", required=True, help="EXR with R,G,B(+Z), or PNG/TIFF (sRGB) with --depth")
     r.add_argument("--depth", help="depth in metres: EXR (Z), .npy, or 16-bit PNG with --depth-scale-m")
     r.add_argument("--depth-scale-m", type=_POSITIVE, help="metres per count of an integer depth image")
     r.add_argument("--eye", required=True, help="eye JSON file or preset name")
     r.add_argument("--fov-deg", type=_POSITIVE, required=True, help="horizontal field of view of the image")
-    r.add_argument("--focus-m", type=_DISTANCE, default=float("inf"), help="where the eye is focused (its "
-                   "accommodation 1/focus-m on top of its refraction; with --age-years: the target it tries to "
-                   "focus) (default: infinity)")
-    r.add_argument("--age-years", type=_number(float, minimum=0, exclusive=False), help="the eye's age: --focus-m "
-                   "becomes a target, reached within the far point and Hofstetter's amplitude (default: off)")
+    r.add_argument("--focus-m", type=_DISTANCE, default=float("inf"), help="the target the eye looks at: it "
+                   "accommodates to it within its far point (a relaxed myope focuses no farther than -1/M) and, "
+                   "with --age-years, its amplitude (default: infinity, the eye relaxed)")
+    r.add_argument("--age-years", type=_number(float, minimum=0, exclusive=False), help="the eye's age: its "
+                   "accommodation is bounded by Hofstetter's amplitude (default: unbounded, only the far point "
+                   "limits it)")
     r.add_argument("--lag-per-d", type=_number(float, minimum=0, exclusive=False), default=0.0,
                    help="accommodative lag per diopter of demand, with --age-years (default: 0)")
     r.add_argument("--spectacles", action="store_true", help="render behind a full correction of the eye's "
@@ -534,7 +550,7 @@ def _parser() -> argparse.ArgumentParser:
                    "go to <output stem>.render.json beside it")
     r.set_defaults(func=_cmd_render)
 
-    fi = sub.add_parser("fit-image", help="recover Zernike coefficients from a blurred photo of a known scene")
+    fi = _command(sub, "fit-image", help="recover Zernike coefficients from a blurred photo of a known scene")
     fi.add_argument("--sharp", required=True, help="the sharp scene: EXR with Z, or an image with --depth")
     fi.add_argument("--depth", help="depth in metres (EXR/.npy) when --sharp has none")
     fi.add_argument("--observed", required=True, help="the photo as blurred by the eye (PNG/TIFF sRGB or EXR)")
@@ -562,7 +578,7 @@ def _parser() -> argparse.ArgumentParser:
     fi.add_argument("-o", "--output", required=True, help="fit.json")
     fi.set_defaults(func=_cmd_fit_image)
 
-    sp = sub.add_parser("sample", help="emcee posterior of a saved fit (HDF5 chain + corner plot)")
+    sp = _command(sub, "sample", help="emcee posterior of a saved fit (HDF5 chain + corner plot)")
     sp.add_argument("fit", help="fit.json from 'vrr fit-image' or a 'vrr run' folder (sampled without refitting)")
     sp.add_argument("--walkers", type=_count(2), default=32, help="emcee walkers (default: 32)")
     sp.add_argument("--steps", type=_count(1), default=2000, help="step budget: sampling stops earlier once the chain "
@@ -581,14 +597,14 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument("-o", "--output", required=True, help="posterior.h5")
     sp.set_defaults(func=_cmd_sample)
 
-    c = sub.add_parser("run", help="run a YAML config (with key=value overrides and sweeps) into a folder")
+    c = _command(sub, "run", help="run a YAML config (with key=value overrides and sweeps) into a folder")
     c.add_argument("config", help="configs/*.yaml")
     c.add_argument("overrides", nargs="*", help="dotted key=value, e.g. rendering.focus_m=0.5")
     c.add_argument("--overwrite", action="store_true", help="replace an existing run folder (only one vrr run "
                    "made; replaced when the new run is complete)")
     c.set_defaults(func=_cmd_run)
 
-    d = sub.add_parser("demo", help="the main job on defaults: demo scenes as each preset eye sees them")
+    d = _command(sub, "demo", help="the main job on defaults: demo scenes as each preset eye sees them")
     d.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
     d.add_argument("--seed", type=_count(0), default=0, help="PRNG seed (default: 0)")
     d.set_defaults(func=_cmd_demo)
@@ -647,7 +663,13 @@ def main(argv: list[str] | None = None) -> int:
     import logging
     import warnings
 
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # config overrides may follow a flag (vrr run cfg.yaml --overwrite scene.downsample=8)
+        if args.command == "run" and all("=" in e and not e.startswith("-") for e in extra):
+            args.overrides = list(args.overrides) + extra
+        else:
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
     log = logging.getLogger("vrr_jax")  # the package's messages: info (auto's choices …), warnings
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("vrr: %(message)s"))

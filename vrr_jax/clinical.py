@@ -65,10 +65,9 @@ class Refraction(NamedTuple):
         return cls(M + 0.0, J0 + 0.0, J45 + 0.0, M + half_cyl + 0.0, -2.0 * half_cyl + 0.0, axis)  # no -0.00
 
     def __str__(self) -> str:  # e.g. "-2.00 DS / -1.00 DC x 90°  (M -2.50, J0 -0.50, J45 +0.00)"
-        return (
-            f"{self.sphere:+.2f} DS / {self.cylinder:+.2f} DC x {self.axis_deg:.0f}°  "
-            f"(M {self.M:+.2f}, J0 {self.J0:+.2f}, J45 {self.J45:+.2f})"
-        )
+        # A cylinder that rounds to 0.00 D has no axis worth printing (its axis is the noise's): "DS" alone.
+        cyl = f" / {self.cylinder:+.2f} DC x {self.axis_deg:.0f}°" if abs(self.cylinder) >= 0.005 else ""
+        return f"{self.sphere + 0.0:+.2f} DS{cyl}  (M {self.M + 0.0:+.2f}, J0 {self.J0 + 0.0:+.2f}, J45 {self.J45 + 0.0:+.2f})"
 
 
 class WavefrontRMS(NamedTuple):

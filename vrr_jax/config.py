@@ -231,7 +231,6 @@ def _build(cls, data: Any, path: str = ""):
 
 def load_config(source: str | Path | dict, overrides: list[str] | tuple[str, ...] = ()) -> RunConfig:
     """Read a YAML file (or a dict), apply ``key=value`` overrides, validate."""
-    import yaml
 
     if isinstance(source, dict):
         data = source
@@ -260,7 +259,6 @@ def apply_overrides(data: dict, overrides) -> dict:
     """``["rendering.focus_m=0.5", ...]`` → nested dict updates (values parsed as YAML)."""
     import copy
 
-    import yaml
 
     data = copy.deepcopy(data)
     for item in overrides:

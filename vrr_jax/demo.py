@@ -2,9 +2,11 @@
 
 Writes into the output folder:
 
-* ``room_<eye>.png`` — the room scene (planes at 0.5, 1.5 and 4 m) with the eye focused on the
-  poster at 1.5 m; ``chart_<eye>.png`` — a tumbling-E chart at 6 m, the eye relaxed (focus at
-  infinity), so uncorrected refractive error shows;
+* ``room_<eye>.png`` — the room scene (planes at 0.5, 1.5 and 4 m) with the eye looking at the
+  poster at 1.5 m — accommodating to it as far as its far point allows
+  (:func:`vrr_jax.accommodation.focus_for`: the −4.25 D myope stays relaxed, focused at 0.24 m);
+  ``chart_<eye>.png`` — a tumbling-E chart at 6 m, looked at the same way, so uncorrected
+  refractive error shows;
 * ``contact_sheet.png`` — all of them, labelled with each eye's refraction;
 * ``shack_hartmann_spots.png``, ``fitted_eye.json`` — a simulated aberrometer measurement of the
   LASIK-post eye and the eye fitted from it (the first stage of the pipeline).
@@ -18,6 +20,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from .accommodation import focus_for
 from .charts import contact_sheet
 from .eye import preset
 from .io import write_json, write_png, write_sensor_image
@@ -57,9 +60,11 @@ def run_demo(out: Path, *, seed: int = 0, progress: bool = True) -> list[Path]:
 
         jobs = tqdm(jobs, desc="vrr demo", unit="image")
     for scene_name, eye_name in jobs:
-        scene, focus = scenes[scene_name]
+        scene, target_m = scenes[scene_name]
         image, depth = scene.flatten()
-        images[(scene_name, eye_name)] = render(image, depth, preset(eye_name), fov_deg=scene.fov_deg, focus_m=focus,
+        eye = preset(eye_name)
+        focus = focus_for(eye, target_m)  # looking at the target: a myope focuses no farther than its far point
+        images[(scene_name, eye_name)] = render(image, depth, eye, fov_deg=scene.fov_deg, focus_m=focus.focus_m,
                                                 key=key, settings=settings)
         written.append(write_png(out / f"{scene_name}_{eye_name}.png", images[(scene_name, eye_name)]))
     written.append(_contact_sheet(out / "contact_sheet.png", images, DEMO_EYES, tuple(scenes)))

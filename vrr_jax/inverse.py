@@ -90,7 +90,6 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 import math
-import warnings
 from pathlib import Path
 
 import jax
@@ -107,6 +106,7 @@ try:  # optimistix 0.1.0's Gauss–Newton internals, for _LevenbergMarquardt's p
 except ImportError:  # another layout: optimistix's own step (the same iterates, a slower compilation)
     _GaussNewtonState = None
 
+from .messages import warn
 from .clinical import defocus_um_from_diopters
 from .compile_options import jit_fast_compile
 from .eye import Eye
@@ -714,9 +714,9 @@ class ImageFitter:
         if method is AUTO:
             method = "wave" if samples <= FIT_WAVE_MAX_PUPIL_SAMPLES else "splat"
             if method == "splat":
-                warnings.warn(f"fitting with geometric (splat) PSFs: wave optics would need {samples} pupil samples "
+                warn(f"fitting with geometric (splat) PSFs: wave optics would need {samples} pupil samples "
                               f"(> {FIT_WAVE_MAX_PUPIL_SAMPLES}) for this scene's blur; diffraction in the photo is "
-                              f"not modelled and can bias the fit", stacklevel=3)
+                              f"not modelled and can bias the fit")
         return psf.replace(method=method, size=int(size), pupil_samples=int(samples) if method == "wave" else None)
 
     def _compile(self) -> None:
@@ -965,7 +965,7 @@ class ImageFitter:
                    f"{needed}) holds it, at the cost of a larger model")
             if psf.on_clip == "raise":
                 raise ValueError(msg)
-            warnings.warn(msg, stacklevel=3)
+            warn(msg)
         return float(lost[worst])
 
     # --- fitting -----------------------------------------------------------------------------
@@ -1057,9 +1057,9 @@ class ImageFitter:
         if not np.all(np.isfinite(observed)):
             raise ValueError("observed image has NaN/inf pixels")
         if self.single_depth:
-            warnings.warn("the scene has a single depth: even-order terms (defocus, astigmatism, spherical) can "
+            warn("the scene has a single depth: even-order terms (defocus, astigmatism, spherical) can "
                           "flip sign undetectably (the W(x) / -W(-x) twin), and so can one principal meridian of "
-                          "the second-order terms; expect result.ambiguous with up to four solutions", stacklevel=2)
+                          "the second-order terms; expect result.ambiguous with up to four solutions")
         obs = jnp.asarray(observed, self.dtype)
         start = np.zeros(self.n_coef) if start_um is None else np.asarray(start_um, dtype=np.float64)
         start = np.pad(start, (0, max(0, self.n_coef - start.size)))[: self.n_coef]
@@ -1118,10 +1118,10 @@ class ImageFitter:
                 distinct.append(f)
         ambiguous = any(f.neg_log_likelihood - best.neg_log_likelihood < self.settings.twin_tolerance for f in distinct)
         if best.misfit:
-            warnings.warn(f"the model does not fit this photo to its noise (reduced chi-square {best.reduced_chi2:.2f}, "
+            warn(f"the model does not fit this photo to its noise (reduced chi-square {best.reduced_chi2:.2f}, "
                           f"residual correlation {best.residual_correlation:.2f}): the eye may have more aberration than "
                           f"n_max models, or the scene/photo differ from the model; the covariance is the robust "
-                          f"(sandwich) one — check the residual image", stacklevel=2)
+                          f"(sandwich) one — check the residual image")
         lost = self._grid_loss(best.zernike_um)
         return dataclasses.replace(best, ambiguous=ambiguous, alternatives=tuple(distinct), psf_lost_fraction=lost)
 

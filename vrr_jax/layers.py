@@ -28,11 +28,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
 
 import jax.numpy as jnp
 import numpy as np
 
+from .messages import warn
 from .units import ACUITY_20_20_RAD
 
 __all__ = ["LayerPlan", "plan_layers", "vergence_D", "default_spacing_D", "pull_push_fill"]
@@ -136,9 +136,9 @@ def plan_layers(vergence: np.ndarray, *, spacing_D: float, max_layers: int = 24,
         n = max_layers
         spacing_D = span / (n - 1)
         if spacing_D > 2.0 * wanted:
-            warnings.warn(f"max_layers={max_layers} widens the layer spacing from {wanted:.3f} D to {spacing_D:.3f} D "
+            warn(f"max_layers={max_layers} widens the layer spacing from {wanted:.3f} D to {spacing_D:.3f} D "
                           f"over this scene's {span:.2f} D: expect layering error between layer centres — raise "
-                          f"max_layers or pass layer_spacing_D='auto' with a tolerance", stacklevel=3)
+                          f"max_layers or pass layer_spacing_D='auto' with a tolerance")
     else:
         spacing_D = span / (n - 1)  # ≤ the requested spacing; the grid ends on the nearest vergence
     return LayerPlan(lo + spacing_D * np.arange(n), float(spacing_D))

@@ -61,6 +61,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .messages import warn
 from .inverse import ImageFit
 from .io import read_population_statistics
 from .settings import MAX_CHAIN_STEPS, MAX_WALKERS, POSTERIOR_MOVES
@@ -278,7 +279,7 @@ def _named_moves(name: str, fit, prior: GaussianPrior | None, log_prob):
         try:
             modes = laplace_modes(fit, prior, log_prob)
         except ValueError as err:
-            warnings.warn(f"{err}: sampling with the DE moves alone", stacklevel=3)
+            warn(f"{err}: sampling with the DE moves alone")
             name = "de"
         else:
             laplace = laplace_move(*modes)
@@ -329,7 +330,7 @@ def sample_posterior(
     if resume and overwrite:
         raise ValueError("resume and overwrite exclude each other")
     if getattr(fit, "misfit", False):
-        warnings.warn(misfit_warning(fit), stacklevel=2)
+        warn(misfit_warning(fit))
     lp = _batched(_log_prob_fn(fit, prior), -(-n_walkers // WALKER_BATCH_DIVISOR))
     recentred = None  # the Laplace proposal, re-centred once at step RECENTRE_AT_STEP (moves="laplace")
 
@@ -369,7 +370,7 @@ def sample_posterior(
     finally:
         if claim is not None:
             claim.release()
-    return _summarise(sampler, fit.parameter_names, stacklevel=3)
+    return _summarise(sampler, fit.parameter_names)
 
 
 def misfit_warning(fit) -> str:
@@ -417,7 +418,7 @@ def _run_until_converged(sampler, start, n_steps: int, *, progress: bool, target
                     return
 
 
-def _summarise(chain, names, *, stacklevel: int = 2) -> PosteriorResult:
+def _summarise(chain, names) -> PosteriorResult:
     """Burn-in 2 τ_max, thinning τ_max/2 and the 50 τ convergence rule, from an emcee sampler or backend."""
     chain_len = int(chain.iteration)
     if chain_len < 1:
@@ -429,16 +430,15 @@ def _summarise(chain, names, *, stacklevel: int = 2) -> PosteriorResult:
     if finite.size < tau.size:  # a chain of a few steps (or a stuck walker) has no autocorrelation estimate
         tau_max = math.nan
         converged = False
-        warnings.warn(f"chain of {chain_len} steps is too short to estimate its autocorrelation time τ; "
-                      f"summarised with half of it as burn-in and no thinning — run longer (50 τ)",
-                      stacklevel=stacklevel)
+        warn(f"chain of {chain_len} steps is too short to estimate its autocorrelation time τ; "
+                      f"summarised with half of it as burn-in and no thinning — run longer (50 τ)")
         burn, thin = chain_len // 2, 1
     else:
         tau_max = float(np.max(finite))
         converged = chain_len >= TARGET_TAU * tau_max
         if not converged:
-            warnings.warn(f"chain of {chain_len} steps is shorter than 50 τ = {50 * tau_max:.0f} steps "
-                          f"(τ_max = {tau_max:.1f}); intervals may be unreliable — run longer", stacklevel=stacklevel)
+            warn(f"chain of {chain_len} steps is shorter than 50 τ = {50 * tau_max:.0f} steps "
+                          f"(τ_max = {tau_max:.1f}); intervals may be unreliable — run longer")
         burn = int(min(2 * tau_max, chain_len // 2))
         thin = max(1, int(tau_max / 2))
     samples = chain.get_chain(discard=burn, thin=thin, flat=True)
@@ -544,5 +544,5 @@ def corner_plot(result: PosteriorResult, path: str | Path, *, truths=None, n_mod
     n = n_modes or sum(name.startswith("c") for name in result.parameter_names)
     fig = corner.corner(result.samples[:, :n], labels=list(result.parameter_names[:n]),
                         truths=None if truths is None else list(truths)[:n], quantiles=[0.16, 0.5, 0.84],
-                        show_titles=True, title_fmt=".3f", fig=new_figure(n, n, figsize=(2.0 * n, 2.0 * n))[0])
+                        show_titles=True, title_fmt=".3g", fig=new_figure(n, n, figsize=(2.0 * n, 2.0 * n))[0])
     return save_figure(fig, path, dpi=90)

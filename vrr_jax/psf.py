@@ -62,7 +62,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
 from functools import partial
 from collections.abc import Callable
 from typing import Literal
@@ -72,6 +71,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
+from .messages import warn
 from . import zernike as zk
 from .eye import Eye
 from .settings import AUTO, PSFSettings
@@ -628,22 +628,22 @@ def _report(result: PSFStack, eye: Eye, *, on_clip: str, clip_tolerance: float, 
                f"(tolerance {clip_tolerance:.2%}); {advice}")
         if on_clip == "raise":
             raise ValueError(msg)
-        warnings.warn(msg, stacklevel=3)
+        warn(msg)
     if result.method == "wave":
         return
     noise = np.asarray(result.relative_noise, dtype=np.float64)
     if np.max(noise) > noise_tolerance:
-        warnings.warn(f"too few rays: estimated relative noise {np.max(noise):.0%} of the PSF's RMS with "
-                      f"{result.n_rays} rays (tolerance {noise_tolerance:.0%}); raise n_rays", stacklevel=3)
+        warn(f"too few rays: estimated relative noise {np.max(noise):.0%} of the PSF's RMS with "
+                      f"{result.n_rays} rays (tolerance {noise_tolerance:.0%}); raise n_rays")
     airy = airy_radius_arcmin(eye.pupil_diameter_mm, eye.wavelength_nm)
     rms = np.asarray(result.rms_radius_arcmin, dtype=np.float64)
     sharp = rms < airy
     if np.any(sharp) and airy > 0.5 * result.pixel_arcmin:
         d = result.defocus_D[np.flatnonzero(sharp)]
-        warnings.warn(
+        warn(
             f"geometric PSF narrower than diffraction at defocus {np.round(d, 3).tolist()} D (RMS radius "
             f"{rms[sharp].min():.3f} arcmin < Airy radius {airy:.3f} arcmin at {result.pixel_arcmin} arcmin "
-            f"pixels): the ray PSF misses the diffraction core there; use method='wave'", stacklevel=3)
+            f"pixels): the ray PSF misses the diffraction core there; use method='wave'")
 
 
 def ospsf(eye: Eye, *, pixel_arcmin: float, defocus_range_D: tuple[float, float], spacing_D: float | None = None,

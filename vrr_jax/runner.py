@@ -48,6 +48,7 @@ import time
 import uuid
 from pathlib import Path
 
+from .messages import warn
 from .cohort import Cohort
 from .config import (ConfigError, EyeConfig, RunConfig, SceneConfig, _lookup, apply_overrides, check_run_name,
                      config_from_dict, config_to_dict, fit_settings, render_settings, validate_config)
@@ -190,7 +191,7 @@ class _Inputs:
     observed: object = None
     prior: object = None
     focus_m: float = float("inf")  # the accommodation rendered with (rendering.focus_m, or what the eye reaches)
-    focus: object = None  # the vrr_jax.accommodation.Focus, when eye.age_years asked for the model
+    focus: object = None  # the vrr_jax.accommodation.Focus of a single eye (what it reached for the target)
 
 
 def _prepare(config: RunConfig, cache: dict) -> _Inputs:
@@ -230,9 +231,10 @@ def _prepare(config: RunConfig, cache: dict) -> _Inputs:
 
         prior = population_prior(config.sampling.prior, pupil_diameter_mm=eye.pupil_diameter_mm)
     focus_m, focus = config.rendering.focus_m, None
-    if config.eye.age_years is not None:
-        if isinstance(eye, Cohort):
+    if isinstance(eye, Cohort):  # one accommodation (1 / rendering.focus_m) for every eye of the population
+        if config.eye.age_years is not None:
             raise ConfigError("eye.age_years: each eye of a population has its own far point; render one eye at a time")
+    else:  # rendering.focus_m is the target: the eye reaches it within its far point (and amplitude, with an age)
         from .accommodation import focus_for
 
         try:
@@ -349,9 +351,8 @@ def _render_and_fit(config: RunConfig, folder: Path, inputs: _Inputs, bar) -> tu
         return metrics, images
     t0 = time.perf_counter()
     if inputs.focus is not None and inputs.focus.limited_by:
-        import warnings
 
-        warnings.warn(f"accommodation: {inputs.focus}", stacklevel=2)
+        warn(f"accommodation: {inputs.focus}")
     out, info = render_layers(image, depth, eye, fov_deg=fov, focus_m=inputs.focus_m,
                               settings=render_settings(config), key=jax.random.key(config.seed),
                               pupil_diameter_mm=config.optics.pupil_diameter_mm)
@@ -530,7 +531,6 @@ def _seal(folder: Path, name: str) -> None:
 
 def _named_apart(partial: Path, root: Path, why: str) -> Path:
     """Land ``partial`` beside ``root`` as ``root-2``, ``root-3``, … and say so."""
-    import warnings
 
     for k in range(2, 1000):
         other = root.with_name(f"{root.name}-{k}")
@@ -538,7 +538,7 @@ def _named_apart(partial: Path, root: Path, why: str) -> Path:
             rename_noreplace(partial, other)
         except FileExistsError:
             continue
-        warnings.warn(f"{root}: {why}; this run was written to {other} instead", stacklevel=3)
+        warn(f"{root}: {why}; this run was written to {other} instead")
         return other
     raise FileExistsError(f"{root}: {why}, and no free name {root.name}-2 … -999; the run is kept in {partial}")
 

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
 from functools import partial
 
 import equinox as eqx
@@ -45,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
+from .messages import warn
 from .eye import Eye
 from .slope_fit import SlopeFit, fit_slopes
 from .zernike import wavefront_um
@@ -310,7 +310,7 @@ class SlopeMeasurement:
     def fit(self, n_max: int, **kwargs) -> SlopeFit:
         """:func:`vrr_jax.fit_slopes` on these slopes (lenslet-averaged design).
 
-        Warns ("do not trust this fit") when spots left their lenslet's area and were not sorted
+        Flags the fit (``untrustworthy``: the reason) and warns when spots left their lenslet's area and were not sorted
         (``spot_sorting="never"``) and the fit leaves more than 5% of the slope RMS unexplained, or
         when spots were sorted but the fit leaves more than 1% unexplained or more than 10% of the
         lenslets could not be assigned (the wavefront is beyond what sorting can unwrap).
@@ -327,19 +327,25 @@ class SlopeMeasurement:
             lost = sum("spot sorting" in e.reason for e in self.excluded)
             n_all = self.n_lenslets + len(self.excluded)
             if fit.residual_rms_mrad > 0.01 * slope_rms or lost > 0.1 * n_all:
-                warnings.warn(
+                return _distrusted(fit,
                     f"spots left their lenslets' areas and spot sorting could not follow the wavefront everywhere "
                     f"({lost} of {n_all} lenslets unassignable, {fit.residual_rms_mrad / slope_rms:.1%} of the slope "
                     f"RMS unexplained): the aberration is beyond what this sensor can unwrap (spots merge); use a "
-                    f"shorter focal length or a smaller pupil; do not trust this fit", stacklevel=2)
+                    f"shorter focal length or a smaller pupil; do not trust this fit")
             return fit
         if out_of_range and fit.residual_rms_mrad > 0.05 * slope_rms:
-            warnings.warn(
+            return _distrusted(fit,
                 f"{out_of_range} spots left their lenslet's area and the fit leaves "
                 f"{fit.residual_rms_mrad / slope_rms:.0%} of the slope RMS unexplained: the aberration "
                 f"exceeds this sensor's dynamic range (±{0.5 * self.lenslet_pitch_mm:.2f} mm of spot travel) "
-                f"and spots have probably crossed; do not trust this fit", stacklevel=2)
+                f"and spots have probably crossed; do not trust this fit")
         return fit
+
+
+def _distrusted(fit: SlopeFit, reason: str) -> SlopeFit:
+    """``fit`` flagged untrustworthy (``fit.untrustworthy = reason``), with a warning saying why."""
+    warn(reason)
+    return dataclasses.replace(fit, untrustworthy=reason)
 
 
 def _check_image(name: str, image) -> np.ndarray:

@@ -47,6 +47,7 @@ class SlopeFit:
     n_lenslets: int
     standard_error_um: np.ndarray
     converged: bool
+    untrustworthy: str = ""  # why the fit is not to be trusted ("" when it is): set by the measurement's checks
 
 
 def slope_design_matrix(x_mm, y_mm, *, pupil_radius_mm: float, n_max: int,

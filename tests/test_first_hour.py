@@ -1,0 +1,130 @@
+"""A first hour without traps (issue 29): focus as the eye would, CLI habits, display fixes."""
+
+import json
+import warnings
+
+import jax
+import numpy as np
+import pytest
+
+import vrr_jax as vrr
+from vrr_jax import io
+from vrr_jax.accommodation import focus_for
+from vrr_jax.cli import main
+from vrr_jax.clinical import zernike_from_sphero_cylinder
+
+
+def _myope(m_D: float = -3.0) -> vrr.Eye:
+    z = np.zeros(15)
+    z[:6] = zernike_from_sphero_cylinder(m_D, 0.0, 0.0, 6.0)
+    return vrr.Eye(z, 6.0)
+
+
+def _checker(n=48):
+    img = np.zeros((n, n, 3))
+    img[(np.arange(n)[:, None] // 4 + np.arange(n)[None, :] // 4) % 2 == 0] = 1.0
+    return img
+
+
+def test_a_minus_3_myope_sees_a_target_at_a_third_of_a_metre_sharp_and_one_at_2_m_blurred(tmp_path, capsys):
+    eye = _myope()
+    assert focus_for(eye, 1 / 3).accommodation_D == pytest.approx(0.0, abs=1e-6)  # its far point: relaxed
+    assert focus_for(eye, 2.0).limited_by == "far point"
+    eye.save(tmp_path / "eye.json")
+    img = _checker()
+    contrast = {}
+    for target in (1 / 3, 2.0):
+        scene = tmp_path / f"plane_{target:.2f}.exr"
+        io.write_exr(scene, img, np.full(img.shape[:2], target))
+        out = tmp_path / f"seen_{target:.2f}.exr"
+        assert main(["--quiet", "render", "--image", str(scene), "--eye", str(tmp_path / "eye.json"),
+                     "--fov-deg", "0.8", "--focus-m", str(target), "--psf-method", "wave", "-o", str(out)]) == 0
+        seen, _ = io.read_rgbd(out)
+        contrast[target] = float(seen[8:-8, 8:-8, 1].std() / img[8:-8, 8:-8, 1].std())
+        record = json.loads(out.with_suffix(".render.json").read_text())
+        assert record["focus"]["target_m"] == pytest.approx(target)
+    assert contrast[1 / 3] > 0.8  # in focus: the checker (1 arcmin squares at 3 mm … 6 mm pupil) survives
+    assert contrast[2.0] < 0.1  # 2.5 D beyond its far point: washed out, as a relaxed −3 D myope sees it
+    assert "limited by the far point" in capsys.readouterr().out
+
+
+def test_global_flags_after_the_subcommand_and_overrides_after_flags(tmp_path, capsys):
+    assert main(["eye", "aberration-free", "--quiet"]) == 0
+    capsys.readouterr()
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"name: c\noutput_dir: {tmp_path / 'runs'}\nscene: {{name: eye-chart, downsample: 4}}\n"
+                   f"optics: {{n_rays: 2000}}\n")
+    assert main(["run", str(cfg), "--quiet", "--overwrite", "scene.downsample=8", "name=c8"]) == 0
+    assert "downsample: 8" in (tmp_path / "runs" / "c8" / "config.yaml").read_text()
+    with pytest.raises(SystemExit) as stop:
+        main(["eye", "aberration-free", "--bogus"])
+    assert stop.value.code == 2
+
+
+def test_warnings_name_the_callers_line():
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        vrr.psf_stack(vrr.preset("keratoconus"), [0.0], pixel_arcmin=1.0, size=5, method="histogram", n_rays=2000,
+                      key=jax.random.key(0))
+    assert caught and all(w.filename == __file__ for w in caught), [(w.filename, w.lineno) for w in caught]
+
+
+def test_fit_slopes_flags_an_untrustworthy_fit_on_the_result_not_its_message():
+    from vrr_jax.shack_hartmann import LensletArray, flat_reference, simulate_spots, slopes_from_spots
+
+    lenslets = LensletArray()
+    eye = vrr.preset("keratoconus").with_zernike(2.0 * np.asarray(vrr.preset("keratoconus").zernike_um))
+    spots = simulate_spots(eye, lenslets, key=jax.random.key(0))
+    meas = slopes_from_spots(spots, flat_reference(lenslets), pixel_size_um=10, lenslet_pitch_mm=0.4,
+                             focal_length_mm=24, pupil_diameter_mm=6)
+    with pytest.warns(UserWarning):
+        fit = meas.fit(6)
+    assert "do not trust" in fit.untrustworthy
+    good = slopes_from_spots(simulate_spots(vrr.preset("lasik-post"), lenslets, key=jax.random.key(0)),
+                             flat_reference(lenslets), pixel_size_um=10, lenslet_pitch_mm=0.4, focal_length_mm=24,
+                             pupil_diameter_mm=6).fit(6)
+    assert good.untrustworthy == ""
+
+
+def test_a_zero_cylinder_prints_no_axis():
+    r = vrr.preset("aberration-free").refraction()
+    assert str(r).startswith("+0.00 DS  (M +0.00") and "DC" not in str(r)
+    assert " DC x " in str(vrr.preset("astigmatism").refraction())
+
+
+def test_the_psf_chart_runs_its_vertical_axis_up(tmp_path, monkeypatch):
+    from vrr_jax import charts
+
+    seen = {}
+    real = charts.save_figure
+
+    def keep(fig, path, **kw):
+        seen["fig"] = fig
+        return real(fig, path, **kw)
+
+    monkeypatch.setattr(charts, "save_figure", keep)
+    psf = np.zeros((1, 9, 9))
+    psf[0, 1, 4] = 1.0  # a point above the centre (rows grow downward: row 1 is +y)
+    charts.psf_chart(tmp_path / "p.png", psf, [0.0], 1.0)
+    ax = seen["fig"].axes[0]
+    bottom, top = ax.get_ylim()
+    assert top > 0 > bottom  # +y up, as the pupil and image conventions have it
+
+
+def test_corner_titles_keep_small_numbers(tmp_path, monkeypatch):
+    from vrr_jax import charts
+    from vrr_jax.posterior import PosteriorResult, corner_plot
+
+    seen = {}
+    real = charts.save_figure
+    monkeypatch.setattr(charts, "save_figure", lambda fig, path, **kw: (seen.setdefault("fig", fig), real(fig, path, **kw))[1])
+    rng = np.random.default_rng(0)
+    samples = rng.normal([0.0012, 0.3], [0.0003, 0.01], size=(4000, 2))
+    res = PosteriorResult(samples, ("c3", "c4"), np.ones(2), 0.5, 100, 2, 1, True)
+    corner_plot(res, tmp_path / "c.png")
+    title = seen["fig"].axes[0].get_title()
+    import re
+
+    numbers = [float(v) for v in re.findall(r"[-+]?\d*\.\d+", title)]
+    assert len(numbers) == 3 and all(v != 0 for v in numbers), title  # median and both errors, none rounded to 0
+    assert numbers[0] == pytest.approx(0.0012, rel=0.05)
