@@ -128,3 +128,40 @@ def test_corner_titles_keep_small_numbers(tmp_path, monkeypatch):
     numbers = [float(v) for v in re.findall(r"[-+]?\d*\.\d+", title)]
     assert len(numbers) == 3 and all(v != 0 for v in numbers), title  # median and both errors, none rounded to 0
     assert numbers[0] == pytest.approx(0.0012, rel=0.05)
+
+
+def test_split_rhat_and_ess_against_analytic_chains():
+    from vrr_jax.posterior import split_rhat_and_ess
+
+    rng = np.random.default_rng(1)
+    iid = rng.normal(size=(2000, 8, 2))
+    rhat, ess = split_rhat_and_ess(iid)
+    assert np.all(rhat < 1.01) and np.all((0.85 * 16000 < ess) & (ess < 1.15 * 16000))
+    rho = 0.9  # AR(1): ESS = N (1 − ρ) / (1 + ρ)
+    ar = np.zeros((4000, 8, 1))
+    noise = rng.normal(size=ar.shape) * np.sqrt(1 - rho**2)
+    for t in range(1, len(ar)):
+        ar[t] = rho * ar[t - 1] + noise[t]
+    _, ess_ar = split_rhat_and_ess(ar)
+    assert ess_ar[0] == pytest.approx(32000 * (1 - rho) / (1 + rho), rel=0.25)
+    stuck = iid.copy()
+    stuck[:, :4] += 1.0  # half the walkers elsewhere: not mixed
+    assert np.all(split_rhat_and_ess(stuck)[0] > 1.1)
+
+
+def test_the_progress_bar_ends_where_the_stop_rule_predicts(tmp_path, capsys):
+    import re
+    import types
+
+    import jax.numpy as jnp
+
+    from vrr_jax.posterior import sample_posterior
+
+    fit = types.SimpleNamespace(zernike_um=np.zeros(4), theta=np.zeros(3), covariance=np.eye(3) * 0.01,
+                                parameter_names=("c3", "gain", "offset"),
+                                neg_log_likelihood_at=lambda t: 0.5 * jnp.sum(t * t) / 0.01)
+    res = sample_posterior(fit, n_walkers=8, n_steps=100_000, key=jax.random.key(0), progress=True, moves="de")
+    totals = [int(t) for t in re.findall(r"/(\d+) \[", capsys.readouterr().err)]
+    assert res.converged and res.n_steps < 5000
+    assert totals[0] == 100_000 and totals[-1] < 5000  # the budget first, then the predicted stop
+    assert res.rhat is not None and np.all(res.rhat < 1.1) and np.all(res.ess > 100)

@@ -384,10 +384,12 @@ def _cmd_sample(args) -> int:
                "interval_68": result.interval(0.68).tolist(), "interval_95": result.interval(0.95).tolist(),
                "tau": result.tau.tolist(), "acceptance_fraction": result.acceptance_fraction,
                "n_steps": result.n_steps, "burn": result.burn, "thin": result.thin, "converged": result.converged,
-               "moves": args.moves, "fit_misfit": bool(fit.misfit), "adjusted": result.adjusted}
+               "moves": args.moves, "fit_misfit": bool(fit.misfit), "adjusted": result.adjusted,
+               "rhat": result.rhat.tolist(), "ess_bulk": result.ess.tolist()}
     io.write_json(summary_json, summary)
-    print(f"wrote {args.output}, {stem}_corner.png, {stem}_summary.json (τ_max {max(result.tau):.1f}, "
-          f"acceptance {result.acceptance_fraction:.2f})")
+    print(f"wrote {args.output}, {stem}_corner.png, {stem}_summary.json (τ_max {np.nanmax(result.tau):.1f}, "
+          f"acceptance {result.acceptance_fraction:.2f}, R-hat max {np.nanmax(result.rhat):.3f}, bulk ESS min "
+          f"{np.nanmin(result.ess):.0f})")
     return 0
 
 

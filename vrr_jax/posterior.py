@@ -73,7 +73,7 @@ RECENTRE_AT_STEP = 100  # the Laplace proposal moves to the mean of the chain's 
 
 __all__ = ["GaussianPrior", "population_prior", "PosteriorResult", "sample_posterior", "read_chain", "corner_plot",
            "laplace_modes", "LaplaceProposal", "laplace_move", "misfit_warning", "sandwich_adjusted",
-           "claim_chain"]
+           "claim_chain", "split_rhat_and_ess"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,6 +113,8 @@ class PosteriorResult:
     thin: int
     converged: bool  # chain ≥ 50 τ_max
     adjusted: str | None = None  # "sandwich": samples mapped by sandwich_adjusted
+    rhat: np.ndarray | None = None  # [P] rank-normalised split R-hat over the walkers (after burn-in)
+    ess: np.ndarray | None = None  # [P] bulk effective sample size (after burn-in)
 
     def interval(self, level: float = 0.68) -> np.ndarray:
         """Central credible intervals ``[P, 2]``."""
@@ -390,7 +392,8 @@ def misfit_warning(fit) -> str:
 
 def _run_until_converged(sampler, start, n_steps: int, *, progress: bool, target_tau, check_every: int,
                          recentre: LaplaceProposal | None = None) -> None:
-    """Run up to ``n_steps`` more steps (one progress bar over the budget), stopping after a multiple
+    """Run up to ``n_steps`` more steps (one progress bar, over the budget until τ is first estimated,
+    then over the steps the stop rule predicts, so its ETA is the expected one), stopping after a multiple
     of ``check_every`` once the whole chain is ``target_tau`` τ_max long: the chain it stops with is
     the first part of the one the whole budget gives (one generator, one random stream).
     ``recentre`` is re-centred on the chain's steps ``RECENTRE_AT_STEP // 2 … RECENTRE_AT_STEP − 1``
@@ -414,6 +417,10 @@ def _run_until_converged(sampler, start, n_steps: int, *, progress: bool, target
             if target_tau and done % check_every == 0 and done < n_steps:
                 tau = np.asarray(sampler.get_autocorr_time(tol=0), dtype=np.float64)
                 bar.set_postfix(tau_max=f"{np.max(tau):.1f}", refresh=False)
+                if np.all(np.isfinite(tau)):  # the bar's end (and so its ETA): where the stop rule predicts
+                    expected = done + max(0, int(math.ceil(target_tau * float(np.max(tau)))) - sampler.iteration)
+                    bar.total = min(n_steps, max(expected, done + 1))
+                    bar.refresh()
                 if np.all(np.isfinite(tau)) and sampler.iteration >= target_tau * float(np.max(tau)):
                     return
 
@@ -442,9 +449,51 @@ def _summarise(chain, names) -> PosteriorResult:
         burn = int(min(2 * tau_max, chain_len // 2))
         thin = max(1, int(tau_max / 2))
     samples = chain.get_chain(discard=burn, thin=thin, flat=True)
+    rhat, ess = split_rhat_and_ess(chain.get_chain(discard=burn))
     acceptance = float(np.mean(chain.acceptance_fraction)) if hasattr(chain, "acceptance_fraction") else \
         float(np.mean(chain.accepted / max(chain_len, 1)))
-    return PosteriorResult(samples, tuple(names), tau, acceptance, chain_len, burn, thin, bool(converged))
+    return PosteriorResult(samples, tuple(names), tau, acceptance, chain_len, burn, thin, bool(converged),
+                           rhat=rhat, ess=ess)
+
+
+def split_rhat_and_ess(chain: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rank-normalised split R-hat and bulk effective sample size of ``chain`` ``[steps, walkers, P]``
+    (Vehtari, Gelman, Simpson, Carpenter & Bürkner 2021, Bayesian Analysis 16:667), each walker a
+    chain. Every walker is split in halves; the pooled draws are replaced by their normal scores
+    ``Φ⁻¹((rank − 3/8) / (S + 1/4))``; ``R̂ = √(var⁺ / W)`` with ``var⁺ = (n−1)/n W + B/n``; the ESS is
+    ``M n / τ``, ``τ = −1 + 2 Σ ρ̂`` summed over Geyer's initial positive, monotone pairs of the
+    multi-chain autocorrelation ``ρ̂_t = 1 − (W − mean autocovariance_t) / var⁺``. Independent draws
+    give R̂ ≈ 1 and an ESS near the number of draws; R̂ > 1.01 says the walkers have not mixed."""
+    from scipy.special import ndtri
+
+    x = np.asarray(chain, np.float64)
+    n_steps, n_chains, n_par = x.shape
+    half = n_steps // 2
+    if half < 2:
+        nan = np.full(n_par, np.nan)
+        return nan, nan
+    x = np.concatenate([x[:half], x[-half:]], axis=1)  # [n, 2M, P]
+    n, m = x.shape[:2]
+    ranks = np.argsort(np.argsort(x.reshape(-1, n_par), axis=0), axis=0).reshape(x.shape) + 1.0
+    z = ndtri((ranks - 0.375) / (n * m + 0.25))
+    means = z.mean(axis=0)
+    w = z.var(axis=0, ddof=1).mean(axis=0)
+    b = n * means.var(axis=0, ddof=1)
+    var_plus = (n - 1) / n * w + b / n
+    rhat = np.sqrt(var_plus / w)
+    centred = z - means
+    spectrum = np.fft.rfft(centred, n=2 * n, axis=0)
+    acov = np.fft.irfft(np.abs(spectrum) ** 2, axis=0)[:n] / n  # [n, 2M, P] each chain's autocovariance
+    rho = 1.0 - (w - acov.mean(axis=1)) / var_plus  # [n, P]; rho[0] = 1 up to (n−1)/n
+    rho[0] = 1.0
+    ess = np.empty(n_par)
+    for p in range(n_par):
+        pairs = rho[:-1:2, p] + rho[1::2, p]  # Geyer: sums of adjacent pairs, kept while positive ...
+        k = int(np.argmax(pairs <= 0)) if np.any(pairs <= 0) else len(pairs)
+        pairs = np.minimum.accumulate(pairs[:k])  # ... and made monotone
+        tau = -1.0 + 2.0 * float(np.sum(pairs))
+        ess[p] = n * m / max(tau, 1.0 / np.log10(n * m))  # the bound Stan's implementation uses
+    return rhat, ess
 
 
 def sandwich_adjusted(result: PosteriorResult, fit, prior: GaussianPrior | None = None) -> PosteriorResult:
