@@ -165,3 +165,57 @@ def test_the_progress_bar_ends_where_the_stop_rule_predicts(tmp_path, capsys):
     assert res.converged and res.n_steps < 5000
     assert totals[0] == 100_000 and totals[-1] < 5000  # the budget first, then the predicted stop
     assert res.rhat is not None and np.all(res.rhat < 1.1) and np.all(res.ess > 100)
+
+
+def test_import_zernike_tables_in_every_index_convention(tmp_path):
+    from vrr_jax.zernike import nm_from_osa, noll_from_osa
+
+    eye = vrr.preset("lasik-post")
+    z = np.asarray(eye.zernike_um, np.float64)
+    js = [j for j in range(z.size) if z[j] != 0]
+    z = [float(v) for v in z]
+    tables = {
+        "j": "j,coefficient_um\n" + "".join(f"{j},{z[j]!r}\n" for j in js),
+        "nm": "n,m,coefficient_um\n" + "".join(f"{nm_from_osa(j)[0]},{nm_from_osa(j)[1]},{z[j]!r}\n" for j in js),
+        "noll": "noll,coefficient_nm\n" + "".join(f"{noll_from_osa(j)},{1000 * z[j]!r}\n" for j in js[::-1]),
+    }
+    for name, body in tables.items():
+        path = tmp_path / f"{name}.csv"
+        path.write_text("# pupil_diameter_mm: 6\n# eye: od\n" + body)
+        out = tmp_path / f"{name}.json"
+        assert main(["import-zernike", str(path), "-o", str(out)]) == 0
+        got = vrr.Eye.load(out)
+        np.testing.assert_allclose(np.asarray(got.zernike_um)[:len(z)], z, atol=1e-6)
+        assert got.eye == "OD" and got.pupil_diameter_mm == 6.0
+    from vrr_jax.io import read_zernike_table
+
+    flipped = read_zernike_table(tmp_path / "j.csv", negate=True, pupil_diameter_mm=5.0)
+    assert flipped["pupil_diameter_mm"] == 5.0 and flipped["zernike_um"][js[0]] == pytest.approx(-z[js[0]])
+    (tmp_path / "dup.csv").write_text("j,coefficient_um\n4,0.1\n4,0.2\n")
+    with pytest.raises(ValueError, match="listed twice"):
+        read_zernike_table(tmp_path / "dup.csv", pupil_diameter_mm=6)
+    (tmp_path / "nopupil.csv").write_text("j,coefficient_um\n4,0.1\n")
+    with pytest.raises(ValueError, match="no pupil"):
+        read_zernike_table(tmp_path / "nopupil.csv")
+    (tmp_path / "bad.csv").write_text("n,m,coefficient_um\n2,1,0.1\n")
+    with pytest.raises(ValueError, match="no Zernike term"):
+        read_zernike_table(tmp_path / "bad.csv", pupil_diameter_mm=6)
+
+
+def test_render_a_photo_without_a_depth_map_and_plot_an_eye(tmp_path):
+    photo = tmp_path / "photo.png"
+    io.write_png(photo, _checker(32))
+    out = tmp_path / "seen.png"
+    assert main(["--quiet", "render", "--image", str(photo), "--distance-m", "0.5", "--eye", "aberration-free",
+                 "--fov-deg", "0.6", "--focus-m", "2", "-o", str(out)]) == 0
+    record = json.loads(out.with_suffix(".render.json").read_text())
+    assert record["focus"]["target_m"] == 2.0 and io.read_image(out).shape == (32, 32, 3)
+    assert io.read_image(out)[..., 1].std() < 0.5 * io.read_image(photo)[..., 1].std()  # 1.5 D out of focus
+    assert main(["render", "--image", str(photo), "--distance-m", "1", "--depth", str(photo), "--eye",
+                 "aberration-free", "--fov-deg", "1", "-o", str(tmp_path / "x.png")]) == 2
+    chart = tmp_path / "eye.png"
+    assert main(["--quiet", "eye", "astigmatism", "--pupil-diameter-mm", "4", "--defocus-d", "0.5", "--plot",
+                 str(chart)]) == 0
+    from PIL import Image
+
+    assert Image.open(chart).size[0] > 1000

@@ -100,6 +100,40 @@ def residual_chart(path: str | Path, residual, noise_sigma: float) -> Path:
     return save_figure(fig, path)
 
 
+def eye_chart(path: str | Path, wavefront_um, pupil_radius_mm: float, psf, pixel_arcmin: float, quality,
+              title: str = "") -> Path:
+    """An eye at a glance: its wavefront map (µm over the pupil, ANSI frame: +x right, +y up; NaN
+    outside), its PSF (square-root stretch, arcmin, +y up) and its radial MTF against the
+    diffraction limit (``quality``: :func:`vrr_jax.metrics.image_quality` at the same pupil and defocus)."""
+    w = np.asarray(wavefront_um, np.float64)
+    p = np.asarray(psf, np.float64)
+    c = quality.curves
+    fig, (a, b, m) = new_figure(1, 3, figsize=(12.0, 3.6), constrained_layout=True)
+    r = pupil_radius_mm
+    im = a.imshow(w, cmap="RdBu_r", extent=(-r, r, -r, r), vmin=-np.nanmax(np.abs(w)), vmax=np.nanmax(np.abs(w)))
+    fig.colorbar(im, ax=a, label="wavefront (µm)")
+    a.set_xlabel("x (mm, +x right)")
+    a.set_ylabel("y (mm, +y up)")
+    a.set_title(f"wavefront, RMS {quality.rms_um:.3f} µm", fontsize=9)
+    n = p.shape[0]
+    keep = int(min(n // 2, max(10, np.ceil(4 * quality.ee50_radius_arcmin / pixel_arcmin))))  # 4 × the EE50 radius
+    p = np.clip(p[n // 2 - keep:n // 2 + keep + 1, n // 2 - keep:n // 2 + keep + 1], 0.0, None)
+    half = p.shape[0] * pixel_arcmin / 2
+    b.imshow(np.sqrt(p / p.max()), cmap="magma", extent=(-half, half, -half, half))
+    b.set_xlabel("arcmin (+x right)")
+    b.set_ylabel("arcmin (+y up)")
+    b.set_title(f"PSF ({quality.psf_method}), Strehl {quality.strehl:.3g}", fontsize=9)
+    m.plot(c["mtf_cpd"], c["mtf_dl"], "k--", lw=1, label="diffraction-limited")
+    m.plot(c["mtf_cpd"], c["mtf"], lw=1.5, label="eye")
+    m.set_xlim(0, min(60.0, max(c["mtf_cpd"])))
+    m.set_ylim(0, 1.02)
+    m.set_xlabel("spatial frequency (cycles/degree)")
+    m.set_ylabel("MTF (radial average)")
+    m.legend(fontsize=8)
+    fig.suptitle(title or f"at {quality.defocus_D:+g} D; {quality.acuity_text()}", fontsize=9)
+    return save_figure(fig, path)
+
+
 def quality_chart(path: str | Path, quality) -> Path:
     """An eye's radial MTF against the diffraction-limited one (cycles/degree) and its encircled energy
     (arcmin), from :func:`vrr_jax.metrics.image_quality`."""

@@ -81,7 +81,11 @@ def _load_eye(spec: str):
 
 
 def _cmd_eye(args) -> int:
+    if args.plot:
+        _check_outputs({"--plot": _check_output(args.plot, (".png",), "--plot")})
     eye = _load_eye(args.eye)
+    if args.pupil_diameter_mm is not None:
+        eye = eye.with_pupil(args.pupil_diameter_mm)
     print(f"eye {eye.id or args.eye} {eye.eye}  pupil {eye.pupil_diameter_mm:g} mm  λ {eye.wavelength_nm:g} nm")
     from .clinical import paraxial_refraction
     from .metrics import metric_refraction
@@ -95,8 +99,39 @@ def _cmd_eye(args) -> int:
     print(eye.coefficient_table())
     from .metrics import image_quality
 
-    print(image_quality(eye).summary())
+    quality = image_quality(eye, defocus_D=args.defocus_d)
+    print(quality.summary())
+    if args.plot:
+        _eye_plot(args.plot, eye, quality, args.defocus_d)
+        print(f"wrote {args.plot}")
     return 0
+
+
+def _eye_plot(path: str, eye, quality, defocus_D: float) -> None:
+    """``vrr eye --plot``: the wavefront map, PSF and MTF of ``eye`` at ``defocus_D``."""
+    from .charts import eye_chart
+    from .clinical import defocus_um_from_diopters
+    from .psf import psf_stack
+    from .zernike import wavefront_um
+
+    r = eye.pupil_radius_mm
+    u = ((np.arange(256) + 0.5) / 256 * 2 - 1) * r
+    x, y = np.meshgrid(u, -u)  # rows grow downward: the top row is +y
+    c = np.pad(np.asarray(eye.zernike_um, np.float64), (0, max(0, 5 - eye.zernike_um.shape[0])))
+    c[4] += float(defocus_um_from_diopters(defocus_D, eye.pupil_diameter_mm))
+    w = np.asarray(wavefront_um(c, x.ravel(), y.ravel(), r), np.float64).reshape(x.shape)
+    w[x**2 + y**2 > r * r] = np.nan
+    common = dict(pixel_arcmin=quality.pixel_arcmin, on_clip="ignore")
+    try:
+        psf = psf_stack(eye, [defocus_D], method="wave", **common).psfs[0]
+    except ValueError:  # too steep for wave optics: the geometric PSF, as image_quality does
+        import jax
+
+        psf = psf_stack(eye, [defocus_D], method="histogram", n_rays=1_000_000, key=jax.random.key(0),
+                        noise_tolerance=1.0, **common).psfs[0]
+    eye_chart(path, w, r, psf, quality.pixel_arcmin, quality,
+              title=f"{eye.id or 'eye'} {eye.eye}: {eye.pupil_diameter_mm:g} mm pupil, {defocus_D:+g} D; "
+                    f"{quality.acuity_text()}")
 
 
 def _cmd_fit_slopes(args) -> int:
@@ -163,6 +198,20 @@ def _cmd_simulate_spots(args) -> int:
     io.write_sensor_image(args.output, spots)
     io.write_sensor_image(args.reference, ref)
     print(f"wrote {args.output} and {args.reference} ({spots.shape[0]}x{spots.shape[1]} px)")
+    return 0
+
+
+def _cmd_import_zernike(args) -> int:
+    from . import io
+    from .eye import Eye
+
+    _check_outputs({"-o": _check_output(args.output, (".json",))}, {"table": args.table})
+    data = io.read_zernike_table(args.table, pupil_diameter_mm=args.pupil_diameter_mm, eye=args.eye,
+                                 wavelength_nm=args.wavelength_nm, negate=args.negate)
+    eye = Eye.from_dict(data, source=args.table)
+    eye.save(args.output)
+    print(f"wrote {args.output}: {int((np.asarray(eye.zernike_um) != 0).sum())} coefficients over "
+          f"{eye.pupil_diameter_mm:g} mm, {eye.refraction()}")
     return 0
 
 
@@ -272,7 +321,13 @@ def _cmd_render(args) -> int:
     focus = focus_for(eye, args.focus_m, age_years=args.age_years, lag_per_D=args.lag_per_d)
     focus_m = focus.focus_m
     print(f"accommodation: {focus}")
-    image, depth = io.read_rgbd(args.image, args.depth, depth_scale_m=args.depth_scale_m)
+    if args.distance_m is not None:  # a photo without a depth map: one plane at that distance
+        if args.depth is not None:
+            raise UsageError("--distance-m puts the whole image at one distance; it excludes --depth")
+        image = io.read_image(args.image)
+        depth = np.full(image.shape[:2], float(args.distance_m))
+    else:
+        image, depth = io.read_rgbd(args.image, args.depth, depth_scale_m=args.depth_scale_m)
     out, info = render_layers(image, depth, eye, fov_deg=args.fov_deg, focus_m=focus_m, settings=settings,
                               pupil_diameter_mm=args.pupil_diameter_mm, progress=not args.quiet)
     # auto's choices: logged by vrr_jax.auto (shown unless --quiet)
@@ -461,6 +516,10 @@ def _parser() -> argparse.ArgumentParser:
     e = _command(sub, "eye", help="print an eye's refraction, RMS, coefficients and image quality (Strehl, MTF, "
                                    "encircled energy)")
     e.add_argument("eye", help="eye JSON file or preset name")
+    e.add_argument("--pupil-diameter-mm", type=_POSITIVE, help="evaluate at a smaller pupil (default: the eye's)")
+    e.add_argument("--defocus-d", type=_number(float), default=0.0, help="image quality of a point this many "
+                   "diopters from focus (positive: nearer, as myopia; default: 0)")
+    e.add_argument("--plot", help="also write a chart: wavefront map, PSF and MTF (.png)")
     e.set_defaults(func=_cmd_eye)
 
     f = _command(sub, "fit-slopes", help="fit Zernike coefficients to Shack-Hartmann slopes or spot images")
@@ -491,6 +550,19 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--reference", required=True, help="where to write the flat reference image")
     s.set_defaults(func=_cmd_simulate_spots)
 
+    iz = _command(sub, "import-zernike", help="an aberrometer's exported Zernike table (CSV) as an eye file")
+    iz.add_argument("table", help="CSV with an index column (j, osa, noll, or n and m) and coefficient_um (or "
+                    "coefficient_nm); '# pupil_diameter_mm: 6' / '# eye: OD' lines are read (vrr_jax.io."
+                    "read_zernike_table states the convention)")
+    iz.add_argument("--pupil-diameter-mm", type=_POSITIVE, help="the pupil the coefficients are over (default: "
+                    "the table's)")
+    iz.add_argument("--eye", choices=["OD", "OS"], help="right or left eye (default: the table's)")
+    iz.add_argument("--wavelength-nm", type=_POSITIVE, help="measurement wavelength (default: the table's, or 550)")
+    iz.add_argument("--negate", action="store_true", help="flip every sign (an instrument that reports the "
+                    "reference minus the wavefront)")
+    iz.add_argument("-o", "--output", required=True, help="eye.json to write")
+    iz.set_defaults(func=_cmd_import_zernike)
+
     sc = _command(sub, "scene", help="write a built-in scene (room, eye-chart, motorcycle) as EXR: RGB + depth")
     sc.add_argument("name", choices=["room", "eye-chart", "motorcycle"], help="the built-in scene")
     sc.add_argument("-o", "--output", required=True, help="scene.exr (linear RGB + Z in metres)")
@@ -510,6 +582,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--image", required=True, help="EXR with R,G,B(+Z), or PNG/TIFF (sRGB) with --depth")
     r.add_argument("--depth", help="depth in metres: EXR (Z), .npy, or 16-bit PNG with --depth-scale-m")
     r.add_argument("--depth-scale-m", type=_POSITIVE, help="metres per count of an integer depth image")
+    r.add_argument("--distance-m", type=_DISTANCE, help="no depth map: the whole image is one plane at this "
+                   "distance (a photo, a chart, a screen; inf allowed)")
     r.add_argument("--eye", required=True, help="eye JSON file or preset name")
     r.add_argument("--fov-deg", type=_POSITIVE, required=True, help="horizontal field of view of the image")
     r.add_argument("--focus-m", type=_DISTANCE, default=float("inf"), help="the target the eye looks at: it "

@@ -23,7 +23,7 @@ from .units import MAX_LINEAR_VALUE
 __all__ = ["read_slopes_csv", "write_slopes_csv", "read_sensor_image", "write_sensor_image", "srgb_to_linear",
            "linear_to_srgb", "read_image", "read_depth", "read_rgbd", "check_depth", "write_png", "write_exr",
            "read_population_statistics", "check_covariance", "read_weights", "atomic_output", "write_text",
-           "write_json", "image_shape", "MAX_IMAGE_PIXELS", "MAX_LINEAR_VALUE"]
+           "write_json", "image_shape", "MAX_IMAGE_PIXELS", "read_zernike_table"]
 
 SLOPE_COLUMNS = ("x_mm", "y_mm", "slope_x_mrad", "slope_y_mrad")
 
@@ -137,6 +137,88 @@ def write_slopes_csv(path: str | Path, x_mm, y_mm, slope_x_mrad, slope_y_mrad) -
     with atomic_output(path) as tmp:
         np.savetxt(tmp, data, delimiter=",", header=",".join(SLOPE_COLUMNS), comments="", fmt="%.9g")
     return path
+
+
+ZERNIKE_TABLE_INDEX = ("j", "osa", "noll", "n")  # the index columns a Zernike table may have (n goes with m)
+ZERNIKE_TABLE_VALUE = {"coefficient_um": 1.0, "c_um": 1.0, "um": 1.0, "coefficient_nm": 1e-3, "nm": 1e-3}
+
+
+def read_zernike_table(path: str | Path, *, pupil_diameter_mm: float | None = None, eye: str | None = None,
+                       wavelength_nm: float | None = None, negate: bool = False) -> dict:
+    """An aberrometer's exported Zernike table as the dict of an eye file (``Eye.from_dict``).
+
+    Format: CSV with a header naming an index — ``j`` (or ``osa``: OSA/ANSI Z80.28 single index from
+    0), ``noll`` (Noll's index from 1) or ``n,m`` (radial order and signed azimuthal frequency, ANSI
+    sign: m > 0 cosine, m < 0 sine) — and a value column ``coefficient_um`` (or ``c_um``, ``um``;
+    ``coefficient_nm`` / ``nm`` in nanometres). Lines starting with ``#`` may carry
+    ``# pupil_diameter_mm: 6``, ``# eye: OD``, ``# wavelength_nm: 555``; the keywords override them;
+    the pupil is required (in one or the other). The convention stated: the normalisation of
+    OSA/ANSI Z80.28 (``√((2−δ_m0)(n+1)) R_n^|m|``, the same for Noll's order) over the pupil radius,
+    the ANSI pupil frame (+x the examiner's right, +y up, the eye as the examiner sees it), µm of
+    wavefront; ``negate`` flips every sign, for an instrument that reports the reference minus the
+    wavefront. Indices not listed are 0; a repeated index is an error."""
+    from .zernike import osa_from_nm, osa_from_noll
+
+    path = Path(path)
+    _check_readable(path)
+    text = path.read_text()
+    if len(text) > 1 << 20:
+        raise ValueError(f"{path}: {len(text):,} characters; a Zernike table is a few hundred lines")
+    meta, rows = {}, []
+    for line in text.splitlines():
+        s = line.strip()
+        if s.startswith("#"):
+            if ":" in s:
+                k, v = s[1:].split(":", 1)
+                meta[k.strip().lower()] = v.strip()
+        elif s:
+            rows.append(s)
+    if not rows:
+        raise ValueError(f"{path}: no header and no rows")
+    reader = csv.DictReader(rows)
+    header = [h.strip().lower() for h in (reader.fieldnames or [])]
+    value_col = next((c for c in header if c in ZERNIKE_TABLE_VALUE), None)
+    index_col = next((c for c in header if c in ZERNIKE_TABLE_INDEX), None)
+    if value_col is None or index_col is None or (index_col == "n" and "m" not in header):
+        raise ValueError(f"{path}: the header must name an index (j, osa, noll, or n and m) and a value "
+                         f"({', '.join(ZERNIKE_TABLE_VALUE)}); got {header}")
+    scale = ZERNIKE_TABLE_VALUE[value_col] * (-1.0 if negate else 1.0)
+    coefficients: dict[int, float] = {}
+    for line, raw in enumerate(reader, start=2):
+        row = {k.strip().lower(): (v or "").strip() for k, v in raw.items() if k is not None}
+        try:
+            if index_col == "n":
+                n, m = int(row["n"]), int(row["m"])
+                if n < 0 or abs(m) > n or (n - m) % 2:
+                    raise ValueError(f"no Zernike term (n={n}, m={m})")
+                j = osa_from_nm(n, m)
+            elif index_col == "noll":
+                j = osa_from_noll(int(row["noll"]))
+            else:
+                j = int(row[index_col])
+            value = float(row[value_col]) * scale
+        except (KeyError, ValueError, TypeError) as err:
+            raise ValueError(f"{path}: line {line}: {err}") from None
+        if j < 0 or not np.isfinite(value):
+            raise ValueError(f"{path}: line {line}: index {j} / value {value} out of range")
+        if j in coefficients:
+            raise ValueError(f"{path}: line {line}: OSA j = {j} is listed twice")
+        coefficients[j] = value
+    if not coefficients:
+        raise ValueError(f"{path}: no coefficient rows")
+    z = np.zeros(max(coefficients) + 1)
+    for j, v in coefficients.items():
+        z[j] = v
+    pupil = pupil_diameter_mm if pupil_diameter_mm is not None else meta.get("pupil_diameter_mm")
+    if pupil is None:
+        raise ValueError(f"{path}: no pupil: give pupil_diameter_mm (--pupil-diameter-mm) or a "
+                         f"'# pupil_diameter_mm: 6' line")
+    out = {"format": "vrr_jax.eye/1", "zernike_um": z.tolist(), "pupil_diameter_mm": float(pupil),
+           "wavelength_nm": float(wavelength_nm if wavelength_nm is not None else meta.get("wavelength_nm", 550.0)),
+           "eye": str(eye if eye is not None else meta.get("eye", "")).upper(),
+           "id": str(meta.get("id", path.stem)),
+           "notes": f"imported from {path.name} ({index_col} index, {value_col}{', negated' if negate else ''})"}
+    return out
 
 
 def read_population_statistics(path: str | Path, *, pupil_diameter_mm: float | None = None):
