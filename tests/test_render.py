@@ -262,3 +262,39 @@ def test_bad_inputs_raise_clear_errors(change, match):
     args.update(change)
     with pytest.raises(ValueError, match=match):
         render(args["image"], args["depth"], FREE, fov_deg=args["fov_deg"], key=KEY)
+
+
+@pytest.mark.parametrize("method", ["splat", "wave"])
+def test_grad_and_jit_of_render_and_psf_stack_need_no_grid_sizes(x64, method):
+    """Issue 29: without psf_size (or pupil_samples) the traced grid holds the depths' defocus plus
+    trace_allowance_mrad for the eye; the gradient matches central differences of the same (jitted)
+    function to 0.5%, with and without sizes given; an eye beyond the allowance raises."""
+    rng = np.random.default_rng(3)
+    img = rng.uniform(0, 1, (16, 20, 1))
+    depth = np.where(np.arange(20)[None, :] < 10, 0.5, 2.0) * np.ones((16, 1))
+    target = rng.uniform(0, 1, img.shape)
+    eye = vrr.preset("lasik-post")
+    c0 = jnp.asarray(eye.zernike_um, jnp.float64)
+    sizes = {"splat": dict(psf_size=31), "wave": dict(psf_size=31, pupil_samples=96)}[method]
+    for extra in ({}, sizes):
+        def loss(c, extra=extra):
+            out = render(img, depth, eye.with_zernike(c), fov_deg=20 * 2.0 / 60, focus_m=1.0, psf_method=method,
+                         n_rays=5000, key=KEY, on_clip="ignore", **extra)
+            return jnp.sum((out - target) ** 2)
+
+        g = jax.grad(loss)(c0)
+        jitted = jax.jit(loss)
+        for j in (4, 12):
+            fd = (jitted(c0.at[j].add(1e-6)) - jitted(c0.at[j].add(-1e-6))) / 2e-6
+            assert float(g[j]) == pytest.approx(float(fd), rel=5e-3), (extra, j)
+
+    def psf_loss(c):
+        return jnp.sum(psf_stack(eye.with_zernike(c), [0.0, 1.0], pixel_arcmin=2.0, method=method, n_rays=5000,
+                                 key=KEY, on_clip="ignore").psfs ** 2)
+
+    g = jax.grad(psf_loss)(c0)
+    fd = (jax.jit(psf_loss)(c0.at[7].add(1e-6)) - jax.jit(psf_loss)(c0.at[7].add(-1e-6))) / 2e-6
+    assert float(g[7]) == pytest.approx(float(fd), rel=5e-3)
+    steep = jnp.asarray(vrr.preset("keratoconus").zernike_um, jnp.float64)  # 21 mrad: beyond 10 + the defocus
+    with pytest.raises(Exception, match="trace_allowance_mrad"):
+        jax.block_until_ready(jax.grad(psf_loss)(steep))

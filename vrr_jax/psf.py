@@ -66,6 +66,7 @@ from functools import partial
 from collections.abc import Callable
 from typing import Literal
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -470,8 +471,10 @@ def psf_stack(eye: Eye, defocus_D: ArrayLike, *, pixel_arcmin: float, key: PRNGK
     its knobs; keywords named after its fields (``method=``, ``n_rays=``, ``size=`` …) change a copy.
     ``pupil_diameter_mm`` (default: the eye's) may be smaller than measured (the coefficients are
     rescaled exactly); larger is refused. ``frame``: ``"pupil"`` or ``"subject"`` (module docstring).
-    Works under ``jax.jit``/``jax.grad`` when ``size`` (and for ``wave`` ``pupil_samples``) are
-    given; the warnings that need concrete values are skipped there (the diagnostics are returned).
+    Works under ``jax.jit``/``jax.grad``: with ``size=None`` the grid (and the wave pupil grid) holds
+    the depths' defocus plus ``trace_allowance_mrad`` of ray angle for the eye, checked inside the
+    program (an eye beyond it raises); or give ``size`` (and for ``wave`` ``pupil_samples``). The
+    warnings that need concrete values are skipped there (the diagnostics are returned).
     """
     result, report = dispatch_psf_stack(eye, defocus_D, pixel_arcmin=pixel_arcmin, key=key,
                                         pupil_diameter_mm=pupil_diameter_mm, frame=frame, settings=settings, **changes)
@@ -504,8 +507,9 @@ def dispatch_psf_stack(eye: Eye, defocus_D: ArrayLike, *, pixel_arcmin: float, k
     size_chosen = s.size is None
     if size_chosen:
         if traced:
-            raise ValueError("size=None needs concrete inputs; pass size= when calling under jit/grad")
-        s = s.replace(size=_grid_for(eye, d_np, pixel_arcmin, s))
+            s, eye = _traced_grid(eye, d_np, pixel_arcmin, s)
+        else:
+            s = s.replace(size=_grid_for(eye, d_np, pixel_arcmin, s))
     defocus = jnp.atleast_1d(jnp.asarray(defocus_D, jnp.result_type(float)))
     x_sign = -1.0 if frame == "subject" else 1.0
     if s.method == "wave":
@@ -516,6 +520,51 @@ def dispatch_psf_stack(eye: Eye, defocus_D: ArrayLike, *, pixel_arcmin: float, k
         return result, lambda: None
     return result, partial(_report, result, eye, on_clip=s.on_clip, clip_tolerance=s.clip_tolerance,
                            noise_tolerance=s.noise_tolerance, size_chosen=size_chosen)
+
+
+def _traced_grid(eye: Eye, d_np, pixel_arcmin: float, s: PSFSettings) -> tuple[PSFSettings, Eye]:
+    """``size=None`` (and the wave pupil grid) under ``jax.jit`` / ``grad``, where the coefficients are not
+    known: the grid holds the depths' own defocus (``|d| R`` mrad at the pupil rim, ``d_np`` concrete:
+    the scene's) plus ``s.trace_allowance_mrad`` for the eye, by the sizing rule of ``size=None``. The
+    eye is checked inside the program: an eye whose rays leave that reach raises (``eqx.error_if``)
+    instead of losing light silently. Returns the settings with ``size`` (and ``pupil_samples``) set,
+    and the checked eye."""
+    if d_np is None:
+        raise ValueError("size=None under jit/grad needs concrete defocus_D (the scene's depths, known when the "
+                         "program is traced); pass size= (psf_size=) for traced depths")
+    sizing = d_np
+    lams = (float(eye.wavelength_nm),) if s.wavelengths_nm is None else s.wavelengths_nm
+    if s.method == "wave" and s.wavelengths_nm is not None:
+        lca = np.atleast_1d(chromatic_defocus_D(np.asarray(lams), float(eye.wavelength_nm)))
+        sizing = np.concatenate([d_np + v for v in lca])
+    reach = float(np.max(np.abs(sizing))) * eye.pupil_radius_mm + s.trace_allowance_mrad
+    margin = 0.0
+    if s.method == "wave":
+        margin = WAVE_TAIL_COEFFICIENT / WAVE_GRID_LOST_FRACTION * max(lams) * 1e-6 / eye.pupil_diameter_mm * 1e3
+    size = grid_size_for_angle(reach, pixel_arcmin, margin)
+    s = s.replace(size=size)
+    if s.method == "wave" and s.pupil_samples is None:
+        needed = wave_samples_needed(eye.pupil_diameter_mm, reach, size * pixel_arcmin * ARCMIN_IN_MRAD, min(lams))
+        s = s.replace(pupil_samples=default_pupil_samples(needed))
+    angle = _traced_max_ray_angle_mrad(eye, sizing)
+    z = eqx.error_if(eye.zernike_um, angle > reach,
+                     f"psf_stack under jit/grad: the eye's rays reach beyond the {reach:.2f} mrad the {size}-pixel grid "
+                     f"was sized for (the depths' defocus plus trace_allowance_mrad={s.trace_allowance_mrad:g}); "
+                     f"raise trace_allowance_mrad or pass psf_size= (and pupil_samples= for wave)")
+    return s, eye.with_zernike(z)
+
+
+def _traced_max_ray_angle_mrad(eye: Eye, defocus_D: np.ndarray, n: int = 24):
+    """max |∇W_total| (mrad) over the pupil and ``defocus_D`` for traced coefficients: ``n`` radii (the
+    rim included) × ``4n`` azimuths, like :func:`max_ray_angle_mrad` on a coarser scan."""
+    r = eye.pupil_radius_mm
+    rad = np.concatenate([np.sqrt((np.arange(n) + 0.5) / n) * r, [r]])
+    th = np.linspace(0, 2 * np.pi, 4 * n, endpoint=False)
+    x = (rad[:, None] * np.cos(th)).ravel()
+    y = (rad[:, None] * np.sin(th)).ravel()
+    gx, gy = zk.slopes_mrad(eye.zernike_um, x, y, r)
+    d = jnp.asarray(np.atleast_1d(defocus_D), gx.dtype)[:, None]
+    return jnp.max(jnp.hypot(gx[None, :] + d * x[None, :], gy[None, :] + d * y[None, :]))
 
 
 def _grid_for(eye: Eye, d_np: np.ndarray, pixel_arcmin: float, s: PSFSettings) -> int:
@@ -581,7 +630,8 @@ def _wave_stack(eye: Eye, defocus, d_np, pixel_arcmin: float, s: PSFSettings, x_
     pixel_rad = pixel_arcmin * ARCMIN_IN_MRAD * 1e-3
     size, dtype = int(s.size), defocus.dtype
     if traced and s.pupil_samples is None:
-        raise ValueError("method='wave' under jit/grad needs pupil_samples= (it cannot be chosen from traced values)")
+        raise ValueError("method='wave' under jit/grad with psf_size= given needs pupil_samples= too (or give "
+                         "neither: both are then sized from the depths and trace_allowance_mrad)")
     samples = s.pupil_samples if traced else _wave_pupil_samples(eye, d_np, lca, lams, size, pixel_rad,
                                                                  s.pupil_samples)
     amplitude = _pupil_amplitude(samples)

@@ -245,6 +245,9 @@ class PSFSettings(_Base):
     ``stiles_crawford`` apodisation, ``wavelengths_nm`` + ``spectral_weights`` (wave:
     polychromatic with the eye's chromatic defocus), and what to do when the grid clips energy
     (``on_clip`` above ``clip_tolerance``) or rays are too few (``noise_tolerance``).
+    ``trace_allowance_mrad``: under ``jax.jit`` / ``grad`` with ``size=None``, the ray angle the grid
+    allows the eye beyond the depths' defocus (10 mrad: every preset but lasik-pre and keratoconus;
+    an eye beyond it raises inside the program).
     """
 
     method: Literal["histogram", "splat", "wave"] | Auto = "histogram"
@@ -260,6 +263,7 @@ class PSFSettings(_Base):
     on_clip: Literal["warn", "raise", "ignore"] = "warn"
     clip_tolerance: float = 1e-3
     noise_tolerance: float = 0.25
+    trace_allowance_mrad: float = 10.0  # size=None under jit/grad: ray angle allowed for the (traced) eye
 
     def _flat(self, name: str) -> str:
         return PSF_FLAT_NAMES.get(name, name)
@@ -280,6 +284,9 @@ class PSFSettings(_Base):
         self._choice("on_clip", ("warn", "raise", "ignore"))
         self._number("clip_tolerance", allow_zero=True)
         self._number("noise_tolerance")
+        self._number("trace_allowance_mrad")
+        if self.trace_allowance_mrad > 1000:
+            self._fail("trace_allowance_mrad", "a positive number of mrad up to 1000")
         if self._wavelengths("wavelengths_nm", 300, 1100, ""):
             if self.method not in ("wave", AUTO):
                 raise SettingsError(f"wavelengths_nm (polychromatic PSFs) needs psf_method='wave', got "
