@@ -234,15 +234,21 @@ def test_the_readme_rows_run_as_written_in_order(tmp_path, monkeypatch, capsys):
     import shlex
 
     readme = _readme_rows()
-    quick = {"scene", "simulate-slopes", "fit-slopes", "render", "eye", "simulate-spots"}
+    quick = {"scene", "simulate-slopes", "fit-slopes", "render", "eye", "import-zernike", "simulate-spots"}
     commands = [c for c in readme.rows() if readme.subcommand(c) in quick]
     assert [readme.subcommand(c) for c in commands] == ["scene", "simulate-slopes", "fit-slopes", "render", "eye",
-                                                        "simulate-spots", "fit-slopes"]
+                                                        "import-zernike", "simulate-spots", "fit-slopes"]
     monkeypatch.chdir(tmp_path)
     for command in commands:
         assert main(shlex.split(command)[1:]) == 0, command
-    assert {"in.exr", "slopes.csv", "eye.json", "out.png", "s.npy", "r.npy", "spots_eye.json"} <= {
-        p.name for p in tmp_path.iterdir()}
+    assert {"in.exr", "slopes.csv", "eye.json", "out.png", "s.npy", "r.npy", "spots_eye.json", "zernike.csv",
+            "imported.json"} <= {p.name for p in tmp_path.iterdir()}
+    from vrr_jax.eye import Eye
+
+    np.testing.assert_allclose(Eye.load(tmp_path / "imported.json").zernike_um, Eye.load(tmp_path / "eye.json").zernike_um,
+                               atol=1e-8)
+    record = json.loads((tmp_path / "out.render.json").read_text())
+    assert record["focus"]["focus_m"] == pytest.approx(1.333, abs=0.002)  # what the fit-image row passes
     assert "image quality" in capsys.readouterr().out
 
 

@@ -81,8 +81,9 @@ def _load_eye(spec: str):
 
 
 def _cmd_eye(args) -> int:
-    if args.plot:
-        _check_outputs({"--plot": _check_output(args.plot, (".png",), "--plot")})
+    outputs = {flag: _check_output(path, suffix, flag) for flag, path, suffix in
+               (("--plot", args.plot, (".png",)), ("--export-table", args.export_table, (".csv",))) if path}
+    _check_outputs(outputs, {"eye": args.eye if Path(args.eye).is_file() else None})
     eye = _load_eye(args.eye)
     if args.pupil_diameter_mm is not None:
         eye = eye.with_pupil(args.pupil_diameter_mm)
@@ -101,6 +102,14 @@ def _cmd_eye(args) -> int:
 
     quality = image_quality(eye, defocus_D=args.defocus_d)
     print(quality.summary())
+    if args.export_table:
+        from . import io
+
+        z = np.asarray(eye.zernike_um, np.float64)
+        io.write_text(args.export_table, f"# pupil_diameter_mm: {eye.pupil_diameter_mm:g}\n# eye: {eye.eye}\n"
+                      f"# wavelength_nm: {eye.wavelength_nm:g}\n# OSA/ANSI Z80.28 single index j, µm\nj,coefficient_um\n"
+                      + "".join(f"{j},{v:.9g}\n" for j, v in enumerate(z)))
+        print(f"wrote {args.export_table}")
     if args.plot:
         _eye_plot(args.plot, eye, quality, args.defocus_d)
         print(f"wrote {args.plot}")
@@ -520,6 +529,8 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--defocus-d", type=_number(float), default=0.0, help="image quality of a point this many "
                    "diopters from focus (positive: nearer, as myopia; default: 0)")
     e.add_argument("--plot", help="also write a chart: wavefront map, PSF and MTF (.png)")
+    e.add_argument("--export-table", help="also write the coefficients as a Zernike table (.csv, the format of "
+                   "vrr import-zernike)")
     e.set_defaults(func=_cmd_eye)
 
     f = _command(sub, "fit-slopes", help="fit Zernike coefficients to Shack-Hartmann slopes or spot images")

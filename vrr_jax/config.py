@@ -328,13 +328,15 @@ _NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ012
 def run_name(base: str, overrides) -> str:
     """The run name of ``base`` with ``key=value`` overrides: ``base+key=value+…`` (the value's
     characters outside the safe set become ``_``), so an override never collides with the run it
-    varies. A ``name=...`` override names the run instead (applied by :func:`load_config`). Names
+    varies; ``output_dir`` is not part of it (a folder is no variation, and no path enters a name). A ``name=...`` override names the run instead (applied by :func:`load_config`). Names
     longer than 128 characters keep their first 115 and a 12-digit hash of the rest."""
     import hashlib
 
     parts = []
     for item in overrides:
         key, _, raw = item.partition("=")
+        if key.strip() in ("output_dir", "name"):  # where a run goes is not what it varies (no paths in names)
+            continue
         parts.append(key.strip() + "=" + "".join(ch if ch in _NAME_CHARS else "_" for ch in raw.strip()))
     name = "+".join([base, *parts])
     if len(name) > 128:

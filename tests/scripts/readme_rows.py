@@ -8,13 +8,16 @@ Each row writes what a later row reads (``vrr scene`` → ``in.exr``, ``vrr fit-
 
     .venv/bin/python tests/scripts/readme_rows.py [--only demo,scene,...] [--workdir DIR]
 
-Exit code 0 when every row exits 0; a row that exits 3 (a fit the tool flags as untrustworthy) is
-reported as such and counts as a failure.
+Rows run verbatim — nothing rewritten — with the repository's ``.venv/bin`` first on the ``PATH``:
+in the empty folder, or from the repository root where the row says "from the repository root".
+Exit code 0 when every row exits 0, or 3 where its row documents "exits 3" (a fit the tool flags as
+untrustworthy, as the table says it will be).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import shlex
 import subprocess
@@ -37,6 +40,22 @@ def rows(readme: Path = ROOT / "README.md") -> list[str]:
     return [re.sub(r"\s*\[[^\]]*\]", "", c).replace(" ...", "") for c in commands(readme)]
 
 
+def descriptions(readme: Path = ROOT / "README.md") -> list[str]:
+    """Each row's description (the second cell)."""
+    lines = [line for line in readme.read_text().splitlines() if line.startswith("| `")]
+    return [line.split("` |", 1)[-1] if "` |" in line else line.split(") |", 1)[-1] for line in lines]
+
+
+def expected_codes(description: str) -> set[int]:
+    """0, and 3 where the row says it exits 3."""
+    return {0, 3} if "exits 3" in description else {0}
+
+
+def cwd_for(description: str, work: Path) -> Path:
+    """The repository root for rows that say so, else the empty folder."""
+    return ROOT if "from the repository root" in description else work
+
+
 def subcommand(command: str) -> str:
     words = shlex.split(command)
     return words[1] if words[0] == "vrr" else Path(words[1]).stem
@@ -51,22 +70,17 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     only = set(args.only.split(",")) if args.only else None
     failed = 0
+    env = dict(os.environ, PATH=f"{ROOT / '.venv' / 'bin'}{os.pathsep}{os.environ.get('PATH', '')}")
     print(f"| row | exit | seconds |  (in {work})\n|---|---|---|")
-    for command in rows():
+    for command, description in zip(rows(), descriptions()):
         if only is not None and subcommand(command) not in only:
             continue
-        words = shlex.split(command)
-        if words[0] == "vrr":
-            words[0] = str(ROOT / ".venv" / "bin" / "vrr")
-        elif words[0] == ".venv/bin/python":
-            words[0] = str(ROOT / ".venv" / "bin" / "python")
-            words[1] = str(ROOT / words[1])
-        if words[1:2] == ["run"]:
-            words[2] = str(ROOT / words[2])
         t0 = time.perf_counter()
-        code = subprocess.run(words, cwd=work, capture_output=True, text=True).returncode
-        failed += code != 0
-        note = " (flagged untrustworthy)" if code == 3 else ""
+        code = subprocess.run(command, shell=True, cwd=cwd_for(description, work), env=env, capture_output=True,
+                              text=True).returncode
+        ok = code in expected_codes(description)
+        failed += not ok
+        note = " (flagged untrustworthy, as documented)" if code == 3 and ok else "" if ok else " FAILED"
         print(f"| `{command}` | {code}{note} | {time.perf_counter() - t0:.1f} |", flush=True)
     return 1 if failed else 0
 
