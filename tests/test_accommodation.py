@@ -41,8 +41,11 @@ def test_far_point_amplitude_and_lag():
     assert lagging.accommodation_D == pytest.approx(2.0) and lagging.residual_defocus_D == pytest.approx(0.5)
     hyperope = focus_for(myope(-2.0), math.inf, age_years=20)  # +2 D: accommodates 2 D for a distant object
     assert hyperope.accommodation_D == pytest.approx(2.0) and hyperope.far_point_m == pytest.approx(-0.5)
-    with pytest.raises(ValueError, match="age_years"):
-        focus_for(eye, 1.0)
+    unbounded = focus_for(emmetrope, 0.1)  # no age: only the far point limits the accommodation
+    assert unbounded.accommodation_D == pytest.approx(10.0) and unbounded.limited_by is None
+    assert "of" not in str(unbounded).split("(")[0]  # no amplitude to quote
+    with pytest.raises(ValueError, match="amplitude_D"):
+        focus_for(eye, 1.0, amplitude_D=-1.0)
 
 
 def test_the_renderer_sees_what_the_eye_reaches():

@@ -72,7 +72,9 @@ def test_render_command_reads_exr_and_writes_png(tmp_path, capsys):
     assert "auto settings" not in quiet.err and "%" not in quiet.err and "wrote" in quiet.out
     record = json.loads((tmp_path / "seen.render.json").read_text())  # the concrete settings auto chose
     assert record["settings"]["psf"]["method"] in ("histogram", "wave") and record["auto"]["reasons"]
-    assert record["eye"]["id"] == "lasik-post" and record["focus_m"] == 1.5
+    # --focus-m is the target: the +0.25 D lasik-post eye accommodates 1/1.5 + 0.25 D to see it
+    assert record["eye"]["id"] == "lasik-post" and record["focus"]["target_m"] == 1.5
+    assert record["focus_m"] == pytest.approx(1 / (1 / 1.5 + 0.25), rel=1e-3)
     with pytest.raises(SystemExit) as exited:  # a usage error: one line, exit 2
         main(["render", "--image", str(exr), "--eye", "lasik-post", "--fov-deg", "3", "--n-rays", "5", "-o", str(out)])
     assert exited.value.code == 2

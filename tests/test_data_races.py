@@ -368,14 +368,7 @@ def test_a_damaged_data_file_is_exit_2(tmp_path, capsys):
 
 
 # --- chains -----------------------------------------------------------------------------------------
-def _gaussian_fit():
-    import types
-
-    import jax.numpy as jnp
-
-    return types.SimpleNamespace(zernike_um=np.zeros(4), theta=np.zeros(3), covariance=np.eye(3) * 0.01,
-                                 parameter_names=("c3", "gain", "offset"),
-                                 neg_log_likelihood_at=lambda t: 0.5 * jnp.sum(t * t) / 0.01)
+from test_data_safety import _gaussian_fit  # noqa: E402  (the 3-parameter Gaussian stand-in fit)
 
 
 def test_a_failed_fresh_chain_leaves_nothing_and_a_second_sampler_is_refused(tmp_path, monkeypatch):

@@ -151,16 +151,11 @@ def test_split_rhat_and_ess_against_analytic_chains():
 
 def test_the_progress_bar_ends_where_the_stop_rule_predicts(tmp_path, capsys):
     import re
-    import types
 
-    import jax.numpy as jnp
-
+    from test_data_safety import _gaussian_fit
     from vrr_jax.posterior import sample_posterior
 
-    fit = types.SimpleNamespace(zernike_um=np.zeros(4), theta=np.zeros(3), covariance=np.eye(3) * 0.01,
-                                parameter_names=("c3", "gain", "offset"),
-                                neg_log_likelihood_at=lambda t: 0.5 * jnp.sum(t * t) / 0.01)
-    res = sample_posterior(fit, n_walkers=8, n_steps=100_000, key=jax.random.key(0), progress=True, moves="de")
+    res = sample_posterior(_gaussian_fit(), n_walkers=8, n_steps=100_000, key=jax.random.key(0), progress=True, moves="de")
     totals = [int(t) for t in re.findall(r"/(\d+) \[", capsys.readouterr().err)]
     assert res.converged and res.n_steps < 5000
     assert totals[0] == 100_000 and totals[-1] < 5000  # the budget first, then the predicted stop
