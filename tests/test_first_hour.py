@@ -159,6 +159,7 @@ def test_the_progress_bar_ends_where_the_stop_rule_predicts(tmp_path, capsys):
     totals = [int(t) for t in re.findall(r"/(\d+) \[", capsys.readouterr().err)]
     assert res.converged and res.n_steps < 5000
     assert totals[0] == 100_000 and totals[-1] < 5000  # the budget first, then the predicted stop
+    assert totals[-1] == res.n_steps  # ... which is where it stopped (a multiple of check_every)
     assert res.rhat is not None and np.all(res.rhat < 1.1) and np.all(res.ess > 100)
 
 

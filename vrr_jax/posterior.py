@@ -417,9 +417,10 @@ def _run_until_converged(sampler, start, n_steps: int, *, progress: bool, target
             if target_tau and done % check_every == 0 and done < n_steps:
                 tau = np.asarray(sampler.get_autocorr_time(tol=0), dtype=np.float64)
                 bar.set_postfix(tau_max=f"{np.max(tau):.1f}", refresh=False)
-                if np.all(np.isfinite(tau)):  # the bar's end (and so its ETA): where the stop rule predicts
-                    expected = done + max(0, int(math.ceil(target_tau * float(np.max(tau)))) - sampler.iteration)
-                    bar.total = min(n_steps, max(expected, done + 1))
+                if np.all(np.isfinite(tau)):  # the bar's end (and so its ETA): the check at which the stop
+                    # rule predicts the chain will be target_tau τ long
+                    needed = max(1, int(math.ceil(target_tau * float(np.max(tau)))) - (sampler.iteration - done))
+                    bar.total = max(done, min(n_steps, -(-needed // check_every) * check_every))
                     bar.refresh()
                 if np.all(np.isfinite(tau)) and sampler.iteration >= target_tau * float(np.max(tau)):
                     return
