@@ -451,9 +451,13 @@ def _cmd_sample(args) -> int:
                "moves": args.moves, "fit_misfit": bool(fit.misfit), "adjusted": result.adjusted,
                "rhat": result.rhat.tolist(), "ess_bulk": result.ess.tolist()}
     io.write_json(summary_json, summary)
-    print(f"wrote {args.output}, {stem}_corner.png, {stem}_summary.json (τ_max {np.nanmax(result.tau):.1f}, "
-          f"acceptance {result.acceptance_fraction:.2f}, R-hat max {np.nanmax(result.rhat):.3f}, bulk ESS min "
-          f"{np.nanmin(result.ess):.0f})")
+    def extreme(values, pick):  # NaN where the chain is too short to estimate any (no warning)
+        finite = np.asarray(values, np.float64)[np.isfinite(values)]
+        return float(pick(finite)) if finite.size else math.nan
+
+    print(f"wrote {args.output}, {stem}_corner.png, {stem}_summary.json (τ_max {extreme(result.tau, np.max):.1f}, "
+          f"acceptance {result.acceptance_fraction:.2f}, R-hat max {extreme(result.rhat, np.max):.3f}, bulk ESS min "
+          f"{extreme(result.ess, np.min):.0f})")
     return 0
 
 
@@ -760,8 +764,9 @@ def main(argv: list[str] | None = None) -> int:
     log = logging.getLogger("vrr_jax")  # the package's messages: info (auto's choices …), warnings
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("vrr: %(message)s"))
-    level = log.level
+    level, propagate = log.level, log.propagate
     log.addHandler(handler)
+    log.propagate = False  # one line per message, even where a library configured the root logger
     log.setLevel(logging.DEBUG if args.debug else logging.WARNING if args.quiet else logging.INFO)
     _use_compile_cache(log)
     try:
@@ -773,6 +778,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         log.removeHandler(handler)
         log.setLevel(level)
+        log.propagate = propagate
 
 
 def _dispatch(args) -> int:

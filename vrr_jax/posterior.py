@@ -585,6 +585,9 @@ def _open_backend(path: Path, start, n_walkers: int, n_par: int, n_steps: int, *
     return backend, start, tmp
 
 
+CORNER_MIN_SAMPLES_FOR_CONTOURS = 200  # fewer: points only (corner's contours need a density to draw)
+
+
 def corner_plot(result: PosteriorResult, path: str | Path, *, truths=None, n_modes: int | None = None) -> Path:
     """Corner plot (the ``corner`` package) of the coefficients (first ``n_modes`` parameters)."""
     import corner
@@ -594,5 +597,7 @@ def corner_plot(result: PosteriorResult, path: str | Path, *, truths=None, n_mod
     n = n_modes or sum(name.startswith("c") for name in result.parameter_names)
     fig = corner.corner(result.samples[:, :n], labels=list(result.parameter_names[:n]),
                         truths=None if truths is None else list(truths)[:n], quantiles=[0.16, 0.5, 0.84],
+                        plot_contours=len(result.samples) >= CORNER_MIN_SAMPLES_FOR_CONTOURS,
+                        plot_density=len(result.samples) >= CORNER_MIN_SAMPLES_FOR_CONTOURS,
                         show_titles=True, title_fmt=".3g", fig=new_figure(n, n, figsize=(2.0 * n, 2.0 * n))[0])
     return save_figure(fig, path, dpi=90)

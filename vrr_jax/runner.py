@@ -300,9 +300,10 @@ def _fit(config: RunConfig, folder: Path, inputs: _Inputs) -> dict:
         post = sample_posterior(fit, n_walkers=s.n_walkers, n_steps=s.n_steps, prior=inputs.prior, key=key,
                                 progress=False, backend_path=folder / "posterior.h5", moves=s.moves)
         corner_plot(post, folder / "corner.png", truths=None if truth is None else extra["truth_um"][3:])
-        metrics.update(posterior_tau_max=float(np.nanmax(post.tau)), posterior_acceptance=post.acceptance_fraction,
-                       posterior_converged=post.converged, posterior_rhat_max=float(np.nanmax(post.rhat)),
-                       posterior_ess_bulk_min=float(np.nanmin(post.ess)))
+        metrics.update(posterior_tau_max=float(np.max(post.tau)) if np.all(np.isfinite(post.tau)) else None, posterior_acceptance=post.acceptance_fraction,
+                       posterior_converged=post.converged,
+                       posterior_rhat_max=float(np.max(post.rhat)) if np.all(np.isfinite(post.rhat)) else None,
+                       posterior_ess_bulk_min=float(np.min(post.ess)) if np.all(np.isfinite(post.ess)) else None)
     return metrics
 
 
