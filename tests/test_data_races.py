@@ -111,13 +111,17 @@ def _small_mount(tmp_path, options: str):
         subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
 
 
-def test_a_read_only_folder_is_found_before_any_work(tmp_path, capsys):
+def test_a_read_only_folder_is_found_before_any_work(tmp_path, capsys, monkeypatch):
+    import vrr_jax.scenes as scenes
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("the scene was made before the output folder was checked")
+
+    monkeypatch.setattr(scenes, "load_scene", no_work)
     with _small_mount(tmp_path, "ro") as ro:
-        t0 = time.perf_counter()
         assert main(["scene", "room", "-o", str(ro / "in.exr")]) == 2
         err = capsys.readouterr().err
         assert "cannot be written" in err and "internal error" not in err and len(err.strip().splitlines()) == 1
-        assert time.perf_counter() - t0 < 5  # refused up front, not after the work
 
 
 def test_a_full_disk_is_one_line_exit_2_and_leaves_nothing_under_the_final_name(tmp_path, capsys):
@@ -155,7 +159,10 @@ def test_a_killed_writer_leaves_no_temporary_past_the_next_write(tmp_path):
 def test_two_same_name_runs_at_once_one_is_refused_and_nothing_is_lost(tmp_path):
     runs = tmp_path / "runs"
     cfg = tmp_path / "r.yaml"
-    cfg.write_text(f"name: r\noutput_dir: {runs}\nscene: {{name: eye-chart, downsample: 4}}\noptics: {{n_rays: 2000}}\n")
+    # The first run is made long enough (the room at half size, 2·10⁵ rays) that the second one, started once
+    # the first holds the name, meets it still running whatever the machine's load.
+    cfg.write_text(f"name: r\noutput_dir: {runs}\nscene: {{name: room, downsample: 2}}\noptics: {{n_rays: 200000}}\n"
+                   f"rendering: {{focus_m: 1.0}}\n")
     first = subprocess.Popen([sys.executable, "-m", "vrr_jax.cli", "--quiet", "run", str(cfg)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
@@ -463,10 +470,8 @@ def test_a_yaml_alias_bomb_and_a_huge_sweep_are_refused_before_expansion(tmp_pat
     bomb.append("sweep: {rendering.focus_m: *j}")
     path = tmp_path / "bomb.yaml"
     path.write_text("\n".join(bomb) + "\n")
-    t0 = time.perf_counter()
-    with pytest.raises(ConfigError, match="expands to more than"):
+    with pytest.raises(ConfigError, match="expands to more than"):  # 10¹⁰ values, refused after counting 10⁵
         load_config(path)
-    assert time.perf_counter() - t0 < 5
     values = list(np.linspace(0.5, 5, 1000).round(4))
     with pytest.raises(ConfigError, match="at most 1000 combinations"):
         load_config({"name": "s", "sweep": {"rendering.focus_m": values, "optics.n_rays": list(range(16, 1016))}})
@@ -529,14 +534,17 @@ def test_images_are_read_as_what_they_are(tmp_path):
     np.testing.assert_allclose(io.read_sensor_image(tmp_path / "g16.png"), g16)
 
 
-def test_an_image_too_large_is_refused_from_its_header(tmp_path):
+def test_an_image_too_large_is_refused_from_its_header(tmp_path, monkeypatch):
     from PIL import Image
 
     Image.new("L", (13000, 13000)).save(tmp_path / "big.png")  # 169 Mpx, a few hundred kB on disk
-    t0 = time.perf_counter()
+
+    def no_decoding(path):
+        raise AssertionError("the pixels were decoded (> 3 GB) before the size was checked")
+
+    monkeypatch.setattr(io, "_pillow_pixels", no_decoding)
     with pytest.raises(ValueError, match="larger than"):
         io.read_image(tmp_path / "big.png")
-    assert time.perf_counter() - t0 < 2  # refused from the header, not decoded (> 3 GB)
     Image.new("L", (64, 48)).save(tmp_path / "small.png")
     np.save(tmp_path / "depth.npy", np.ones((40, 64)))
     with pytest.raises(ValueError, match="differ in size"):
