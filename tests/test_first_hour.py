@@ -215,3 +215,16 @@ def test_render_a_photo_without_a_depth_map_and_plot_an_eye(tmp_path):
     from PIL import Image
 
     assert Image.open(chart).size[0] > 1000
+
+
+def test_the_wavefront_map_is_in_the_ansi_frame():
+    from vrr_jax.metrics import wavefront_map_um
+
+    z = np.zeros(6)
+    z[1] = 0.1  # OSA j = 1: Z(1, −1) = 2ρ sin θ, the y tilt: positive toward +y
+    z[2] = 0.2  # j = 2: Z(1, 1) = 2ρ cos θ, positive toward +x
+    w = wavefront_map_um(vrr.Eye(z, 6.0), samples=64)
+    assert np.isnan(w[0, 0]) and np.isfinite(w[32, 32])  # NaN outside the pupil
+    assert w[1, 32] > 0 > w[-2, 32]  # the top row is +y
+    assert w[32, -2] > 0 > w[32, 1]  # the last column is +x
+    assert np.nanmax(w) == pytest.approx(2 * np.hypot(0.1, 0.2), rel=0.02)

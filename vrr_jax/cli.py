@@ -119,17 +119,9 @@ def _cmd_eye(args) -> int:
 def _eye_plot(path: str, eye, quality, defocus_D: float) -> None:
     """``vrr eye --plot``: the wavefront map, PSF and MTF of ``eye`` at ``defocus_D``."""
     from .charts import eye_chart
-    from .clinical import defocus_um_from_diopters
+    from .metrics import wavefront_map_um
     from .psf import psf_stack
-    from .zernike import wavefront_um
 
-    r = eye.pupil_radius_mm
-    u = ((np.arange(256) + 0.5) / 256 * 2 - 1) * r
-    x, y = np.meshgrid(u, -u)  # rows grow downward: the top row is +y
-    c = np.pad(np.asarray(eye.zernike_um, np.float64), (0, max(0, 5 - eye.zernike_um.shape[0])))
-    c[4] += float(defocus_um_from_diopters(defocus_D, eye.pupil_diameter_mm))
-    w = np.asarray(wavefront_um(c, x.ravel(), y.ravel(), r), np.float64).reshape(x.shape)
-    w[x**2 + y**2 > r * r] = np.nan
     common = dict(pixel_arcmin=quality.pixel_arcmin, on_clip="ignore")
     try:
         psf = psf_stack(eye, [defocus_D], method="wave", **common).psfs[0]
@@ -138,7 +130,7 @@ def _eye_plot(path: str, eye, quality, defocus_D: float) -> None:
 
         psf = psf_stack(eye, [defocus_D], method="histogram", n_rays=1_000_000, key=jax.random.key(0),
                         noise_tolerance=1.0, **common).psfs[0]
-    eye_chart(path, w, r, psf, quality.pixel_arcmin, quality,
+    eye_chart(path, wavefront_map_um(eye, defocus_D), eye.pupil_radius_mm, psf, quality.pixel_arcmin, quality,
               title=f"{eye.id or 'eye'} {eye.eye}: {eye.pupil_diameter_mm:g} mm pupil, {defocus_D:+g} D; "
                     f"{quality.acuity_text()}")
 

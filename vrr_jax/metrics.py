@@ -71,7 +71,7 @@ from .psf import max_ray_angle_mrad, psf_stack
 from .units import ARCMIN_IN_MRAD
 
 __all__ = ["strehl_ratio", "otf", "radial_mtf", "pupil_metrics", "PupilMetrics", "encircled_energy", "diffraction_limited_mtf",
-           "airy_encircled_energy", "cutoff_cpd", "wavefront_peak_to_valley_um", "CAMPBELL_GREEN_LOG10_POLY",
+           "airy_encircled_energy", "cutoff_cpd", "wavefront_map_um", "wavefront_peak_to_valley_um", "CAMPBELL_GREEN_LOG10_POLY",
            "NeuralCSF", "VisualStrehl",
            "visual_strehl", "ImageQuality", "image_quality", "metric_refraction"]
 
@@ -231,16 +231,32 @@ def airy_encircled_energy(r_arcmin: ArrayLike, pupil_diameter_mm: float, wavelen
     return 1.0 - j0(v) ** 2 - j1(v) ** 2
 
 
-def wavefront_peak_to_valley_um(eye: Eye, samples: int = 256) -> float:
-    """Peak-to-valley of the eye's wavefront over its pupil (µm), on a ``samples``² grid."""
+def wavefront_map_um(eye: Eye, defocus_D: float = 0.0, samples: int = 256) -> np.ndarray:
+    """The wavefront ``W`` (µm) of ``eye`` plus the defocus ``defocus_D`` (its c(2,0), as the PSFs add it)
+    on a ``samples``² cell-centred grid over the pupil, NaN outside it. ANSI frame: columns run to +x,
+    rows grow downward (row → −y, README), so the top row is +y."""
     from . import zernike as zk
+    from .clinical import defocus_um_from_diopters
 
     r = eye.pupil_radius_mm
-    u = (np.arange(samples) + 0.5) / samples * 2 - 1
-    x, y = np.meshgrid(u * r, u * r)
-    inside = x**2 + y**2 <= r * r
-    w = np.asarray(zk.wavefront_um(eye.zernike_um, x[inside], y[inside], r))
-    return float(w.max() - w.min())
+    c = np.array(eye.zernike_um, np.float64)
+    c = np.pad(c, (0, max(0, 5 - c.size)))
+    c[4] += float(defocus_um_from_diopters(defocus_D, eye.pupil_diameter_mm))
+    u = ((np.arange(samples) + 0.5) / samples * 2 - 1) * r
+    w = np.full((samples, samples), np.nan)
+    rows = max(1, (1 << 19) // samples)  # the basis is evaluated a block of rows at a time (bounded memory)
+    for a in range(0, samples, rows):
+        y = np.repeat(-u[a:a + rows], samples)
+        x = np.tile(u, min(rows, samples - a))
+        w[a:a + rows] = np.asarray(zk.wavefront_um(c, x, y, r), np.float64).reshape(-1, samples)
+    w[u[None, :] ** 2 + u[:, None] ** 2 > r * r] = np.nan
+    return w
+
+
+def wavefront_peak_to_valley_um(eye: Eye, samples: int = 256) -> float:
+    """Peak-to-valley of the eye's wavefront over its pupil (µm), on a ``samples``² grid."""
+    w = wavefront_map_um(eye, samples=samples)
+    return float(np.nanmax(w) - np.nanmin(w))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -371,23 +387,11 @@ class PupilMetrics:
 
 
 def _pupil_field(eye: Eye, defocus_D: float, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """The pupil's amplitude (1 inside the disk) and phase (radians) on an ``n``² cell-centred grid."""
-    from . import zernike as zk
-    from .clinical import defocus_um_from_diopters
-
-    r = eye.pupil_radius_mm
-    c = np.array(eye.zernike_um, np.float64)
-    c = np.pad(c, (0, max(0, 5 - c.size)))
-    c[4] += float(defocus_um_from_diopters(defocus_D, eye.pupil_diameter_mm))
-    u = ((np.arange(n) + 0.5) / n * 2 - 1) * r
-    amplitude = (u[None, :] ** 2 + u[:, None] ** 2 <= r * r).astype(np.float64)
-    phase = np.zeros((n, n))
-    rows = max(1, (1 << 19) // n)  # the basis is evaluated a block of rows at a time (bounded memory)
-    for a in range(0, n, rows):
-        y = np.repeat(-u[a:a + rows], n)  # rows grow downward: row → −y (README)
-        x = np.tile(u, min(rows, n - a))
-        phase[a:a + rows] = np.asarray(zk.wavefront_um(c, x, y, r), np.float64).reshape(-1, n)
-    return amplitude, 2 * np.pi * phase * amplitude / (eye.wavelength_nm * 1e-3)
+    """The pupil's amplitude (1 inside the disk) and phase (radians) on an ``n``² cell-centred grid
+    (:func:`wavefront_map_um`'s)."""
+    w = wavefront_map_um(eye, defocus_D, n)
+    inside = np.isfinite(w)
+    return inside.astype(np.float64), np.where(inside, 2 * np.pi * w / (eye.wavelength_nm * 1e-3), 0.0)
 
 
 def _refined_peak(field: np.ndarray, coarse: np.ndarray, m: int, zoom: int = 8, candidates: int = 5) -> float:
