@@ -401,14 +401,18 @@ def max_ray_angle_mrad(eye: Eye, defocus_D: np.ndarray, n: int = PUPIL_SCAN_RADI
     return float(np.max(_ray_angles_mrad(eye, defocus_D, n), initial=0.0))
 
 
+def _pupil_scan(pupil_radius_mm: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The points (mm) the ray-angle scans visit: ``n`` radii of equal area plus the rim, ``4n`` azimuths."""
+    r = pupil_radius_mm
+    rad = np.concatenate([np.sqrt((np.arange(n) + 0.5) / n) * r, [r]])
+    th = np.linspace(0, 2 * np.pi, 4 * n, endpoint=False)
+    return (rad[:, None] * np.cos(th)).ravel(), (rad[:, None] * np.sin(th)).ravel()
+
+
 def _ray_angles_mrad(eye: Eye, defocus_D: np.ndarray, n: int = PUPIL_SCAN_RADII) -> np.ndarray:
     """Per depth: max |∇W_total| over the pupil (mrad)."""
     r = eye.pupil_radius_mm
-    rad = np.sqrt((np.arange(n) + 0.5) / n) * r
-    rad = np.concatenate([rad, [r]])
-    th = np.linspace(0, 2 * np.pi, 4 * n, endpoint=False)
-    x = (rad[:, None] * np.cos(th)).ravel()
-    y = (rad[:, None] * np.sin(th)).ravel()
+    x, y = _pupil_scan(r, n)
     c = np.asarray(eye.zernike_um, dtype=np.float64)  # float64 NumPy recurrences: stable at any order
     n_max = zk.n_max_for(c.size)
     c = np.pad(c, (0, zk.n_modes(n_max) - c.size))
@@ -458,8 +462,24 @@ def psf_grid_size(eye: Eye, defocus_D: ArrayLike, *, pixel_arcmin: float, method
     margin = 0.0
     if method == "wave":
         lam_nm = eye.wavelength_nm if wavelength_nm is None else wavelength_nm
-        margin = WAVE_TAIL_COEFFICIENT / lost_fraction * lam_nm * 1e-6 / eye.pupil_diameter_mm * 1e3  # mrad
+        margin = _wave_tail_margin_mrad(lam_nm, eye.pupil_diameter_mm, lost_fraction)
     return grid_size_for_angle(g_max, pixel_arcmin, margin)
+
+
+def _wave_tail_margin_mrad(wavelength_nm: float, pupil_diameter_mm: float,
+                           lost_fraction: float = WAVE_GRID_LOST_FRACTION) -> float:
+    """The angle beyond the rays that leaves ``lost_fraction`` of a wave PSF's energy outside the grid:
+    the Airy tail's ``0.1824 λ/(D · lost_fraction)`` (mrad)."""
+    return WAVE_TAIL_COEFFICIENT / lost_fraction * wavelength_nm * 1e-6 / pupil_diameter_mm * 1e3
+
+
+def _sizing_depths(eye: Eye, d_np: np.ndarray, s: PSFSettings) -> tuple[np.ndarray, tuple[float, ...]]:
+    """The defocus values a grid must hold and the wavelengths (nm) it is computed at: with wave
+    optics over several wavelengths, each wavelength's chromatic defocus widens the PSF."""
+    if s.method == "wave" and s.wavelengths_nm is not None:
+        lca_all = np.atleast_1d(chromatic_defocus_D(np.asarray(s.wavelengths_nm), float(eye.wavelength_nm)))
+        return np.concatenate([d_np + v for v in lca_all]), tuple(s.wavelengths_nm)
+    return d_np, (float(eye.wavelength_nm),)
 
 
 def psf_stack(eye: Eye, defocus_D: ArrayLike, *, pixel_arcmin: float, key: PRNGKeyArray | None = None,
@@ -532,15 +552,9 @@ def _traced_grid(eye: Eye, d_np, pixel_arcmin: float, s: PSFSettings) -> tuple[P
     if d_np is None:
         raise ValueError("size=None under jit/grad needs concrete defocus_D (the scene's depths, known when the "
                          "program is traced); pass size= (psf_size=) for traced depths")
-    sizing = d_np
-    lams = (float(eye.wavelength_nm),) if s.wavelengths_nm is None else s.wavelengths_nm
-    if s.method == "wave" and s.wavelengths_nm is not None:
-        lca = np.atleast_1d(chromatic_defocus_D(np.asarray(lams), float(eye.wavelength_nm)))
-        sizing = np.concatenate([d_np + v for v in lca])
+    sizing, lams = _sizing_depths(eye, d_np, s)
     reach = float(np.max(np.abs(sizing))) * eye.pupil_radius_mm + s.trace_allowance_mrad
-    margin = 0.0
-    if s.method == "wave":
-        margin = WAVE_TAIL_COEFFICIENT / WAVE_GRID_LOST_FRACTION * max(lams) * 1e-6 / eye.pupil_diameter_mm * 1e3
+    margin = _wave_tail_margin_mrad(max(lams), eye.pupil_diameter_mm) if s.method == "wave" else 0.0
     size = grid_size_for_angle(reach, pixel_arcmin, margin)
     s = s.replace(size=size)
     if s.method == "wave" and s.pupil_samples is None:
@@ -557,24 +571,16 @@ def _traced_grid(eye: Eye, d_np, pixel_arcmin: float, s: PSFSettings) -> tuple[P
 def _traced_max_ray_angle_mrad(eye: Eye, defocus_D: np.ndarray, n: int = 24):
     """max |∇W_total| (mrad) over the pupil and ``defocus_D`` for traced coefficients: ``n`` radii (the
     rim included) × ``4n`` azimuths, like :func:`max_ray_angle_mrad` on a coarser scan."""
-    r = eye.pupil_radius_mm
-    rad = np.concatenate([np.sqrt((np.arange(n) + 0.5) / n) * r, [r]])
-    th = np.linspace(0, 2 * np.pi, 4 * n, endpoint=False)
-    x = (rad[:, None] * np.cos(th)).ravel()
-    y = (rad[:, None] * np.sin(th)).ravel()
-    gx, gy = zk.slopes_mrad(eye.zernike_um, x, y, r)
+    x, y = _pupil_scan(eye.pupil_radius_mm, n)
+    gx, gy = zk.slopes_mrad(eye.zernike_um, x, y, eye.pupil_radius_mm)
     d = jnp.asarray(np.atleast_1d(defocus_D), gx.dtype)[:, None]
     return jnp.max(jnp.hypot(gx[None, :] + d * x[None, :], gy[None, :] + d * y[None, :]))
 
 
 def _grid_for(eye: Eye, d_np: np.ndarray, pixel_arcmin: float, s: PSFSettings) -> int:
     """``size=None``: :func:`psf_grid_size`, over every wavelength's chromatic defocus for wave optics."""
-    sizing_defocus, sizing_lam = d_np, None
-    if s.method == "wave" and s.wavelengths_nm is not None:  # each wavelength's chromatic defocus widens the PSF
-        lca_all = np.atleast_1d(chromatic_defocus_D(np.asarray(s.wavelengths_nm), float(eye.wavelength_nm)))
-        sizing_defocus = np.concatenate([d_np + v for v in lca_all])
-        sizing_lam = max(s.wavelengths_nm)
-    return psf_grid_size(eye, sizing_defocus, pixel_arcmin=pixel_arcmin, method=s.method, wavelength_nm=sizing_lam)
+    sizing_defocus, lams = _sizing_depths(eye, d_np, s)
+    return psf_grid_size(eye, sizing_defocus, pixel_arcmin=pixel_arcmin, method=s.method, wavelength_nm=max(lams))
 
 
 def _ray_stack(eye: Eye, defocus, d_np, pixel_arcmin: float, s: PSFSettings, key, x_sign: float) -> PSFStack:
