@@ -70,6 +70,11 @@ def _check_outputs(outputs: dict[str, str | Path], inputs: dict[str, str | Path 
         raise UsageError(str(err)) from None
 
 
+def _eye_file(spec: str) -> str | None:
+    """``spec`` when it names an eye file (an input the outputs must not overwrite), None for a preset."""
+    return spec if Path(spec).is_file() else None
+
+
 def _load_eye(spec: str):
     from .eye import PRESETS, Eye, preset
 
@@ -83,7 +88,7 @@ def _load_eye(spec: str):
 def _cmd_eye(args) -> int:
     outputs = {flag: _check_output(path, suffix, flag) for flag, path, suffix in
                (("--plot", args.plot, (".png",)), ("--export-table", args.export_table, (".csv",))) if path}
-    _check_outputs(outputs, {"eye": args.eye if Path(args.eye).is_file() else None})
+    _check_outputs(outputs, {"eye": _eye_file(args.eye)})
     eye = _load_eye(args.eye)
     if args.pupil_diameter_mm is not None:
         eye = eye.with_pupil(args.pupil_diameter_mm)
@@ -105,10 +110,8 @@ def _cmd_eye(args) -> int:
     if args.export_table:
         from . import io
 
-        z = np.asarray(eye.zernike_um, np.float64)
-        io.write_text(args.export_table, f"# pupil_diameter_mm: {eye.pupil_diameter_mm:g}\n# eye: {eye.eye}\n"
-                      f"# wavelength_nm: {eye.wavelength_nm:g}\n# OSA/ANSI Z80.28 single index j, µm\nj,coefficient_um\n"
-                      + "".join(f"{j},{v:.9g}\n" for j, v in enumerate(z)))
+        io.write_zernike_table(args.export_table, eye.zernike_um, pupil_diameter_mm=eye.pupil_diameter_mm,
+                               eye=eye.eye, wavelength_nm=eye.wavelength_nm)
         print(f"wrote {args.export_table}")
     if args.plot:
         _eye_plot(args.plot, eye, quality, args.defocus_d)
@@ -189,7 +192,7 @@ def _cmd_simulate_spots(args) -> int:
 
     _check_outputs({"-o": _check_output(args.output, (".npy", ".png", ".tif", ".tiff")),
                     "--reference": _check_output(args.reference, (".npy", ".png", ".tif", ".tiff"), "--reference")},
-                   {"--eye": args.eye if Path(args.eye).is_file() else None})
+                   {"--eye": _eye_file(args.eye)})
     eye = _load_eye(args.eye)
     lenslets = LensletArray(args.lenslet_pitch_mm, args.focal_length_mm, args.pixel_size_um, args.sensor_pixels)
     key = jax.random.key(args.seed) if args.photons_per_spot > 0 else None
@@ -234,7 +237,7 @@ def _cmd_simulate_slopes(args) -> int:
     from .zernike import slopes_mrad
 
     _check_outputs({"-o": _check_output(args.output, (".csv",))},
-                   {"--eye": args.eye if Path(args.eye).is_file() else None})
+                   {"--eye": _eye_file(args.eye)})
     eye = _load_eye(args.eye)
     pupil = args.pupil_diameter_mm or eye.pupil_diameter_mm
     eye = eye.with_pupil(pupil)
@@ -308,7 +311,7 @@ def _cmd_render(args) -> int:
     output = _check_output(args.output, (".png", ".tif", ".tiff", ".exr"))
     record = output.with_suffix(".render.json")  # what made the image: settings, eye, geometry
     _check_outputs({"-o": output, "-o (its record)": record},
-                   {"--image": args.image, "--depth": args.depth, "--eye": args.eye if Path(args.eye).is_file() else None})
+                   {"--image": args.image, "--depth": args.depth, "--eye": _eye_file(args.eye)})
     settings = _settings_from_flags(RenderSettings, args, RENDER_FLAGS)
     eye = _load_eye(args.eye)
     if args.spectacles:
@@ -443,13 +446,9 @@ def _cmd_sample(args) -> int:
                "moves": args.moves, "fit_misfit": bool(fit.misfit), "adjusted": result.adjusted,
                "rhat": result.rhat.tolist(), "ess_bulk": result.ess.tolist()}
     io.write_json(summary_json, summary)
-    def extreme(values, pick):  # NaN where the chain is too short to estimate any (no warning)
-        finite = np.asarray(values, np.float64)[np.isfinite(values)]
-        return float(pick(finite)) if finite.size else math.nan
-
-    print(f"wrote {args.output}, {stem}_corner.png, {stem}_summary.json (τ_max {extreme(result.tau, np.max):.1f}, "
-          f"acceptance {result.acceptance_fraction:.2f}, R-hat max {extreme(result.rhat, np.max):.3f}, bulk ESS min "
-          f"{extreme(result.ess, np.min):.0f})")
+    d = {k: math.nan if v is None else v for k, v in result.diagnostics().items()}  # nan: too short to estimate
+    print(f"wrote {args.output}, {corner_png}, {summary_json} (τ_max {d['tau_max']:.1f}, acceptance "
+          f"{result.acceptance_fraction:.2f}, R-hat max {d['rhat_max']:.3f}, bulk ESS min {d['ess_bulk_min']:.0f})")
     return 0
 
 
@@ -470,7 +469,7 @@ def _cmd_demo(args) -> int:
         raise UsageError(f"--out {out}: exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
     _check_outputs({"--out": out / "contact_sheet.png"})  # a read-only folder is found now, not after the renders
-    for path in run_demo(Path(args.out), seed=args.seed):
+    for path in run_demo(out, seed=args.seed):
         print(f"wrote {path}")
     return 0
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import glob
 import json
 import os
 import tempfile
@@ -23,7 +24,7 @@ from .units import MAX_LINEAR_VALUE
 __all__ = ["read_slopes_csv", "write_slopes_csv", "read_sensor_image", "write_sensor_image", "srgb_to_linear",
            "linear_to_srgb", "read_image", "read_depth", "read_rgbd", "check_depth", "write_png", "write_exr",
            "read_population_statistics", "check_covariance", "read_weights", "atomic_output", "write_text",
-           "write_json", "image_shape", "MAX_IMAGE_PIXELS", "read_zernike_table"]
+           "write_json", "image_shape", "MAX_IMAGE_PIXELS", "read_zernike_table", "write_zernike_table"]
 
 SLOPE_COLUMNS = ("x_mm", "y_mm", "slope_x_mrad", "slope_y_mrad")
 
@@ -62,8 +63,6 @@ def _remove_stale_temporaries(path: Path) -> None:
     """Remove the temporaries of ``path`` that a killed writer left (``.NAME.PID-XXXX.partial.EXT``,
     the PID's process gone): a kill leaves no file behind for longer than the next write."""
     prefix = f".{path.name}."
-    import glob
-
     for tmp in path.parent.glob(f"{glob.escape(prefix)}*-*.partial{glob.escape(path.suffix)}"):
         pid = tmp.name[len(prefix):].split("-", 1)[0]
         if pid.isdigit() and not pid_alive(int(pid)) and tmp.is_file() and not tmp.is_symlink():
@@ -219,6 +218,16 @@ def read_zernike_table(path: str | Path, *, pupil_diameter_mm: float | None = No
            "id": str(meta.get("id", path.stem)),
            "notes": f"imported from {path.name} ({index_col} index, {value_col}{', negated' if negate else ''})"}
     return out
+
+
+def write_zernike_table(path: str | Path, zernike_um, *, pupil_diameter_mm: float, eye: str = "",
+                        wavelength_nm: float = 550.0) -> Path:
+    """Write coefficients as the Zernike table :func:`read_zernike_table` reads (``j,coefficient_um``,
+    OSA/ANSI j from 0, with ``#`` lines for the pupil, eye and wavelength), atomically."""
+    z = np.asarray(zernike_um, np.float64)
+    return write_text(path, f"# pupil_diameter_mm: {pupil_diameter_mm:g}\n# eye: {eye}\n# wavelength_nm: "
+                            f"{wavelength_nm:g}\n# OSA/ANSI Z80.28 single index j, µm\nj,coefficient_um\n"
+                      + "".join(f"{j},{v:.9g}\n" for j, v in enumerate(z)))
 
 
 def read_population_statistics(path: str | Path, *, pupil_diameter_mm: float | None = None):
@@ -413,8 +422,7 @@ def _imread(path: Path) -> np.ndarray:
     """The pixels of an 8/16-bit image file as what they are: ``[H, W]`` grey, ``[H, W, 3]`` RGB or
     ``[H, W, 4]`` RGB + alpha (uint8 or uint16). Grey + alpha, palettes (with their transparency),
     CMYK (converted to RGB), bilevel and 16-bit grey are decoded by their mode, not by their channel
-    count; the size is checked from the header first (:func:`image_shape`)."""
-    image_shape(path)
+    count. The callers check the size from the header first (:func:`image_shape`)."""
     try:
         if path.suffix.lower() in (".tif", ".tiff"):
             return _tiff_pixels(path)
@@ -439,8 +447,7 @@ def _pillow_pixels(path: Path) -> np.ndarray:
         if mode in ("L", "RGB", "RGBA", "I;16", "I;16L", "I;16B"):
             out = np.asarray(im)
         elif mode == "LA":
-            grey_alpha = np.asarray(im)
-            out = np.concatenate([np.repeat(grey_alpha[..., :1], 3, axis=-1), grey_alpha[..., 1:]], axis=-1)
+            out = _grey_alpha_as_rgba(np.asarray(im))
         elif mode in ("P", "PA"):
             out = np.asarray(im.convert("RGBA") if ("transparency" in im.info or mode == "PA") else im.convert("RGB"))
         elif mode == "1":
@@ -473,13 +480,18 @@ def _tiff_pixels(path: Path) -> np.ndarray:
         raise ValueError(f"{path}: a palette TIFF; convert it to RGB first")
     if raw.ndim == 2:
         return raw
-    if raw.ndim == 3 and raw.shape[-1] == 2:  # grey + alpha
-        return np.concatenate([np.repeat(raw[..., :1], 3, axis=-1), raw[..., 1:]], axis=-1)
+    if raw.ndim == 3 and raw.shape[-1] == 2:
+        return _grey_alpha_as_rgba(raw)
     if raw.ndim == 3 and raw.shape[-1] == 3 + extra and raw.shape[-1] in (3, 4):
         return raw
     if raw.ndim == 3 and raw.shape[-1] == 1:
         return raw[..., 0]
     raise ValueError(f"{path}: expected grey or RGB(A) pixels, got shape {raw.shape}")
+
+
+def _grey_alpha_as_rgba(pixels: np.ndarray) -> np.ndarray:
+    """``[H, W, 2]`` grey + alpha as ``[H, W, 4]`` RGB + alpha (the grey in every colour channel)."""
+    return np.concatenate([np.repeat(pixels[..., :1], 3, axis=-1), pixels[..., 1:]], axis=-1)
 
 
 def _opaque(pixels: np.ndarray, path: Path) -> np.ndarray:
@@ -536,10 +548,9 @@ def check_depth(depth_m: np.ndarray, source: str = "depth") -> np.ndarray:
 def read_image(path: str | Path) -> np.ndarray:
     """Linear-light RGB ``[H, W, 3]`` float64. PNG/TIFF/JPEG (8 or 16 bit) are sRGB-decoded; EXR is linear."""
     path = Path(path)
-    if path.suffix.lower() == ".exr":
-        image_shape(path)
-        return _check_linear(_exr_rgb(_read_exr(path), path), path)
     image_shape(path)  # the header first: size bounded before decoding
+    if path.suffix.lower() == ".exr":
+        return _check_linear(_exr_rgb(_read_exr(path), path), path)
     if path.suffix.lower() == ".npy":
         raw = _npload(path)
         if not np.issubdtype(raw.dtype, np.floating):
@@ -590,6 +601,7 @@ def read_depth(path: str | Path, *, scale_m: float | None = None) -> np.ndarray:
             raise ValueError(f"{path}: an integer depth image needs scale_m (metres per count, --depth-scale-m)")
         if not (scale_m > 0 and np.isfinite(scale_m)):
             raise ValueError(f"depth scale must be a positive number of metres per count, got {scale_m}")
+        image_shape(path)
         raw = _imread(path)
         if raw.ndim != 2:
             raise ValueError(f"{path}: a depth image is one grey channel, got {raw.shape[-1]} channels")
@@ -696,6 +708,7 @@ def read_weights(path: str | Path) -> np.ndarray:
     if path.suffix.lower() == ".npy":
         w = _npload(path).astype(np.float64)
     else:
+        image_shape(path)
         raw = _imread(path)
         scale = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(raw.dtype)
         if scale is None:

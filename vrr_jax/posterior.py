@@ -125,6 +125,16 @@ class PosteriorResult:
     def mean(self) -> np.ndarray:
         return self.samples.mean(axis=0)
 
+    def diagnostics(self) -> dict:
+        """``tau_max``, ``rhat_max`` and ``ess_bulk_min`` over the parameters; None where the chain is too
+        short to estimate them (JSON-ready)."""
+        def extreme(values, pick):
+            v = None if values is None else np.asarray(values, np.float64)
+            return float(pick(v)) if v is not None and v.size and np.all(np.isfinite(v)) else None
+
+        return {"tau_max": extreme(self.tau, np.max), "rhat_max": extreme(self.rhat, np.max),
+                "ess_bulk_min": extreme(self.ess, np.min)}
+
 
 def _log_prob_fn(fit: ImageFit, prior: GaussianPrior | None):
     n_fit = len(fit.zernike_um) - 3

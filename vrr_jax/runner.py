@@ -300,10 +300,8 @@ def _fit(config: RunConfig, folder: Path, inputs: _Inputs) -> dict:
         post = sample_posterior(fit, n_walkers=s.n_walkers, n_steps=s.n_steps, prior=inputs.prior, key=key,
                                 progress=False, backend_path=folder / "posterior.h5", moves=s.moves)
         corner_plot(post, folder / "corner.png", truths=None if truth is None else extra["truth_um"][3:])
-        metrics.update(posterior_tau_max=float(np.max(post.tau)) if np.all(np.isfinite(post.tau)) else None, posterior_acceptance=post.acceptance_fraction,
-                       posterior_converged=post.converged,
-                       posterior_rhat_max=float(np.max(post.rhat)) if np.all(np.isfinite(post.rhat)) else None,
-                       posterior_ess_bulk_min=float(np.min(post.ess)) if np.all(np.isfinite(post.ess)) else None)
+        metrics.update({f"posterior_{k}": v for k, v in post.diagnostics().items()},
+                       posterior_acceptance=post.acceptance_fraction, posterior_converged=post.converged)
     return metrics
 
 
@@ -353,7 +351,6 @@ def _render_and_fit(config: RunConfig, folder: Path, inputs: _Inputs, bar) -> tu
         return metrics, images
     t0 = time.perf_counter()
     if inputs.focus is not None and inputs.focus.limited_by:
-
         warn(f"accommodation: {inputs.focus}")
     out, info = render_layers(image, depth, eye, fov_deg=fov, focus_m=inputs.focus_m,
                               settings=render_settings(config), key=jax.random.key(config.seed),
