@@ -241,9 +241,9 @@ def predicted_acuity(psf: ArrayLike, pixel_arcmin: float, settings: AcuitySettin
         cut = _content_beyond_nyquist(10.0**logmar, float(pixel_arcmin), s)
         if cut > 0.01:
             warn(f"the PSF's {pixel_arcmin:g} arcmin pixels (Nyquist {30 / pixel_arcmin:.0f} c/deg) drop "
-                          f"{cut:.0%} of the neurally weighted letter content at the predicted acuity (logMAR "
-                          f"{logmar:+.2f}): the eye's OTF there is unknown, so the prediction is unreliable; sample "
-                          f"the PSF more finely")
+                 f"{cut:.0%} of the neurally weighted letter content at the predicted acuity (logMAR "
+                 f"{logmar:+.2f}): the eye's OTF there is unknown, so the prediction is unreliable; sample "
+                 f"the PSF more finely")
     return _acuity(logmar)
 
 

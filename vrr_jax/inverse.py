@@ -715,8 +715,8 @@ class ImageFitter:
             method = "wave" if samples <= FIT_WAVE_MAX_PUPIL_SAMPLES else "splat"
             if method == "splat":
                 warn(f"fitting with geometric (splat) PSFs: wave optics would need {samples} pupil samples "
-                              f"(> {FIT_WAVE_MAX_PUPIL_SAMPLES}) for this scene's blur; diffraction in the photo is "
-                              f"not modelled and can bias the fit")
+                     f"(> {FIT_WAVE_MAX_PUPIL_SAMPLES}) for this scene's blur; diffraction in the photo is "
+                     f"not modelled and can bias the fit")
         return psf.replace(method=method, size=int(size), pupil_samples=int(samples) if method == "wave" else None)
 
     def _compile(self) -> None:
@@ -1058,8 +1058,8 @@ class ImageFitter:
             raise ValueError("observed image has NaN/inf pixels")
         if self.single_depth:
             warn("the scene has a single depth: even-order terms (defocus, astigmatism, spherical) can "
-                          "flip sign undetectably (the W(x) / -W(-x) twin), and so can one principal meridian of "
-                          "the second-order terms; expect result.ambiguous with up to four solutions")
+                 "flip sign undetectably (the W(x) / -W(-x) twin), and so can one principal meridian of "
+                 "the second-order terms; expect result.ambiguous with up to four solutions")
         obs = jnp.asarray(observed, self.dtype)
         start = np.zeros(self.n_coef) if start_um is None else np.asarray(start_um, dtype=np.float64)
         start = np.pad(start, (0, max(0, self.n_coef - start.size)))[: self.n_coef]
@@ -1119,9 +1119,9 @@ class ImageFitter:
         ambiguous = any(f.neg_log_likelihood - best.neg_log_likelihood < self.settings.twin_tolerance for f in distinct)
         if best.misfit:
             warn(f"the model does not fit this photo to its noise (reduced chi-square {best.reduced_chi2:.2f}, "
-                          f"residual correlation {best.residual_correlation:.2f}): the eye may have more aberration than "
-                          f"n_max models, or the scene/photo differ from the model; the covariance is the robust "
-                          f"(sandwich) one — check the residual image")
+                 f"residual correlation {best.residual_correlation:.2f}): the eye may have more aberration than "
+                 f"n_max models, or the scene/photo differ from the model; the covariance is the robust "
+                 f"(sandwich) one — check the residual image")
         lost = self._grid_loss(best.zernike_um)
         return dataclasses.replace(best, ambiguous=ambiguous, alternatives=tuple(distinct), psf_lost_fraction=lost)
 

@@ -137,8 +137,8 @@ def plan_layers(vergence: np.ndarray, *, spacing_D: float, max_layers: int = 24,
         spacing_D = span / (n - 1)
         if spacing_D > 2.0 * wanted:
             warn(f"max_layers={max_layers} widens the layer spacing from {wanted:.3f} D to {spacing_D:.3f} D "
-                          f"over this scene's {span:.2f} D: expect layering error between layer centres — raise "
-                          f"max_layers or pass layer_spacing_D='auto' with a tolerance")
+                 f"over this scene's {span:.2f} D: expect layering error between layer centres — raise "
+                 f"max_layers or pass layer_spacing_D='auto' with a tolerance")
     else:
         spacing_D = span / (n - 1)  # ≤ the requested spacing; the grid ends on the nearest vergence
     return LayerPlan(lo + spacing_D * np.arange(n), float(spacing_D))

@@ -449,14 +449,14 @@ def _summarise(chain, names) -> PosteriorResult:
         tau_max = math.nan
         converged = False
         warn(f"chain of {chain_len} steps is too short to estimate its autocorrelation time τ; "
-                      f"summarised with half of it as burn-in and no thinning — run longer (50 τ)")
+             f"summarised with half of it as burn-in and no thinning — run longer (50 τ)")
         burn, thin = chain_len // 2, 1
     else:
         tau_max = float(np.max(finite))
         converged = chain_len >= TARGET_TAU * tau_max
         if not converged:
             warn(f"chain of {chain_len} steps is shorter than 50 τ = {50 * tau_max:.0f} steps "
-                          f"(τ_max = {tau_max:.1f}); intervals may be unreliable — run longer")
+                 f"(τ_max = {tau_max:.1f}); intervals may be unreliable — run longer")
         burn = int(min(2 * tau_max, chain_len // 2))
         thin = max(1, int(tau_max / 2))
     samples = chain.get_chain(discard=burn, thin=thin, flat=True)

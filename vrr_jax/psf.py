@@ -690,7 +690,7 @@ def _report(result: PSFStack, eye: Eye, *, on_clip: str, clip_tolerance: float, 
     noise = np.asarray(result.relative_noise, dtype=np.float64)
     if np.max(noise) > noise_tolerance:
         warn(f"too few rays: estimated relative noise {np.max(noise):.0%} of the PSF's RMS with "
-                      f"{result.n_rays} rays (tolerance {noise_tolerance:.0%}); raise n_rays")
+             f"{result.n_rays} rays (tolerance {noise_tolerance:.0%}); raise n_rays")
     airy = airy_radius_arcmin(eye.pupil_diameter_mm, eye.wavelength_nm)
     rms = np.asarray(result.rms_radius_arcmin, dtype=np.float64)
     sharp = rms < airy
