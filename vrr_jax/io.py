@@ -24,7 +24,8 @@ from .units import MAX_LINEAR_VALUE
 __all__ = ["read_slopes_csv", "write_slopes_csv", "read_sensor_image", "write_sensor_image", "srgb_to_linear",
            "linear_to_srgb", "read_image", "read_depth", "read_rgbd", "check_depth", "write_png", "write_exr",
            "read_population_statistics", "check_covariance", "read_weights", "atomic_output", "write_text",
-           "write_json", "image_shape", "MAX_IMAGE_PIXELS", "read_zernike_table", "write_zernike_table"]
+           "write_json", "image_shape", "MAX_IMAGE_PIXELS", "read_zernike_table", "write_zernike_table",
+           "check_linear_image"]
 
 SLOPE_COLUMNS = ("x_mm", "y_mm", "slope_x_mrad", "slope_y_mrad")
 
@@ -574,15 +575,23 @@ def read_image(path: str | Path) -> np.ndarray:
     return srgb_to_linear(img)
 
 
-def _check_linear(img: np.ndarray, path: Path) -> np.ndarray:
+def check_linear_image(img: np.ndarray, source: str = "image") -> np.ndarray:
+    """Linear light, checked (the one check of every image entering the pipeline, from a file or from
+    Python): finite, non-negative, at most :data:`vrr_jax.units.MAX_LINEAR_VALUE` (above, a float32
+    render overflows). Errors name ``source``."""
     if not np.all(np.isfinite(img)):
-        raise ValueError(f"{path}: {int(np.sum(~np.isfinite(img)))} NaN/inf colour values")
+        raise ValueError(f"{source}: {int(np.sum(~np.isfinite(img)))} NaN/inf pixels")
     if np.any(img < 0):
-        raise ValueError(f"{path}: negative colour values (min {img.min():g}); linear light is >= 0")
+        raise ValueError(f"{source}: negative values (min {img.min():g}); linear light is >= 0 (decode sRGB "
+                         f"with vrr_jax.io.srgb_to_linear)")
     if np.any(img > MAX_LINEAR_VALUE):
-        raise ValueError(f"{path}: colour values up to {img.max():.3g}; linear light above {MAX_LINEAR_VALUE:.0e} "
-                         f"overflows the render — rescale the image (exposure is linear)")
+        raise ValueError(f"{source}: values up to {img.max():.3g}; linear light above {MAX_LINEAR_VALUE:.0e} "
+                         f"overflows the render — rescale it (exposure is linear)")
     return img
+
+
+def _check_linear(img: np.ndarray, path: Path) -> np.ndarray:
+    return check_linear_image(img, str(path))
 
 
 def read_depth(path: str | Path, *, scale_m: float | None = None) -> np.ndarray:

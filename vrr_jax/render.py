@@ -48,7 +48,8 @@ from .layers import LayerPlan, default_spacing_D, plan_layers, pull_push_fill, v
 from .psf import PSFStack, dispatch_psf_stack, psf_stack
 from .pupil import chromatic_defocus_D
 from .settings import AUTO, MAX_LAYERS, RenderSettings
-from .units import ARCMIN_IN_MRAD, MAX_LINEAR_VALUE, pixel_arcmin
+from .io import check_linear_image
+from .units import ARCMIN_IN_MRAD, pixel_arcmin
 
 __all__ = ["render", "render_layers", "render_planned", "plan_render", "check_scene", "tilt_for_image_shift",
            "LayerSetup", "RenderInfo", "layer_crops", "fast_fft_size", "fft_shape", "layer_bytes", "default_layer_chunk",
@@ -317,13 +318,7 @@ def check_scene(image, depth_m, fov_deg) -> np.ndarray:
         img = img[..., None]
     if img.ndim != 3:
         raise ValueError(f"image must be H x W x C (linear light), got shape {img.shape}")
-    if not np.all(np.isfinite(img)):
-        raise ValueError("image has NaN/inf pixels")
-    if np.any(img < 0):
-        raise ValueError("image has negative values: pass linear light (decode sRGB with vrr_jax.io.srgb_to_linear)")
-    if np.any(img > MAX_LINEAR_VALUE):
-        raise ValueError(f"image has values up to {img.max():.3g}; linear light above {MAX_LINEAR_VALUE:.0e} overflows "
-                         f"the render — rescale it (exposure is linear)")
+    check_linear_image(img)
     d = np.asarray(depth_m)
     if d.shape != img.shape[:2]:
         raise ValueError(f"depth_m shape {d.shape} does not match the image's {img.shape[:2]}")
@@ -452,11 +447,7 @@ def _checked_planned_inputs(image, vergence_D, eye: Eye, setup: LayerSetup):
         raise ValueError(f"vergence_D must be the planned {shape}, got shape {jnp.shape(vergence_D)}")
     traced = any(isinstance(x, jax.core.Tracer) for x in (image, vergence_D, eye.zernike_um))
     if not traced:
-        img = np.asarray(image)
-        if not np.all(np.isfinite(img)):
-            raise ValueError(f"image has {int(np.sum(~np.isfinite(img)))} NaN/inf pixels")
-        if np.any(img < 0):
-            raise ValueError("image has negative values: pass linear light (decode sRGB with vrr_jax.io.srgb_to_linear)")
+        check_linear_image(np.asarray(image))
         if not np.all(np.isfinite(np.asarray(vergence_D))):
             raise ValueError("vergence_D has NaN/inf pixels (a depth of 0 m?)")
         return image, vergence_D, eye  # the Eye checks its own coefficients when built
