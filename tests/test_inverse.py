@@ -19,7 +19,8 @@ KEY = jax.random.key(0)
 FOCUS = 1.5
 # These tests fit the model's own renders: self-consistency checks, so the model is trusted everywhere
 # (no border or depth-edge exclusion). Fits of independent photos: tests/test_independent_photos.py.
-SELF = dict(border="keep", depth_edges="keep", psf_method="splat")  # self-consistency: our own splat renders
+SELF = dict(border="keep", depth_edges="keep", psf_method="splat", sharp_pixels="point", camera_blur="off",
+            model_discrepancy="off", symmetry_starts=False)  # self-consistency: our own splat renders, no camera
 
 
 def test_meridian_flip_has_the_same_geometric_psf():

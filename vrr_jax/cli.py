@@ -300,7 +300,8 @@ def _numbers(text: str) -> tuple[float, ...]:
 
 FIT_FLAGS = {"n_max": "n_max", "psf_method": "psf_method", "n_rays": "n_rays", "noise_sigma": "noise_sigma",
              "border": "border", "depth_edges": "depth_edges", "psf_size": "psf_size",
-             "aberration_mrad": "aberration_mrad"}
+             "aberration_mrad": "aberration_mrad", "camera_blur": "camera_blur", "sharp_pixels": "sharp_pixels",
+             "model_discrepancy": "model_discrepancy"}
 
 
 def _cmd_render(args) -> int:
@@ -361,7 +362,10 @@ def _cmd_fit_image(args) -> int:
 
     output = _check_output(args.output, (".json",))
     residual_png = output.with_name(output.stem + "_residual.png")
-    given = {"--sharp": args.sharp, "--depth": args.depth, "--observed": args.observed, "--weights": args.weights}
+    given = {"--sharp": args.sharp, "--depth": args.depth, "--observed": args.observed, "--weights": args.weights,
+             "--camera-psf": args.camera_psf, "--camera-mtf": args.camera_mtf}
+    if args.camera_psf is not None and args.camera_mtf is not None:
+        raise UsageError("--camera-psf and --camera-mtf: give one measured camera, not both")
     for flag, value in given.items():
         if value is not None and not Path(value).is_file():
             raise UsageError(f"{flag} {value}: no such file")
@@ -371,6 +375,8 @@ def _cmd_fit_image(args) -> int:
     sharp, depth = io.read_rgbd(args.sharp, args.depth)
     observed = io.read_image(args.observed)
     weights = None if args.weights is None else io.read_weights(args.weights)
+    camera = {"camera_psf": None if args.camera_psf is None else io.read_array(args.camera_psf, "--camera-psf", ndim=2),
+              "camera_mtf": None if args.camera_mtf is None else io.read_array(args.camera_mtf, "--camera-mtf", ndim=2)}
     start = None
     if args.start_population:
         from .posterior import population_prior
@@ -379,12 +385,13 @@ def _cmd_fit_image(args) -> int:
                                                               pupil_diameter_mm=args.pupil_diameter_mm).mean_um])
     fit = fit_image(sharp, depth, observed, fov_deg=args.fov_deg, focus_m=args.focus_m,
                     pupil_diameter_mm=args.pupil_diameter_mm, key=jax.random.key(args.seed), settings=settings,
-                    weights=weights, start_um=start, progress=not args.quiet)
+                    weights=weights, start_um=start, progress=not args.quiet, **camera)
     from .charts import residual_chart
 
     residual_chart(residual_png, fit.residual, fit.noise_sigma)
     inputs = {k: None if v is None else str(Path(v).resolve()) for k, v in
-              (("sharp", args.sharp), ("depth", args.depth), ("observed", args.observed), ("weights", args.weights))}
+              (("sharp", args.sharp), ("depth", args.depth), ("observed", args.observed), ("weights", args.weights),
+               ("camera_psf", args.camera_psf), ("camera_mtf", args.camera_mtf))}
     fit.save(args.output, extra={"inputs": inputs, "observed": "photo", "seed": args.seed,
                                  "start_um": None if start is None else start.tolist()})
     print(f"wrote {args.output} (+ {Path(args.output).stem}.data.npz) and {residual_png}: {fit.eye.refraction()}; "
@@ -657,6 +664,17 @@ def _parser() -> argparse.ArgumentParser:
     fi.add_argument("--depth-edges", choices=["exclude", "keep"],
                     help="exclude (default): leave out the blur band around depth discontinuities (hidden surfaces)")
     fi.add_argument("--weights", help="per-pixel weights of the photo (.npy, or a grey PNG/TIFF: black = ignore)")
+    fi.add_argument("--camera-blur", choices=["auto", "fit", "off"],
+                    help="the camera's own blur: fit a Gaussian's variance (a nuisance parameter), off, or auto "
+                    "(default: fitted unless --camera-psf/--camera-mtf is given)")
+    fi.add_argument("--camera-psf", help="a measured camera PSF in sensor pixels (.npy [k, k], odd k, centred)")
+    fi.add_argument("--camera-mtf", help="a measured radial camera MTF (.npy or .csv [n, 2]: cycles/pixel, MTF)")
+    fi.add_argument("--sharp-pixels", choices=["integrated", "point"],
+                    help="integrated (default): --sharp is a camera image whose pixels integrate light; point: "
+                    "point samples of the scene at pixel centres")
+    fi.add_argument("--model-discrepancy", choices=["spread", "off"],
+                    help="spread (default): the error bars include the answer's spread across plausible forward "
+                    "models; off: noise only")
     fi.add_argument("-o", "--output", required=True, help="fit.json")
     fi.set_defaults(func=_cmd_fit_image)
 

@@ -113,7 +113,9 @@ FittingConfig = _section("FittingConfig", "fitting: fit the eye back from a phot
                          [("enabled", bool, dataclasses.field(default=False)),
                           ("observed", str | None, dataclasses.field(default=None)),
                           ("noise_level", float, dataclasses.field(default=0.01)),
-                          ("weights", str | None, dataclasses.field(default=None))], FitSettings, FITTING_SETTINGS)
+                          ("weights", str | None, dataclasses.field(default=None)),
+                          ("camera_psf", str | None, dataclasses.field(default=None)),
+                          ("camera_mtf", str | None, dataclasses.field(default=None))], FitSettings, FITTING_SETTINGS)
 
 
 def render_settings(config: "RunConfig") -> RenderSettings:
@@ -418,6 +420,10 @@ def validate_config(config: RunConfig) -> RunConfig:
     _positive("fitting.noise_level", f.noise_level, allow_zero=True)
     fit_settings(config)
     _existing_file("fitting.weights", f.weights)
+    _existing_file("fitting.camera_psf", f.camera_psf)
+    _existing_file("fitting.camera_mtf", f.camera_mtf)
+    _require(f.camera_psf is None or f.camera_mtf is None, "fitting.camera_psf",
+             "no fitting.camera_mtf beside it (one measured camera)", f.camera_psf)
     _require(sa.n_steps >= 0, "sampling.n_steps", "an integer >= 0", sa.n_steps)
     _require(sa.n_walkers >= 2, "sampling.n_walkers", "an integer >= 2", sa.n_walkers)
     _require(sa.moves in POSTERIOR_MOVES, "sampling.moves", ", ".join(POSTERIOR_MOVES[:-1]) + " or " + POSTERIOR_MOVES[-1],

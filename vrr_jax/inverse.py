@@ -1,10 +1,17 @@
 r"""Inverse fitting: recover an eye's Zernike coefficients from a photo blurred by that eye.
 
-Model. ``observed ≈ gain · shift_s(render(sharp, depth_m, eye(c))) + offset`` with
+Model. ``observed ≈ gain · camera_s,v(render(sharp, depth_m, eye(c))) + offset`` with
 
 * ``c_j`` for j = 3 … J−1 (piston and tilt are invisible: tilt is a pure image shift, which the
   sub-pixel registration ``s = (s_col, s_row)`` in pixels absorbs instead);
 * ``gain`` and ``offset`` (exposure and black level);
+* the camera (:mod:`vrr_jax.camera`, one Fourier filter with the shift): the pixel convention of
+  the sharp image (``sharp_pixels``: one pixel sinc divided out of the pixel-integrated PSFs) and the
+  camera's own blur, the same at every depth — by default a Gaussian whose variance ``v`` (px²) is a
+  fitted nuisance parameter (``camera_blur="fit"``; it may go slightly negative: the conventions
+  differ by a pixel box, 1/12 px², and the exact kernel lies between them depending on the scene's
+  power above Nyquist, ``tests/test_camera.py``), or a measured PSF / MTF (``camera_psf`` /
+  ``camera_mtf``; then not fitted);
 * noise: Gaussian with known ``noise_sigma`` or, when it is ``None``, fitted (σ̂² = RSS/(N − P);
   solutions are then compared by the profile likelihood ``N/2 (log(2π RSS/N) + 1)``); or Poisson
   (``noise_model="poisson"``, observed in counts).
@@ -46,6 +53,14 @@ defocus differs in sign across the scene) breaks the twin. There the twin's solv
 to the first minimum, and it stops once it is within half the distinct radius of it and not below
 its loss (``RETURN_RADIUS_FRACTION``): the point would be dropped as not distinct anyway.
 
+Every degenerate basin. With ``symmetry_starts`` (default) the solver also restarts from the point
+reflection ``W(−u)`` (odd orders flipped: the PSFs rotated by π) and the x and y mirrors of the first
+answer (:func:`point_reflection_coefficients`, :func:`mirror_coefficients`): a model that cannot
+match the photo exactly can land in the mirror image of the true basin with a likelihood only a few
+units apart. Every distinct minimum is kept in ``alternatives`` with its ``start``, its NLL and its
+Laplace ``log_evidence``; ``ambiguous`` is set when one lies within ``twin_tolerance``. Starts
+that come back to the first minimum stop early (below).
+
 Geometric optics adds a second single-depth degeneracy (found by the inverse study, where a fit
 landed on neither the truth nor its twin): the PSF of the second-order wavefront depends only on
 the *magnitudes* of its two principal powers, so flipping one meridian's sign
@@ -83,6 +98,15 @@ eigen-decomposition). S matches the Fisher covariance when the residuals are the
 noise and exceeds it when they are not (spatially correlated misfit, under-parameterised eyes);
 being estimated from a few hundred tiles it also scatters below it, which is not evidence of a
 better fit. ``covariance="fisher"`` or ``"hessian"`` give the model-based ones.
+
+Model discrepancy. The nuisance parameters (shift, gain, offset, camera blur) are in θ, so the
+inverse information marginalises them (their correlations widen the coefficients' errors). The
+photo can still differ from every member of the model family; with ``model_discrepancy="spread"``
+(default) the covariance adds ``Σ_k Δθ_k Δθ_kᵀ``, Δθ_k the linear response of the answer to the
+difference between this model's prediction and a plausible alternative forward model's at the
+solution — the other pixel convention and the other PSF method (geometric rays against wave
+optics) — each difference taken as a 1-σ error (:meth:`ImageFitter._with_discrepancy`). The fit
+file's ``uncertainty`` says what the error bars include.
 """
 
 from __future__ import annotations
@@ -106,20 +130,22 @@ try:  # optimistix 0.1.0's Gauss–Newton internals, for _LevenbergMarquardt's p
 except ImportError:  # another layout: optimistix's own step (the same iterates, a slower compilation)
     _GaussNewtonState = None
 
+from .camera import apply_camera, fourier_shift, measured_transfer
 from .messages import warn
 from .clinical import defocus_um_from_diopters
 from .compile_options import jit_fast_compile
 from .eye import Eye
 from .layers import vergence_D
 from .population import typical_eye_um
-from .psf import (PSFStack, default_pupil_samples, grid_size_for_angle, psf_grid_size, psf_stack,
+from .psf import (PSFStack, default_pupil_samples, grid_size_for_angle, max_ray_angle_mrad, psf_grid_size, psf_stack,
                   splat_supersample_for, wave_samples_needed)
 from .render import plan_render, render_planned
 from .settings import AUTO, FitSettings, PSFSettings
 from .units import ARCMIN_IN_MRAD, pixel_arcmin
 from .zernike import n_modes, nm_from_osa
 
-__all__ = ["ImageFit", "FitData", "ImageFitter", "fit_image", "FIT_FORMAT", "twin_coefficients", "meridian_flip_coefficients", "fourier_shift"]
+__all__ = ["ImageFit", "FitData", "ImageFitter", "fit_image", "FIT_FORMAT", "twin_coefficients",
+           "meridian_flip_coefficients", "point_reflection_coefficients", "mirror_coefficients", "fourier_shift"]
 
 
 class _FactoredState(eqx.Module):
@@ -300,36 +326,37 @@ def meridian_flip_coefficients(zernike_um, defocus_um: float = 0.0):
     return c
 
 
-SHIFT_PAD_PX = 16
+def point_reflection_coefficients(zernike_um):
+    """The eye with wavefront ``W(−u)``: ``Z_n^m(−u) = (−1)^n Z_n^m(u)``, so odd radial orders (coma,
+    trefoil, tilt) change sign. Its PSF at every depth is the first's rotated by π."""
+    c = np.array(zernike_um, dtype=np.float64)
+    return c * np.array([-1.0 if nm_from_osa(j)[0] % 2 else 1.0 for j in range(c.shape[-1])])
 
 
-def fourier_shift(image, shift_px, pad_px: int = SHIFT_PAD_PX):
-    """Shift ``image`` [H, W, C] by ``shift_px = (cols, rows)`` pixels (sub-pixel, differentiable).
-
-    A Fourier shift is periodic: the jump between opposite edges rings into the frame (~jump ·
-    sin(π s) / (π d) at d pixels from the edge — 1% contrast 10 px inside at s = 0.3 px, enough to
-    bias a fit whose photo was shifted by other means). The image is mirrored by ``pad_px`` on each
-    side first (no jump, only a kink, whose ringing falls as 1/d²), shifted, and cropped back;
-    ``pad_px=0`` is the plain periodic shift.
-    """
-    h, w = image.shape[:2]
-    pr, pc = min(int(pad_px), h), min(int(pad_px), w)
-    if pr or pc:
-        image = jnp.pad(image, ((pr, pr), (pc, pc)) + ((0, 0),) * (image.ndim - 2), mode="symmetric")
-    hp, wp = image.shape[:2]
-    fy = jnp.fft.fftfreq(hp)[:, None]
-    fx = jnp.fft.rfftfreq(wp)[None, :]
-    phase = jnp.exp(-2j * jnp.pi * (fx * shift_px[0] + fy * shift_px[1]))
-    out = jnp.fft.irfft2(jnp.fft.rfft2(image, axes=(0, 1)) * phase[..., None], s=(hp, wp), axes=(0, 1))
-    return out[pr:pr + h, pc:pc + w]
+def mirror_coefficients(zernike_um, axis: str):
+    """The eye with wavefront ``W(−x, y)`` (``axis="x"``) or ``W(x, −y)`` (``"y"``): under ``y → −y``
+    the sine terms (m < 0) change sign; under ``x → −x`` a term picks up ``(−1)^m`` (cosines, m ≥ 0)
+    or ``−(−1)^m`` (sines). Its PSFs are the first's mirrored."""
+    c = np.array(zernike_um, dtype=np.float64)
+    if axis not in ("x", "y"):
+        raise ValueError(f"axis must be 'x' or 'y', got {axis!r}")
+    sign = []
+    for j in range(c.shape[-1]):
+        m = nm_from_osa(j)[1]
+        if axis == "y":
+            sign.append(-1.0 if m < 0 else 1.0)
+        else:
+            sign.append(float((-1) ** abs(m)) * (-1.0 if m < 0 else 1.0))
+    return c * np.array(sign)
 
 
-FIT_FORMAT = "vrr_jax.image_fit/2"
+FIT_FORMAT = "vrr_jax.image_fit/3"
 
 
 @dataclasses.dataclass(frozen=True)
 class ImageFit:
-    """Result of :func:`fit_image`. Parameter vector: ``c_3 … c_{J-1}``, shift (2), gain, offset.
+    """Result of :func:`fit_image`. Parameter vector: ``c_3 … c_{J-1}``, shift (2), gain, offset and,
+    when the camera's blur is fitted, its variance ``camera_blur_var_px2`` (:mod:`vrr_jax.camera`).
 
     Self-contained: it holds the settings (resolved: the PSF method ``auto`` chose, the PSF and
     pupil grids), the viewing geometry, the PRNG key and the data it was fitted to, so
@@ -365,6 +392,25 @@ class ImageFit:
     geometry: dict = dataclasses.field(default_factory=dict)  # fov_deg, focus_m, pupil_diameter_mm, key_data
     data: "FitData | None" = dataclasses.field(default=None, repr=False, compare=False)
     fitter: "ImageFitter | None" = dataclasses.field(default=None, repr=False, compare=False)
+    camera_blur_var_px2: float = float("nan")  # the fitted Gaussian camera blur's variance (px²; NaN: not fitted)
+    start: str = "zero"  # where this solve started: zero, twin, point reflection, x / y mirror, meridian flip …
+    log_evidence: float = float("nan")  # Laplace: −NLL + ½ log det(2π Σ_Fisher), comparable between minima
+    discrepancy_covariance: np.ndarray | None = dataclasses.field(default=None, repr=False)  # in ``covariance``
+    uncertainty: str = ""  # what ``covariance`` includes, in words (written to the fit file)
+
+    @property
+    def camera_blur_px(self) -> float:
+        """The fitted camera blur's σ (px): √max(variance, 0); NaN when not fitted."""
+        v = self.camera_blur_var_px2
+        return float("nan") if not math.isfinite(v) else math.sqrt(max(v, 0.0))
+
+    @property
+    def camera_blur_var_error_px2(self) -> float:
+        """1-σ error of the camera blur's variance (px²); NaN when not fitted."""
+        if "camera_blur_var_px2" not in self.parameter_names:
+            return float("nan")
+        i = self.parameter_names.index("camera_blur_var_px2")
+        return float(np.sqrt(max(self.covariance[i, i], 0.0)))
 
     @property
     def standard_error_um(self) -> np.ndarray:
@@ -383,7 +429,8 @@ class ImageFit:
         key = jax.random.wrap_key_data(jnp.asarray(g["key_data"], jnp.uint32))
         fitter = ImageFitter(self.data.sharp, self.data.depth_m, fov_deg=g["fov_deg"], focus_m=g["focus_m"],
                              pupil_diameter_mm=g["pupil_diameter_mm"], key=key, settings=self.settings,
-                             weights=self.data.weights, observed_shape=self.data.observed.shape)
+                             weights=self.data.weights, observed_shape=self.data.observed.shape,
+                             camera_psf=self.data.camera_psf, camera_mtf=self.data.camera_mtf)
         object.__setattr__(self, "fitter", fitter)  # a cache: the fit's value is unchanged
         return fitter
 
@@ -403,7 +450,12 @@ class ImageFit:
                 "goodness": {"reduced_chi2": self.reduced_chi2, "residual_correlation": self.residual_correlation,
                              "noise_sigma_estimate": self.noise_sigma_estimate, "used_fraction": self.used_fraction,
                              "misfit": self.misfit},
-                "psf": {"method": self.psf_method, "size": self.psf_size, "lost_fraction": self.psf_lost_fraction}}
+                "psf": {"method": self.psf_method, "size": self.psf_size, "lost_fraction": self.psf_lost_fraction},
+                "camera": {"blur_var_px2": self.camera_blur_var_px2, "blur_var_error_px2": self.camera_blur_var_error_px2,
+                           "blur_px": self.camera_blur_px},
+                "start": self.start, "log_evidence": self.log_evidence, "uncertainty": self.uncertainty,
+                "discrepancy_covariance": None if self.discrepancy_covariance is None
+                else np.asarray(self.discrepancy_covariance).tolist()}
 
     def to_dict(self) -> dict:
         """The JSON form (without the arrays of :attr:`data`, which :meth:`save` writes beside it)."""
@@ -415,7 +467,7 @@ class ImageFit:
                 "settings": None if self.settings is None else self.settings.to_dict(), "geometry": g}
 
     def save(self, path: str | Path, *, extra: dict | None = None) -> Path:
-        """Write ``path`` (JSON, format ``vrr_jax.image_fit/2``) and its data ``<stem>.data.npz`` (the
+        """Write ``path`` (JSON, format ``vrr_jax.image_fit/3``) and its data ``<stem>.data.npz`` (the
         sharp scene, depth, photo, user weights and residual), each atomically, data first. Both carry
         one new ``fit_id`` (a UUID), which :meth:`load` compares: a kill between the two renames, or a
         data file of another save, is refused instead of mixing two fits. ``extra``: more keys for the
@@ -435,7 +487,8 @@ class ImageFit:
                                         observed=self.data.observed,
                                         weights=np.zeros(0) if self.data.weights is None else self.data.weights,
                                         residual=np.zeros(0) if self.residual is None else self.residual,
-                                        fit_id=np.array(fit_id))
+                                        camera_psf=_or_empty(self.data.camera_psf),
+                                        camera_mtf=_or_empty(self.data.camera_mtf), fit_id=np.array(fit_id))
             out["data"] = data_path.name
         out.update(extra or {})
         out["fit_id"] = fit_id
@@ -450,7 +503,7 @@ class ImageFit:
         saved = read_json_object(path, "fit")
         if saved.get("format") != FIT_FORMAT:
             raise ValueError(f"{path}: not a vrr fit (format {FIT_FORMAT!r}, got {saved.get('format')!r}); "
-                             f"fits from before format 2 cannot be sampled: re-run the fit")
+                             f"fits from before format 3 (the camera model) cannot be sampled: re-run the fit")
         missing = [k for k in ("eye", "zernike_um", "theta", "covariance", "settings", "geometry", "data")
                    if k not in saved]
         if missing:
@@ -461,6 +514,8 @@ class ImageFit:
         try:
             with np.load(data_path, allow_pickle=False) as z:
                 arrays = {k: np.asarray(z[k]) for k in ("sharp", "depth_m", "observed", "weights", "residual")}
+                for k in ("camera_psf", "camera_mtf"):
+                    arrays[k] = np.asarray(z[k]) if k in z.files else np.zeros(0)
                 data_id = str(z["fit_id"]) if "fit_id" in z.files else None
         except Exception as err:  # zipfile, zlib, EOF, pickle and key errors of a damaged or foreign file
             raise ValueError(f"{data_path}: not the data of a vrr fit ({type(err).__name__}: {err})") from None
@@ -479,7 +534,8 @@ class ImageFit:
         _check_saved_fit(path, saved, arrays, settings, g)
         data = FitData(arrays["sharp"].astype(np.float64), arrays["depth_m"].astype(np.float64),
                        arrays["observed"].astype(np.float64),
-                       arrays["weights"].astype(np.float64) if arrays["weights"].size else None)
+                       arrays["weights"].astype(np.float64) if arrays["weights"].size else None,
+                       *(arrays[k].astype(np.float64) if arrays[k].size else None for k in ("camera_psf", "camera_mtf")))
 
         def build(s: dict, residual=None, alternatives=()) -> ImageFit:
             good, psf = s["goodness"], s["psf"]
@@ -490,10 +546,18 @@ class ImageFit:
                        alternatives, np.asarray(s["theta"]), np.asarray(s["fisher_covariance"]),
                        good["used_fraction"], good["reduced_chi2"], good["residual_correlation"],
                        good["noise_sigma_estimate"], good["misfit"], residual, psf["method"], psf["size"],
-                       psf["lost_fraction"], settings, g, data)
+                       psf["lost_fraction"], settings, g, data,
+                       camera_blur_var_px2=float(s["camera"]["blur_var_px2"]), start=s["start"],
+                       log_evidence=float(s["log_evidence"]), uncertainty=s["uncertainty"],
+                       discrepancy_covariance=None if s["discrepancy_covariance"] is None
+                       else np.asarray(s["discrepancy_covariance"]))
 
         alternatives = tuple(build(a) for a in saved.get("alternatives", []))
         return build(saved, arrays["residual"] if arrays["residual"].size else None, alternatives)
+
+
+def _or_empty(a) -> np.ndarray:
+    return np.zeros(0) if a is None else np.asarray(a)
 
 
 def _check_saved_fit(path: Path, saved: dict, arrays: dict, settings: FitSettings, geometry: dict) -> None:
@@ -503,7 +567,7 @@ def _check_saved_fit(path: Path, saved: dict, arrays: dict, settings: FitSetting
     def bad(what: str):
         raise ValueError(f"{path}: {what} (a damaged or hand-edited fit file?)")
 
-    for name in ("sharp", "depth_m", "observed", "weights", "residual"):
+    for name in ("sharp", "depth_m", "observed", "weights", "residual", "camera_psf", "camera_mtf"):
         a = arrays[name]
         if a.dtype.kind not in "fiu" or a.dtype == bool:
             bad(f"its data {name!r} has dtype {a.dtype}; expected real numbers")
@@ -528,7 +592,7 @@ def _check_saved_fit(path: Path, saved: dict, arrays: dict, settings: FitSetting
     r = arrays["residual"]
     if r.size and r.shape != observed.shape:
         bad(f"its residual {r.shape} does not match the photo {observed.shape}")
-    n_par = n_modes(settings.n_max) - 3 + 4
+    n_par = n_modes(settings.n_max) - 3 + 4 + (settings.camera_blur == "fit")
     try:
         theta = np.asarray(saved["theta"], np.float64)
         z = np.asarray(saved["zernike_um"], np.float64)
@@ -538,7 +602,7 @@ def _check_saved_fit(path: Path, saved: dict, arrays: dict, settings: FitSetting
         names = list(saved["parameter_names"])
     except (TypeError, ValueError, KeyError) as err:
         bad(f"its numbers do not parse ({type(err).__name__}: {err})")
-    if theta.shape != (n_par,) or z.shape != (n_par - 1,) or len(names) != n_par:
+    if theta.shape != (n_par,) or z.shape != (n_modes(settings.n_max),) or len(names) != n_par:
         bad(f"theta {theta.shape}, zernike_um {z.shape} and {len(names)} names do not match n_max="
             f"{settings.n_max} ({n_par} parameters)")
     for name, m in (("covariance", cov), ("fisher_covariance", fisher)):
@@ -570,12 +634,15 @@ def _check_saved_fit(path: Path, saved: dict, arrays: dict, settings: FitSetting
 @dataclasses.dataclass(frozen=True)
 class FitData:
     """What a fit was fitted to: the sharp scene [H', W', C] and its depth (m), the photo [H, W, C]
-    (linear) and the user's per-pixel weights [H, W] (or None)."""
+    (linear), the user's per-pixel weights [H, W] (or None) and a measured camera PSF [k, k] or MTF
+    [n, 2] (or None; :func:`vrr_jax.camera.measured_transfer`)."""
 
     sharp: np.ndarray
     depth_m: np.ndarray
     observed: np.ndarray
     weights: np.ndarray | None = None
+    camera_psf: np.ndarray | None = None
+    camera_mtf: np.ndarray | None = None
 
 
 COVARIANCES = ("robust", "fisher", "hessian")
@@ -656,9 +723,16 @@ class ImageFitter:
 
     def __init__(self, sharp, depth_m, *, fov_deg: float, focus_m: float, pupil_diameter_mm: float,
                  key: PRNGKeyArray, settings: FitSettings | None = None, weights=None, observed_shape=None,
-                 **changes):
+                 camera_psf=None, camera_mtf=None, **changes):
         s = FitSettings.of(settings, **changes)
         sharp = _as_image(sharp)
+        measured = camera_psf is not None or camera_mtf is not None
+        s = s.replace(camera_blur=("off" if measured else "fit") if s.camera_blur == "auto" else s.camera_blur)
+        self.camera_psf = None if camera_psf is None else np.asarray(camera_psf, np.float64)
+        self.camera_mtf = None if camera_mtf is None else np.asarray(camera_mtf, np.float64)
+        self.transfer = (measured_transfer(sharp.shape, psf=self.camera_psf, mtf=self.camera_mtf)
+                         if measured else None)
+        self.n_camera = 4 + (s.camera_blur == "fit")
         depth_np = np.asarray(depth_m, dtype=np.float64)
         if depth_np.shape != sharp.shape[:2]:
             raise ValueError(f"depth_m {depth_np.shape} does not match the images {sharp.shape[:2]}")
@@ -726,9 +800,19 @@ class ImageFitter:
         noise_model, key = s.noise_model, self.key
         sigma = 1.0 if s.noise_sigma is None else float(s.noise_sigma)
 
+        fit_blur = s.camera_blur == "fit"
+        transfer = None if self.transfer is None else jnp.asarray(self.transfer)
+
+        def camera_filter(img, cam, sharp_pixels=s.sharp_pixels):
+            """The camera's linear optics on a rendered frame (:mod:`vrr_jax.camera`: sub-pixel shift,
+            the pixel convention, its blur) and the photo's crop."""
+            out = apply_camera(img, cam[:2], blur_var_px2=cam[4] if fit_blur else 0.0, sharp_pixels=sharp_pixels,
+                               transfer=transfer)
+            return out[m_r:m_r + h_o, m_c:m_c + w_o]
+
         def camera(img, cam):
-            """The photo of a rendered frame: sub-pixel shift, the photo's crop, gain and offset."""
-            return cam[2] * fourier_shift(img, cam[:2])[m_r:m_r + h_o, m_c:m_c + w_o] + cam[3]
+            """The photo of a rendered frame: the camera's optics, then gain and offset."""
+            return cam[2] * camera_filter(img, cam) + cam[3]
 
         def make_predict(render_settings):
             def render_eye(c_fit, scene):
@@ -746,8 +830,7 @@ class ImageFitter:
                 c_fit, cam = theta[:n_fit], theta[n_fit:]
                 img, d_img = jax.vmap(lambda t: jax.jvp(lambda c: render_eye(c, scene), (c_fit,), (t,)),
                                       out_axes=(None, -1))(jnp.eye(n_fit, dtype=theta.dtype))
-                d_c = cam[2] * jax.vmap(lambda d: fourier_shift(d, cam[:2])[m_r:m_r + h_o, m_c:m_c + w_o],
-                                        in_axes=-1, out_axes=-1)(d_img)
+                d_c = cam[2] * jax.vmap(lambda d: camera_filter(d, cam), in_axes=-1, out_axes=-1)(d_img)
                 return jnp.concatenate([d_c, jax.jacfwd(lambda k: camera(img, k))(cam)], axis=-1)
 
             return predict, jacobian
@@ -870,10 +953,57 @@ class ImageFitter:
             scores = (s2 * jac_r * residual[:, None]).reshape(shape + (-1,))
             return rss, 0.5 * rss, s2 * (jac_r.T @ jac_r), tile_meat(scores), resid
 
+        alternatives = self._alternative_models(make_predict, camera_filter, refine_sub)
+
+        @jit_fast_compile
+        def discrepancy_shifts(theta, scene, w, residual, jac_r):
+            """Linear response of the fitted θ to each plausible alternative forward model (the
+            module docstring's model discrepancy): ``Δθ_k = (J_rᵀ J_r)⁻¹ J_rᵀ √w (μ_k − μ) / σ_s``,
+            ``μ`` this model's prediction, from the solve's own weighted Jacobian ``J_r``. [K, P]."""
+            pred = predict(theta, scene)
+            root_w = jnp.sqrt(w)[..., None]
+            scores = jnp.stack([jac_r.T @ ((alt(theta, scene) - pred) * root_w).ravel() / sigma
+                                for alt in alternatives.values()])
+            return jnp.linalg.solve(jac_r.T @ jac_r, scores.T).T
+
+        self.alternative_names = tuple(alternatives)
+        self._discrepancy_shifts = discrepancy_shifts if alternatives else None
         self._solve, self._summary, self._losses = solve, summary, losses
         self._summary_at_solution = summary_at_solution
         self._predict = jax.jit(predict)  # plain jit: called under a user's own jit (the posterior's)
         self._nll = jax.jit(neg_log_likelihood)
+
+    def _alternative_models(self, make_predict, camera_filter, refine_sub) -> dict:
+        """The plausible forward models the answer's spread is taken over (``model_discrepancy``):
+        the other pixel convention of the sharp image (:mod:`vrr_jax.camera`) and the other PSF
+        method (geometric rays against wave optics: diffraction modelled or not), each a function
+        ``theta, scene → prediction``. Empty for ``"off"`` and for Poisson fits."""
+        s = self.settings
+        if s.model_discrepancy == "off" or s.noise_model != "gaussian":
+            return {}
+        n_fit = self.n_fit
+        (m_r, m_c), (h_o, w_o) = self.margin, self.shape[:2]
+        other = "point" if s.sharp_pixels == "integrated" else "integrated"
+        key, setup, base = self.key, self.setup, self.base
+
+        def other_pixels(theta, scene):
+            c = jnp.concatenate([jnp.zeros(3, theta.dtype), theta[:n_fit]])
+            img = render_planned(scene[0], scene[1], base.with_zernike(c), setup, settings=s.render, key=key,
+                                 check_inputs=False)[0]
+            cam = theta[n_fit:]
+            return cam[2] * camera_filter(img, cam, sharp_pixels=other) + cam[3]
+
+        out = {f"sharp pixels {other}": other_pixels}
+        psf = s.render.psf
+        if psf.method == "wave":
+            alt_psf = psf.replace(method="splat", pupil_samples=None, splat_supersample=refine_sub)
+        else:
+            samples = wave_pupil_samples(self.setup.defocus_D, self.pupil_diameter_mm, s.wavelength_nm,
+                                         s.aberration_mrad, psf.size * self.pixel_arcmin * ARCMIN_IN_MRAD)
+            alt_psf = psf.replace(method="wave", pupil_samples=samples) if samples <= FIT_WAVE_MAX_PUPIL_SAMPLES else None
+        if alt_psf is not None:
+            out[f"psf {alt_psf.method}"] = make_predict(s.render.replace(psf=alt_psf))[0]
+        return out
 
     def _trust_weights(self, weights) -> np.ndarray:
         """Per-pixel weights of the photo: the user's, times 0 where the model cannot be trusted
@@ -917,9 +1047,9 @@ class ImageFitter:
                 band = distance_transform_edt(~edge) <= radius
                 m_r, m_c = self.margin
                 w = w * ~band[m_r:m_r + h_o, m_c:m_c + w_o]
-        if w.sum() <= 0 or (w > 0).sum() < 4 * (self.n_fit + 4):
+        if w.sum() <= 0 or (w > 0).sum() < 4 * (self.n_fit + self.n_camera):
             raise ValueError(f"only {(w > 0).sum()} of {h_o * w_o} photo pixels are left after the border, depth-edge "
-                             f"and user masks: too few to fit {self.n_fit + 4} parameters (use a larger photo or scene, "
+                             f"and user masks: too few to fit {self.n_fit + self.n_camera} parameters (use a larger photo or scene, "
                              f"or border='keep' / depth_edges='keep')")
         return w
 
@@ -984,7 +1114,7 @@ class ImageFitter:
             return nll_at_unit_sigma / sig**2, sig
         return 0.5 * n_used * (math.log(2 * math.pi * max(rss, 1e-300) / n_used) + 1.0), math.sqrt(rss / dof)
 
-    def _finish(self, theta, ok, steps, at_solution, obs) -> ImageFit:
+    def _finish(self, theta, ok, steps, at_solution, obs, start: str = "zero") -> ImageFit:
         s = self.settings
         theta = np.asarray(theta, dtype=np.float64)  # indexed on the host: no small programs to compile
         w = self.weights
@@ -1021,17 +1151,52 @@ class ImageFitter:
         n_fit = self.n_fit
         c = np.concatenate([np.zeros(3), theta[:n_fit]])
         names = tuple(f"c{j}" for j in range(3, self.n_coef)) + ("shift_col_px", "shift_row_px", "gain", "offset")
+        names += ("camera_blur_var_px2",) if s.camera_blur == "fit" else ()
         geometry = {"fov_deg": self.fov_deg, "focus_m": float(self.focus_m),
                     "pupil_diameter_mm": float(self.pupil_diameter_mm),
                     "key_data": np.asarray(jax.random.key_data(self.key)).ravel().tolist()}
+        sign, logdet = np.linalg.slogdet(2 * np.pi * fisher_cov)
         return ImageFit(self._eye(c), c, np.asarray(theta[n_fit:n_fit + 2]),
                         float(theta[n_fit + 2]), float(theta[n_fit + 3]), sig, nll, int(steps), bool(ok), cov, names,
                         theta=theta, fisher_covariance=fisher_cov,
                         used_fraction=float((w > 0).mean()),
                         residual=np.asarray(resid, np.float64) * (w > 0)[..., None], psf_method=self.psf_method,
                         psf_size=int(self.psf_size), settings=s, geometry=geometry,
-                        data=FitData(self.sharp, self.depth_m, np.asarray(obs, np.float64), self.user_weights),
-                        fitter=self, **goodness)
+                        data=FitData(self.sharp, self.depth_m, np.asarray(obs, np.float64), self.user_weights,
+                                     self.camera_psf, self.camera_mtf),
+                        fitter=self, camera_blur_var_px2=float(theta[n_fit + 4]) if s.camera_blur == "fit" else float("nan"),
+                        start=start, log_evidence=float(-nll + 0.5 * logdet) if sign > 0 else float("nan"),
+                        uncertainty=self._uncertainty_words(False), **goodness)
+
+    def _uncertainty_words(self, discrepancy: bool) -> str:
+        """What a fit's covariance includes, in words (the fit file's ``uncertainty``)."""
+        s = self.settings
+        parts = [{"robust": "noise (Fisher information, widened by the cluster-robust sandwich where the residuals "
+                            f"are not white, {s.tile_px}-px tiles)",
+                  "fisher": "noise (Fisher information)", "hessian": "noise (Laplace: Hessian of the NLL)"}[s.covariance],
+                 "marginalised over registration, gain, offset" + (" and the camera blur" if s.camera_blur == "fit"
+                                                                   else "")]
+        if s.camera_blur != "fit":
+            parts.append("the camera blur taken as known" + (" (measured)" if self.transfer is not None else " (none)"))
+        if discrepancy:
+            parts.append("model discrepancy: the spread of the answer across the forward models "
+                         + ", ".join(self.alternative_names) + " (linear response, each difference a 1-σ error)")
+        else:
+            parts.append("no model-discrepancy term")
+        return "; ".join(parts)
+
+    def _with_discrepancy(self, fit: ImageFit, at_solution) -> ImageFit:
+        """``fit`` with the model-discrepancy covariance added (``model_discrepancy="spread"``):
+        ``Σ_model = Σ_k Δθ_k Δθ_kᵀ``, Δθ_k the shift of the answer had the photo been the alternative
+        model k's image at the solution (:meth:`_alternative_models`)."""
+        if self._discrepancy_shifts is None or at_solution is None:
+            return fit
+        theta = jnp.asarray(fit.theta, self.dtype)
+        shifts = np.asarray(self._discrepancy_shifts(theta, self._scene, self._w, *at_solution), np.float64)
+        shifts = np.where(np.isfinite(shifts), shifts, 0.0)
+        disc = shifts.T @ shifts
+        return dataclasses.replace(fit, covariance=fit.covariance + disc, discrepancy_covariance=disc,
+                                   uncertainty=self._uncertainty_words(True))
 
     def _returns_to(self, first: ImageFit, theta, at_solution, obs) -> bool:
         """Whether the solve from the twin ended at ``first``'s minimum, no lower: then :meth:`fit`
@@ -1072,63 +1237,122 @@ class ImageFitter:
         used = (np.asarray(self._w) > 0)[..., None]
         sharp = np.asarray(self._scene[0], np.float64)[m_r:m_r + h_o, m_c:m_c + w_o]
         gain0 = float(np.sum(np.where(used, np.asarray(obs, np.float64), 0.0)) / max(np.sum(np.where(used, sharp, 0.0)), 1e-12))
-        theta0 = jnp.asarray(np.concatenate([start[3:], [0.0, 0.0, gain0, 0.0]]).astype(self.dtype))
-        bar = tqdm(total=4 if self.single_depth and self.n_coef >= 6 else 2, desc="fit: starts", unit="solve",
-                   disable=not progress)
+        camera0 = [0.0, 0.0, gain0, 0.0] + [0.0] * (self.n_camera - 4)
+        theta0 = jnp.asarray(np.concatenate([start[3:], camera0]).astype(self.dtype))
+        bar = tqdm(total=1, desc="fit: starts", unit="solve", disable=not progress)
         solved = self._solve(theta0, obs, self._scene, self._w)
         first = self._finish(*solved, obs)
+        found = [(first, solved[3])]
         bar.update(1)
-        # The twin about the scene's median dioptric error (exact for a single depth).
-        median_defocus_D = 1.0 / self.focus_m - float(np.median(self.vergence))
-        c20 = defocus_um_from_diopters(median_defocus_D, self.pupil_diameter_mm)
-        starts = [twin_coefficients(first.zernike_um, c20)]
-        if self.single_depth and self.n_coef >= 6:  # the meridian-flip pair: degenerate at one depth only
-            flip = meridian_flip_coefficients(first.zernike_um, c20)
-            starts += [flip, twin_coefficients(flip, c20)]
-        fits = [first]
-        # With depth diversity the twin is no minimum, and its solve comes back to the first's: it
-        # stops once well inside that minimum's distinct radius and not below its loss (it would be
-        # dropped as not distinct; 1-2 of its ~14 steps at 256², BENCHMARKS). Not at a single depth,
-        # where each start's own minimum is reported.
-        returning_to = None if len(starts) > 1 or solved[3] is None else (
+        starts = self._symmetry_starts(first)
+        bar.total += len(starts)
+        # A symmetry start that is no minimum of its own comes back to the first's: its solve stops once
+        # well inside that minimum's distinct radius and not below its loss (it would be dropped as not
+        # distinct; 1-2 of its ~14 steps at 256², BENCHMARKS).
+        returning_to = None if solved[3] is None else (
             first.zernike_um[3:], float(np.sum(np.asarray(solved[3][0], np.float64) ** 2)),
             RETURN_RADIUS_FRACTION * _distinct_radius(first))
-        for start in starts:
-            theta = np.concatenate([start[3:], first.shift_px, [first.gain, first.offset]])
+        for label, start in starts:
+            theta = np.concatenate([start[3:], first.theta[self.n_fit:]])
             solved = self._solve(jnp.asarray(theta, self.dtype), obs, self._scene, self._w, returning_to)
-            if len(starts) > 1 or not self._returns_to(first, solved[0], solved[3], obs):
-                fits.append(self._finish(*solved, obs))
+            if not self._returns_to(first, solved[0], solved[3], obs):
+                found.append((self._finish(*solved, obs, start=label), solved[3]))
             bar.update(1)
-        fits.sort(key=lambda f: f.neg_log_likelihood)
-        if fits[0].misfit and self.settings.restart_on_misfit:
+        found.sort(key=lambda f: f[0].neg_log_likelihood)
+        if found[0][0].misfit and self.settings.restart_on_misfit:
             # From zero aberration the solver can settle in a wrong basin (a lasik-post eye at 6 mm:
             # 0.4 µm off, every start from a typical or random eye found the truth; BENCHMARKS).
             bar.total += 1
             typical = typical_eye_um(self.n_coef, self.pupil_diameter_mm)
-            theta = np.concatenate([typical[3:], first.shift_px, [first.gain, first.offset]])
-            fits.append(self._finish(*self._solve(jnp.asarray(theta, self.dtype), obs, self._scene, self._w), obs))
-            fits.sort(key=lambda f: f.neg_log_likelihood)
+            theta = np.concatenate([typical[3:], first.theta[self.n_fit:]])
+            solved = self._solve(jnp.asarray(theta, self.dtype), obs, self._scene, self._w)
+            found.append((self._finish(*solved, obs, start="typical eye"), solved[3]))
+            found.sort(key=lambda f: f[0].neg_log_likelihood)
             bar.update(1)
         bar.close()
-        best = fits[0]
+        best = found[0][0]
+        finer = self._finer_pupil_grid(best.zernike_um)
+        if finer is not None:
+            return finer.fit(observed, start_um=best.zernike_um, progress=progress)
         scale = _distinct_radius(best)
-        distinct: list[ImageFit] = []
-        for f in fits[1:]:  # one representative per distinct minimum
-            if all(np.linalg.norm(f.zernike_um - g.zernike_um) > scale for g in [best, *distinct]):
-                distinct.append(f)
-        ambiguous = any(f.neg_log_likelihood - best.neg_log_likelihood < self.settings.twin_tolerance for f in distinct)
+        distinct: list[tuple[ImageFit, object]] = []
+        for f, at in found[1:]:  # one representative per distinct minimum
+            if all(np.linalg.norm(f.zernike_um - g.zernike_um) > scale for g in [best] + [d for d, _ in distinct]):
+                distinct.append((f, at))
+        ambiguous = any(f.neg_log_likelihood - best.neg_log_likelihood < self.settings.twin_tolerance
+                        for f, _ in distinct)
         if best.misfit:
             warn(f"the model does not fit this photo to its noise (reduced chi-square {best.reduced_chi2:.2f}, "
                  f"residual correlation {best.residual_correlation:.2f}): the eye may have more aberration than "
                  f"n_max models, or the scene/photo differ from the model; the covariance is the robust "
                  f"(sandwich) one — check the residual image")
         lost = self._grid_loss(best.zernike_um)
-        return dataclasses.replace(best, ambiguous=ambiguous, alternatives=tuple(distinct), psf_lost_fraction=lost)
+        best = self._with_discrepancy(best, found[0][1])
+        alternatives = tuple(self._with_discrepancy(f, at) for f, at in distinct)
+        return dataclasses.replace(best, ambiguous=ambiguous, alternatives=alternatives, psf_lost_fraction=lost)
+
+    def _symmetry_starts(self, first: ImageFit) -> list[tuple[str, np.ndarray]]:
+        """Where the solver restarts after its first answer ``z`` (module docstring, "The twin" and
+        "Every degenerate basin"): the twin of ``z`` about the scene's median dioptric error; at a
+        single depth the meridian flip and its twin; with ``symmetry_starts`` the point reflection
+        ``W(−u)`` and the x and y mirrors. Starts within the distinct radius of ``z`` or of an
+        earlier start (an eye without the terms a symmetry flips) are left out."""
+        median_defocus_D = 1.0 / self.focus_m - float(np.median(self.vergence))
+        c20 = defocus_um_from_diopters(median_defocus_D, self.pupil_diameter_mm)
+        z = first.zernike_um
+        starts = [("twin", twin_coefficients(z, c20))]
+        if self.single_depth and self.n_coef >= 6:  # the meridian-flip pair: degenerate at one depth only
+            flip = meridian_flip_coefficients(z, c20)
+            starts += [("meridian flip", flip), ("meridian flip twin", twin_coefficients(flip, c20))]
+        if self.settings.symmetry_starts:
+            starts += [("point reflection", point_reflection_coefficients(z)), ("x mirror", mirror_coefficients(z, "x")),
+                       ("y mirror", mirror_coefficients(z, "y"))]
+        radius = _distinct_radius(first)
+        kept: list[tuple[str, np.ndarray]] = []
+        for label, c in starts:
+            if all(np.linalg.norm(c[3:] - other[3:]) > radius for other in [z] + [k for _, k in kept]):
+                kept.append((label, c))
+        return kept
+
+    def _finer_pupil_grid(self, zernike_um) -> "ImageFitter | None":
+        """A fitter with a finer wave-optics pupil grid when the answer's wavefront is steeper than the
+        compiled grid samples (the grid is fixed before the eye is known, from ``aberration_mrad``), or
+        with geometric PSFs when no grid up to ``FIT_WAVE_MAX_PUPIL_SAMPLES`` would do; warned. None
+        when the compiled grid holds the answer."""
+        psf = self.settings.render.psf
+        if psf.method != "wave":
+            return None
+        eye = self._eye(zernike_um)
+        slope = max_ray_angle_mrad(eye, np.asarray(self.setup.defocus_D))
+        needed = wave_samples_needed(self.pupil_diameter_mm, slope, psf.size * self.pixel_arcmin * ARCMIN_IN_MRAD,
+                                     self.settings.wavelength_nm)
+        if needed <= psf.pupil_samples:
+            return None
+        samples = default_pupil_samples(needed)
+        if samples <= FIT_WAVE_MAX_PUPIL_SAMPLES:
+            warn(f"the fitted wavefront (max |∇W| = {slope:.2f} mrad) is steeper than the {psf.pupil_samples}-sample "
+                 f"pupil grid compiled for it holds: refitting with {samples} samples")
+            new_psf = psf.replace(pupil_samples=samples)
+        else:
+            warn(f"the fitted wavefront (max |∇W| = {slope:.2f} mrad) needs {samples} pupil samples for wave optics "
+                 f"(> {FIT_WAVE_MAX_PUPIL_SAMPLES}): refitting with geometric (splat) PSFs; diffraction in the photo "
+                 f"is not modelled")
+            new_psf = psf.replace(method="splat", pupil_samples=None)
+        settings = self.settings.replace(render=self.settings.render.replace(psf=new_psf))
+        cached = getattr(self, "_finer", None)
+        if cached is not None and cached.settings.render.psf == settings.render.psf:
+            return cached
+        self._finer = ImageFitter(self.sharp, self.depth_m, fov_deg=self.fov_deg, focus_m=self.focus_m,
+                           pupil_diameter_mm=self.pupil_diameter_mm, key=self.key, settings=settings,
+                           weights=self.user_weights, observed_shape=self.shape, camera_psf=self.camera_psf,
+                           camera_mtf=self.camera_mtf)
+        return self._finer  # kept: the next photo of this scene that needs it does not compile again
 
 
 def fit_image(sharp: ArrayLike, depth_m: ArrayLike, observed: ArrayLike, *, fov_deg: float, focus_m: float,
               pupil_diameter_mm: float, key: PRNGKeyArray, start_um: ArrayLike | None = None,
-              settings: FitSettings | None = None, weights=None, progress: bool = False, **changes) -> ImageFit:
+              settings: FitSettings | None = None, weights=None, progress: bool = False, camera_psf=None,
+              camera_mtf=None, **changes) -> ImageFit:
     """Fit c_3 … c_{J−1} (plus shift, gain, offset) so that ``render(sharp)`` matches ``observed``.
 
     ``start_um`` (full OSA vector) is the first start, e.g. a population mean; default zeros.
@@ -1137,9 +1361,12 @@ def fit_image(sharp: ArrayLike, depth_m: ArrayLike, observed: ArrayLike, *, fov_
     defocus blur plus ``aberration_mrad``), ``noise_sigma`` (None = fitted), ``noise_model``
     ("gaussian" | "poisson"), ``max_steps``, ``twin_tolerance``, ``border``, ``depth_edges``, layer
     settings … ``weights``: per-pixel weights of the photo [H, W]. ``progress``: a bar over the solves.
+    ``camera_psf`` [k, k] or ``camera_mtf`` [n, 2]: a measured camera blur instead of the fitted one
+    (:func:`vrr_jax.camera.measured_transfer`).
     """
     observed = np.asarray(observed)
     fitter = ImageFitter(sharp, depth_m, fov_deg=fov_deg, focus_m=focus_m, pupil_diameter_mm=pupil_diameter_mm,
                          key=key, settings=settings, weights=weights,
-                         observed_shape=observed.shape[:2] if observed.ndim >= 2 else None, **changes)
+                         observed_shape=observed.shape[:2] if observed.ndim >= 2 else None, camera_psf=camera_psf,
+                         camera_mtf=camera_mtf, **changes)
     return fitter.fit(observed, start_um=start_um, progress=progress)

@@ -21,7 +21,7 @@ import numpy as np
 from .safe_files import pid_alive
 from .units import MAX_LINEAR_VALUE
 
-__all__ = ["read_slopes_csv", "write_slopes_csv", "read_sensor_image", "write_sensor_image", "srgb_to_linear",
+__all__ = ["read_array", "read_slopes_csv", "write_slopes_csv", "read_sensor_image", "write_sensor_image", "srgb_to_linear",
            "linear_to_srgb", "read_image", "read_depth", "read_rgbd", "check_depth", "write_png", "write_exr",
            "read_population_statistics", "check_covariance", "read_weights", "atomic_output", "write_text",
            "write_json", "image_shape", "MAX_IMAGE_PIXELS", "read_zernike_table", "write_zernike_table",
@@ -708,6 +708,26 @@ def _os_error_in(err: RuntimeError) -> Exception:
         if os.strerror(code) in text:
             return OSError(code, " ".join(text.split()))
     return err
+
+
+def read_array(path: str | Path, what: str, *, ndim: int) -> np.ndarray:
+    """A small numeric table or array from ``.npy`` or ``.csv`` (comma- or space-separated, ``#``
+    comments): finite real numbers, ``ndim`` dimensions; ``what`` names it in errors (a flag)."""
+    path = Path(path)
+    try:
+        if path.suffix.lower() == ".npy":
+            a = np.load(path, allow_pickle=False)
+        elif path.suffix.lower() in (".csv", ".txt"):
+            a = np.loadtxt(path, delimiter="," if path.suffix.lower() == ".csv" else None, ndmin=2)
+        else:
+            raise ValueError(f"{what} {path}: expected .npy or .csv")
+    except (OSError, ValueError) as err:
+        if isinstance(err, FileNotFoundError) or (isinstance(err, ValueError) and str(err).startswith(what)):
+            raise
+        raise ValueError(f"{what} {path}: not a numeric array ({err})") from None
+    if a.dtype.kind not in "fiu" or a.ndim != ndim or not np.all(np.isfinite(a)):
+        raise ValueError(f"{what} {path}: expected a finite {ndim}-D array of real numbers, got {a.dtype} {a.shape}")
+    return a.astype(np.float64)
 
 
 def read_weights(path: str | Path) -> np.ndarray:

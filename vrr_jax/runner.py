@@ -259,7 +259,9 @@ def _fit(config: RunConfig, folder: Path, inputs: _Inputs) -> dict:
     t0 = time.perf_counter()
     fitter = ImageFitter(image, depth, fov_deg=fov, focus_m=inputs.focus_m,
                          pupil_diameter_mm=eye.pupil_diameter_mm, key=key, settings=fit_settings(config),
-                         weights=None if f.weights is None else io.read_weights(f.weights))
+                         weights=None if f.weights is None else io.read_weights(f.weights),
+                         camera_psf=None if f.camera_psf is None else io.read_array(f.camera_psf, "fitting.camera_psf", ndim=2),
+                         camera_mtf=None if f.camera_mtf is None else io.read_array(f.camera_mtf, "fitting.camera_mtf", ndim=2))
     if inputs.observed is not None:
         observed = inputs.observed
     else:  # a self-consistency check: the fitting model's own render of the eye, plus noise

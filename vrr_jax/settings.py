@@ -425,6 +425,13 @@ class FitSettings(_Base):
     ``refine_supersample``: the splat's polishing deposit grid (None: ``splat_supersample_for``);
     ``wavelength_nm`` of the fitted eye; ``restart_on_misfit``: when the best solve is flagged misfit,
     one more solve from a typical eye (:func:`vrr_jax.population.typical_eye_um`).
+    The camera (:mod:`vrr_jax.camera`): ``camera_blur`` ``"fit"`` (a Gaussian's variance, a
+    nuisance parameter), ``"off"``, or ``"auto"`` (fitted unless a measured camera PSF/MTF is given);
+    ``sharp_pixels`` ``"integrated"`` (the sharp image's pixels integrate light, as a photo's do: one
+    pixel sinc is divided out of the pixel-integrated PSFs) or ``"point"`` (point samples);
+    ``model_discrepancy`` ``"spread"`` (the intervals include the spread of the answer across the
+    plausible forward models: :mod:`vrr_jax.inverse`, "Honest uncertainty") or ``"off"``;
+    ``symmetry_starts``: also start from the point reflection and the x / y mirrors of the answer.
     """
 
     n_max: int = 4
@@ -443,6 +450,10 @@ class FitSettings(_Base):
     refine_supersample: int | None = None
     wavelength_nm: float = 550.0
     restart_on_misfit: bool = True
+    camera_blur: Literal["auto", "fit", "off"] = "auto"
+    sharp_pixels: Literal["integrated", "point"] = "integrated"
+    model_discrepancy: Literal["spread", "off"] = "spread"
+    symmetry_starts: bool = True
 
     def __post_init__(self):
         self._int("n_max", 2, optional=False)
@@ -469,6 +480,10 @@ class FitSettings(_Base):
         self._choice("depth_edges", ("exclude", "keep"))
         self._int("refine_supersample", 1)
         self._number("wavelength_nm")
+        self._choice("camera_blur", ("auto", "fit", "off"))
+        self._choice("sharp_pixels", ("integrated", "point"))
+        self._choice("model_discrepancy", ("spread", "off"))
+        self._flag("symmetry_starts")
 
     @classmethod
     def flat_names(cls) -> tuple[str, ...]:

@@ -1,0 +1,129 @@
+"""Inverse fits of photos from the independent camera generator (``independent_camera.py``: no
+vrr_jax code; per-ray exact occlusion on a 4× finer grid, the Airy core, pixel integration, a camera
+blur, noise, 8 bits, misregistration), as each camera effect is added: error, error in units of the
+reported σ, interval coverage.
+
+Eyes: measured right eyes of the Indiana Aberration Study (``../shared/data/thibos2002``,
+``OD_right_eyes[10:10+N]`` at 6 mm; camera-photos-v1 used eyes 0–5), piston and tilt zero; 64×64
+photos at 3.75′ with 16 px of known scene around them, two scenes (``shelf``, ``frame``), 6 mm pupil,
+550 nm; fits with the defaults and n_max = 4 (j = 3…14), the wide sharp scene given.
+
+Ladder:
+1. ``rays + Airy + pixels`` — truth to n = 4, Gaussian noise σ = 0.01, float.
+2. ``+ camera`` — a camera blur σ ~ U(0, 0.5) px, Poisson (10⁴ photons per unit) + 3 e⁻ read noise,
+   8-bit sRGB, misregistration by whole fine pixels in [−2, 2] (±0.5 px).
+3. ``+ orders 5–6`` — step 2 with the eye's measured 5th and 6th orders in the truth (the fit
+   models n ≤ 4).
+
+    .venv/bin/python experiments/inverse_camera.py [--eyes 30] [--size 64]
+
+Output: experiments/results/inverse_camera.{csv,md,png}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import jax
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from camera_photos_v1 import score  # noqa: E402
+from common import RESULTS, machine, write_csv  # noqa: E402
+import independent_camera as ic  # noqa: E402
+
+from vrr_jax.inverse import ImageFitter  # noqa: E402
+
+EYES = HERE.parents[1] / "shared" / "data" / "thibos2002" / "thibos2002_pupil6mm.json"
+PUPIL, PIXEL_ARCMIN, MARGIN, N_MAX = 6.0, 3.75, 16, 4
+STEPS = ("rays + Airy + pixels", "+ camera", "+ orders 5–6")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--eyes", type=int, default=30)
+    p.add_argument("--size", type=int, default=64)
+    p.add_argument("--tag", default="")
+    args = p.parse_args()
+    eyes = np.asarray(json.loads(EYES.read_text())["OD_right_eyes"], np.float64)[10:10 + args.eyes, :28]
+    eyes[:, :3] = 0.0
+    n = args.size
+    rows = []
+    fitters = {}
+    for i, eye in enumerate(eyes):
+        name = ("shelf", "frame")[i % 2]
+        scene, focus = ic.make_scene(name, n, MARGIN, seed=0)
+        if name not in fitters:
+            sharp, depth = ic.sharp_and_depth(scene)
+            fitters[name] = ImageFitter(sharp, depth, fov_deg=scene.wide_px * PIXEL_ARCMIN / 60, focus_m=focus,
+                                        pupil_diameter_mm=PUPIL, n_max=N_MAX, key=jax.random.key(0),
+                                        observed_shape=(n, n))
+        rng = np.random.default_rng(1000 + i)
+        low = eye.copy()
+        low[15:] = 0.0
+        images = {}
+        for label, c in (("low", low), ("high", eye)):
+            images[label] = ic.render_eye_image(scene, c, focus_m=focus, pupil_diameter_mm=PUPIL,
+                                                pixel_arcmin=PIXEL_ARCMIN, n_rays=1024, seed=i)
+        camera = dict(camera_sigma_px=float(rng.uniform(0, 0.5)), photons=1e4, read_noise_e=3.0, bits=8,
+                      shift_fine=tuple(int(v) for v in rng.integers(-2, 3, 2)))
+        photos = {STEPS[0]: ic.take_photo(images["low"], scene, n, seed=i),
+                  STEPS[1]: ic.take_photo(images["low"], scene, n, seed=i, **camera),
+                  STEPS[2]: ic.take_photo(images["high"], scene, n, seed=i, **camera)}
+        for step, photo in photos.items():
+            t0 = time.perf_counter()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                fit = fitters[name].fit(photo.observed)
+            row = dict(eye=10 + i, scene=name, step=step, camera_sigma_px=camera["camera_sigma_px"] if step != STEPS[0] else 0.0,
+                       **score(fit, eye), camera_blur_px=fit.camera_blur_px, seconds=time.perf_counter() - t0)
+            rows.append(row)
+            print(row, flush=True)
+        write_csv(RESULTS / f"inverse_camera{args.tag}.csv", rows)
+    summarize(rows, args.tag)
+
+
+def summarize(rows, tag="") -> None:
+    lines = [f"Machine: {machine()}", "", "| step | eyes | RMS error (µm, median) | RMS error (µm, worst) | max abs z (median) | "
+             "within 3σ or misfit | inside 68% | inside 95% | misfit | ambiguous | fit (s, median) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for step in STEPS:
+        sel = [r for r in rows if r["step"] == step]
+        if not sel:
+            continue
+        med = lambda k: float(np.median([r[k] for r in sel]))  # noqa: E731
+        lines.append(f"| {step} | {len(sel)} | {med('rms_error_um'):.4f} | {max(r['rms_error_um'] for r in sel):.4f} | "
+                     f"{med('max_abs_z'):.1f} | {np.mean([r['within_3_sigma'] or r['misfit'] for r in sel]):.0%} | "
+                     f"{np.mean([r['inside_68'] for r in sel]):.0%} | {np.mean([r['inside_95'] for r in sel]):.0%} | "
+                     f"{np.mean([r['misfit'] for r in sel]):.0%} | {np.mean([r['ambiguous'] for r in sel]):.0%} | "
+                     f"{med('seconds'):.1f} |")
+    (RESULTS / f"inverse_camera{tag}.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), constrained_layout=True)
+    for k, step in enumerate(STEPS):
+        sel = [r for r in rows if r["step"] == step]
+        if sel:
+            axes[0].plot(np.full(len(sel), k) + np.linspace(-0.15, 0.15, len(sel)), [r["rms_error_um"] for r in sel], ".")
+            axes[1].plot(np.full(len(sel), k) + np.linspace(-0.15, 0.15, len(sel)), [r["max_abs_z"] for r in sel], ".")
+    for ax, label in zip(axes, ("RMS error j = 3…14 (µm)", "max |error| / reported σ")):
+        ax.set_xticks(range(len(STEPS)), STEPS, rotation=15, fontsize=7)
+        ax.set_ylabel(label)
+        ax.set_yscale("log")
+    axes[0].axhline(0.015, color="gray", lw=0.8, ls=":")
+    axes[1].axhline(3.0, color="gray", lw=0.8, ls=":")
+    fig.savefig(RESULTS / f"inverse_camera{tag}.png", dpi=110)
+
+
+if __name__ == "__main__":
+    main()
