@@ -136,12 +136,12 @@ def test_fit_image_then_sample(tmp_path, capsys):
     assert saved["start_um"][4] == 0.2 and saved["psf"]["method"] == "splat"  # from the population mean
     assert saved["settings"]["n_max"] == 2 and saved["settings"]["border"] == "keep"  # the settings travel along
     np.testing.assert_allclose(saved["zernike_um"][3:6], [0.1, 0.3, -0.15], atol=0.02)
-    assert main(["sample", str(fit_json), "--walkers", "14", "--steps", "60", "-o", str(tmp_path / "post.h5")]) == 0
+    assert main(["sample", str(fit_json), "--walkers", "16", "--steps", "60", "-o", str(tmp_path / "post.h5")]) == 0
     summary = json.loads((tmp_path / "post_summary.json").read_text())
-    assert len(summary["interval_95"]) == 7 and (tmp_path / "post_corner.png").exists()
+    assert len(summary["interval_95"]) == len(saved["parameter_names"]) == 8 and (tmp_path / "post_corner.png").exists()
     assert summary["adjusted"] is None and summary["moves"] == "laplace"
     # The same chain, resumed by 10 steps, summarised at the fit's robust (sandwich) spread: never narrower.
-    assert main(["sample", str(fit_json), "--steps", "10", "--walkers", "14", "--resume", "--adjust", "sandwich",
+    assert main(["sample", str(fit_json), "--steps", "10", "--walkers", "16", "--resume", "--adjust", "sandwich",
                  "-o", str(tmp_path / "post.h5")]) == 0
     wide = json.loads((tmp_path / "post_summary.json").read_text())
     assert wide["adjusted"] == "sandwich" and wide["n_steps"] == summary["n_steps"] + 10

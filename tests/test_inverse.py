@@ -1,6 +1,7 @@
 """Inverse fitting through the renderer: recovery, the single-depth twin, covariance, bad input."""
 
 import math
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -221,14 +222,26 @@ def test_a_misfit_fit_restarts_from_a_typical_eye():
     clean = np.asarray(render(image, depth, eye, fov_deg=16.0, focus_m=2.0, psf_method="wave", on_clip="ignore"))
     photo = io.srgb_to_linear(np.round(np.clip(io.linear_to_srgb(clean), 0, 1) * 255) / 255)
     truth = np.pad(np.asarray(eye.zernike_um), (0, 15))[:15]
-    fitter = ImageFitter(image, depth, fov_deg=16.0, focus_m=2.0, pupil_diameter_mm=6.0, key=jax.random.key(0))
+    # The model of our own render (no camera, the integrated pixel convention, no symmetry starts)
+    # reproduces the wrong basin of the zero start.
+    own = dict(sharp_pixels="point", camera_blur="off", model_discrepancy="off", symmetry_starts=False)
+    fitter = ImageFitter(image, depth, fov_deg=16.0, focus_m=2.0, pupil_diameter_mm=6.0, key=jax.random.key(0), **own)
     with pytest.warns(UserWarning):
         fit = fitter.fit(photo)
     assert not fit.misfit and np.max(np.abs(fit.zernike_um[3:] - truth[3:])) < 0.01  # measured: 0.002 µm
+    assert fit.start == "typical eye"
     # The zero start's minimum is kept as a distinct alternative: flagged, far off, less likely.
     stuck = [f for f in fit.alternatives if f.misfit]
     assert stuck and np.max(np.abs(stuck[0].zernike_um[3:] - truth[3:])) > 0.1  # measured: 0.28 µm
     assert stuck[0].neg_log_likelihood > fit.neg_log_likelihood + 100
+    # With the defaults (the camera blur fitted) the zero start finds the truth itself (measured:
+    # 0.003 µm, blur σ 0.3 px: the pixel box that the integrated convention divides out, put back).
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        default = ImageFitter(image, depth, fov_deg=16.0, focus_m=2.0, pupil_diameter_mm=6.0,
+                              key=jax.random.key(0)).fit(photo)
+    assert not default.misfit and default.start == "zero"
+    assert np.max(np.abs(default.zernike_um[3:] - truth[3:])) < 0.01
 
 
 def test_the_lm_trial_step_without_linearisation_takes_optimistix_iterates():
@@ -290,3 +303,47 @@ def test_a_solve_returning_to_a_known_minimum_stops_there_and_not_below_it():
     far, steps_far, _ = solve([3.0, -3.0, 0.5], (minimum[:2] + 10.0, rss, radius))  # never near
     assert steps_lower == steps_far == steps_plain
     np.testing.assert_allclose(lower, plain, rtol=1e-6)
+
+
+def test_camera_blur_is_fitted_and_a_fit_without_it_says_so(scene):
+    """Self-consistency (our own splat render), then a camera blur the model does not share: a
+    Gaussian of σ = 0.6 px by scipy. Fitted as a nuisance, it comes back with its error and the
+    coefficients within 3σ; switched off, the fit is flagged misfit or misses by more than 3σ."""
+    from scipy import ndimage
+
+    sharp, depth, fov = scene
+    truth = np.zeros(6)
+    truth[3:] = [0.1, 0.3, -0.15]
+    clean = np.asarray(render(sharp, depth, vrr.Eye(jnp.asarray(truth, jnp.float32)), fov_deg=fov, focus_m=FOCUS,
+                              psf_method="splat", n_rays=20_000, key=KEY, psf_size=41))
+    blurred = np.stack([ndimage.gaussian_filter(clean[..., c], 0.6, mode="reflect") for c in range(3)], axis=-1)
+    obs = add_gaussian_noise(blurred, 0.005, seed=3)
+    common = dict(fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=2, key=KEY, psf_size=41,
+                  **{**SELF, "border": "auto"})
+    fit = fit_image(sharp, depth, obs, **{**common, "camera_blur": "fit"})
+    assert fit.camera_blur_px == pytest.approx(0.6, abs=0.1) and fit.camera_blur_var_error_px2 > 0
+    assert "camera_blur_var_px2" in fit.parameter_names and "camera blur" in fit.uncertainty
+    assert np.all(np.abs(fit.zernike_um - truth)[3:] < 3 * fit.standard_error_um)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        off = fit_image(sharp, depth, obs, **common)
+    assert np.isnan(off.camera_blur_px)
+    assert off.misfit or np.any(np.abs(off.zernike_um - truth)[3:] > 3 * off.standard_error_um)
+
+
+def test_symmetry_starts_and_their_labels(scene):
+    """The starts after a first answer: its twin and, with symmetry_starts, W(−u) and the x / y
+    mirrors; a start equal to the answer (an eye without the flipped terms) is left out."""
+    sharp, depth, fov = scene
+    fitter = ImageFitter(sharp, depth, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=3, key=KEY,
+                         psf_size=41, **{**SELF, "symmetry_starts": True})
+    z = np.zeros(10)
+    z[3:] = [0.1, 0.3, -0.15, 0.05, -0.2, 0.1, 0.08]
+    first = type("First", (), {"zernike_um": z})()
+    labels = [label for label, _ in fitter._symmetry_starts(first)]
+    assert labels == ["twin", "point reflection", "x mirror", "y mirror"]
+    even = z.copy()
+    even[6:] = 0.0  # no odd orders: W(−u) = W
+    even[3] = 0.0  # no sine terms of order 2: the y mirror flips nothing
+    first.zernike_um = even
+    assert [label for label, _ in fitter._symmetry_starts(first)] == ["twin"]  # only the twin differs

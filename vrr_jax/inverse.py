@@ -995,12 +995,14 @@ class ImageFitter:
 
         out = {f"sharp pixels {other}": other_pixels}
         psf = s.render.psf
+        self._alternative_wave_samples = None
         if psf.method == "wave":
             alt_psf = psf.replace(method="splat", pupil_samples=None, splat_supersample=refine_sub)
         else:
             samples = wave_pupil_samples(self.setup.defocus_D, self.pupil_diameter_mm, s.wavelength_nm,
                                          s.aberration_mrad, psf.size * self.pixel_arcmin * ARCMIN_IN_MRAD)
             alt_psf = psf.replace(method="wave", pupil_samples=samples) if samples <= FIT_WAVE_MAX_PUPIL_SAMPLES else None
+            self._alternative_wave_samples = samples if alt_psf is not None else None
         if alt_psf is not None:
             out[f"psf {alt_psf.method}"] = make_predict(s.render.replace(psf=alt_psf))[0]
         return out
@@ -1168,7 +1170,7 @@ class ImageFitter:
                         start=start, log_evidence=float(-nll + 0.5 * logdet) if sign > 0 else float("nan"),
                         uncertainty=self._uncertainty_words(False), **goodness)
 
-    def _uncertainty_words(self, discrepancy: bool) -> str:
+    def _uncertainty_words(self, discrepancy: list[str] | bool) -> str:
         """What a fit's covariance includes, in words (the fit file's ``uncertainty``)."""
         s = self.settings
         parts = [{"robust": "noise (Fisher information, widened by the cluster-robust sandwich where the residuals "
@@ -1180,7 +1182,7 @@ class ImageFitter:
             parts.append("the camera blur taken as known" + (" (measured)" if self.transfer is not None else " (none)"))
         if discrepancy:
             parts.append("model discrepancy: the spread of the answer across the forward models "
-                         + ", ".join(self.alternative_names) + " (linear response, each difference a 1-σ error)")
+                         + ", ".join(discrepancy) + " (linear response, each difference a 1-σ error)")
         else:
             parts.append("no model-discrepancy term")
         return "; ".join(parts)
@@ -1193,10 +1195,17 @@ class ImageFitter:
             return fit
         theta = jnp.asarray(fit.theta, self.dtype)
         shifts = np.asarray(self._discrepancy_shifts(theta, self._scene, self._w, *at_solution), np.float64)
-        shifts = np.where(np.isfinite(shifts), shifts, 0.0)
+        used = [np.all(np.isfinite(row)) for row in shifts]
+        if self._alternative_wave_samples is not None:  # the wave alternative's pupil grid must hold the answer
+            slope = max_ray_angle_mrad(fit.eye, np.asarray(self.setup.defocus_D))
+            needed = wave_samples_needed(self.pupil_diameter_mm, slope,
+                                         self.psf_size * self.pixel_arcmin * ARCMIN_IN_MRAD, self.settings.wavelength_nm)
+            used[self.alternative_names.index("psf wave")] &= needed <= self._alternative_wave_samples
+        shifts = shifts[np.asarray(used, bool)]
         disc = shifts.T @ shifts
+        names = [n for n, u in zip(self.alternative_names, used) if u]
         return dataclasses.replace(fit, covariance=fit.covariance + disc, discrepancy_covariance=disc,
-                                   uncertainty=self._uncertainty_words(True))
+                                   uncertainty=self._uncertainty_words(names))
 
     def _returns_to(self, first: ImageFit, theta, at_solution, obs) -> bool:
         """Whether the solve from the twin ended at ``first``'s minimum, no lower: then :meth:`fit`
@@ -1328,7 +1337,8 @@ class ImageFitter:
                                      self.settings.wavelength_nm)
         if needed <= psf.pupil_samples:
             return None
-        samples = default_pupil_samples(needed)
+        samples = min(int(math.ceil(needed / 64) * 64), FIT_WAVE_MAX_PUPIL_SAMPLES)  # coarse steps: fewer compilations
+        samples = samples if samples >= needed else default_pupil_samples(needed)
         if samples <= FIT_WAVE_MAX_PUPIL_SAMPLES:
             warn(f"the fitted wavefront (max |∇W| = {slope:.2f} mrad) is steeper than the {psf.pupil_samples}-sample "
                  f"pupil grid compiled for it holds: refitting with {samples} samples")
@@ -1339,14 +1349,14 @@ class ImageFitter:
                  f"is not modelled")
             new_psf = psf.replace(method="splat", pupil_samples=None)
         settings = self.settings.replace(render=self.settings.render.replace(psf=new_psf))
-        cached = getattr(self, "_finer", None)
-        if cached is not None and cached.settings.render.psf == settings.render.psf:
-            return cached
-        self._finer = ImageFitter(self.sharp, self.depth_m, fov_deg=self.fov_deg, focus_m=self.focus_m,
+        cache = self.__dict__.setdefault("_finer", {})
+        if new_psf in cache:
+            return cache[new_psf]
+        cache[new_psf] = ImageFitter(self.sharp, self.depth_m, fov_deg=self.fov_deg, focus_m=self.focus_m,
                            pupil_diameter_mm=self.pupil_diameter_mm, key=self.key, settings=settings,
                            weights=self.user_weights, observed_shape=self.shape, camera_psf=self.camera_psf,
                            camera_mtf=self.camera_mtf)
-        return self._finer  # kept: the next photo of this scene that needs it does not compile again
+        return cache[new_psf]  # kept: the next photo of this scene that needs it does not compile again
 
 
 def fit_image(sharp: ArrayLike, depth_m: ArrayLike, observed: ArrayLike, *, fov_deg: float, focus_m: float,

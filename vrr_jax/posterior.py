@@ -604,7 +604,7 @@ def corner_plot(result: PosteriorResult, path: str | Path, *, truths=None, n_mod
 
     from .charts import new_figure, save_figure
 
-    n = n_modes or sum(name.startswith("c") for name in result.parameter_names)
+    n = n_modes or sum(name[:1] == "c" and name[1:].isdigit() for name in result.parameter_names)
     fig = corner.corner(result.samples[:, :n], labels=list(result.parameter_names[:n]),
                         truths=None if truths is None else list(truths)[:n], quantiles=[0.16, 0.5, 0.84],
                         plot_contours=len(result.samples) >= CORNER_MIN_SAMPLES_FOR_CONTOURS,

@@ -266,12 +266,14 @@ def _fit(config: RunConfig, folder: Path, inputs: _Inputs) -> dict:
         observed = inputs.observed
     else:  # a self-consistency check: the fitting model's own render of the eye, plus noise
         from .photos import add_gaussian_noise
-        from .render import render
 
-        truth = np.asarray(eye.zernike_um, np.float64)
-        model = fitter.settings.render.replace_flat(psf_size=None, pupil_samples=None, on_clip="ignore")
-        clean = np.asarray(render(image, depth, eye, fov_deg=fov, focus_m=inputs.focus_m, settings=model,
-                                  key=key))
+        # The fitting model's own prediction (its camera included: no shift, unit gain, no blur) of the
+        # eye's fitted modes.
+        truth = np.zeros(fitter.n_coef)
+        z = np.asarray(eye.zernike_um, np.float64)[:fitter.n_coef]
+        truth[:z.size] = z
+        theta = np.concatenate([truth[3:], [0.0, 0.0, 1.0, 0.0], np.zeros(fitter.n_camera - 4)])
+        clean = np.asarray(fitter.predict(theta), np.float64)
         observed = add_gaussian_noise(clean, f.noise_level, seed=config.seed)
     fit = fitter.fit(observed)
     seconds = time.perf_counter() - t0
