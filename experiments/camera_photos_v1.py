@@ -37,12 +37,17 @@ def score(fit, truth: np.ndarray) -> dict:
     err = fit.zernike_um[3:] - truth[3:n]
     z = err / np.maximum(fit.standard_error_um, 1e-12)
     alts = [a.zernike_um[3:] - truth[3:n] for a in fit.alternatives]
+    disc = (np.zeros(n - 3) if fit.discrepancy_covariance is None
+            else np.sqrt(np.clip(np.diag(fit.discrepancy_covariance)[:n - 3], 0, None)))
+    per = {**{f"err_c{j}": float(e) for j, e in enumerate(err, start=3)},
+           **{f"sigma_c{j}": float(v) for j, v in enumerate(fit.standard_error_um, start=3)},
+           **{f"disc_c{j}": float(v) for j, v in enumerate(disc, start=3)}}
     return dict(rms_error_um=float(np.sqrt(np.mean(err**2))), worst_error_um=float(np.abs(err).max()),
                 max_abs_z=float(np.abs(z).max()), inside_68=float(np.mean(np.abs(z) <= 1.0)),
                 inside_95=float(np.mean(np.abs(z) <= 1.96)), within_3_sigma=bool(np.all(np.abs(z) <= 3)),
                 misfit=bool(fit.misfit), ambiguous=bool(fit.ambiguous), reduced_chi2=float(fit.reduced_chi2),
                 best_alternative_rms_um=float(min((np.sqrt(np.mean(a**2)) for a in alts), default=np.nan)),
-                median_sigma_um=float(np.median(fit.standard_error_um)))
+                median_sigma_um=float(np.median(fit.standard_error_um)), **per)
 
 
 def summary_lines(rows: list[dict], label: str) -> list[str]:
@@ -93,9 +98,7 @@ def main() -> None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             fit = fitters[key].fit(observed)
-        err = fit.zernike_um[3:] - np.asarray(photo["zernike_um"])[3:fit.zernike_um.size]
         row = dict(id=photo["id"], scene=photo["scene"], camera_sigma_px=photo["camera_sigma_px"],
-                   **{f"err_c{j}": float(e) for j, e in enumerate(err, start=3)},
                    **score(fit, np.asarray(photo["zernike_um"])), seconds=time.perf_counter() - t0)
         camera = getattr(fit, "camera_blur_px", None)
         if camera is not None:

@@ -146,14 +146,19 @@ SCENES = {
 }
 
 
-def make_scene(name: str, photo_px: int, margin_px: int = 16, pad_px: int = 16, seed: int = 0) -> tuple[Scene, float]:
+def make_scene(name: str, photo_px: int, margin_px: int = 16, pad_px: int = 16, seed: int = 0,
+               smooth_px: float = 0.0) -> tuple[Scene, float]:
     """A named scene (``SCENES``) for a ``photo_px`` photo with ``margin_px`` of known scene around it;
-    returns the scene and its focus (m)."""
+    returns the scene and its focus (m). ``smooth_px``: a Gaussian blur of the textures (sensor
+    pixels; 0 = as resized), to study how the scene's power above the sensor's Nyquist frequency
+    (aliasing of the sharp image) affects a fit."""
     textures, depths, focus = SCENES[name]
     rng = np.random.default_rng(seed)
     wide = photo_px + 2 * margin_px
     n_fine = (wide + 2 * pad_px) * FINE
     tex = np.stack([_texture(t, n_fine, rng) for t in textures])
+    if smooth_px > 0:
+        tex = ndimage.gaussian_filter(tex, (0, smooth_px * FINE, smooth_px * FINE, 0), mode="reflect")
     c = wide / 2
     if name == "shelf":
         outlines = [lambda x, y: np.ones_like(x, bool),

@@ -347,3 +347,47 @@ def test_symmetry_starts_and_their_labels(scene):
     even[3] = 0.0  # no sine terms of order 2: the y mirror flips nothing
     first.zernike_um = even
     assert [label for label, _ in fitter._symmetry_starts(first)] == ["twin"]  # only the twin differs
+
+
+def test_a_solve_that_needs_a_finer_wave_pupil_grid_gets_it(scene):
+    """The wave model's pupil grid is fixed before the eye is known. A grid too coarse for the
+    answer (here 128 samples where a 15-pixel grid at 3′ needs ≥ 157) is refitted with a finer one,
+    with a warning, instead of the old ValueError ("wavefront too steep for pupil_samples=…")."""
+    sharp, depth, fov = scene
+    truth = np.zeros(6)
+    truth[3:] = [0.05, 0.2, -0.1]
+    obs = observe(sharp, depth, truth, fov, noise=0.01, seed=5)
+    fitter = ImageFitter(sharp, depth, fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=2, key=KEY,
+                         psf_method="wave", psf_size=15, pupil_samples=128, border="keep", depth_edges="keep",
+                         model_discrepancy="off", symmetry_starts=False)
+    with pytest.warns(UserWarning, match="more than the 128 compiled: refitting"):
+        fit = fitter.fit(obs)
+    assert fit.settings.render.psf.pupil_samples >= 157 and fit.psf_method == "wave"
+    assert np.all(np.isfinite(fit.zernike_um)) and fit.converged
+
+
+def test_the_discrepancy_term_is_the_refit_shift_under_the_alternative_model(scene):
+    """model_discrepancy="spread": Δθ_k = (J_rᵀJ_r)⁻¹ J_rᵀ √w (μ_k − μ)/σ is the linear response of
+    the answer to the alternative model k. Checked against an actual refit: the photo is the other
+    pixel convention's image (a second fitter's prediction) at θ0, solved by the first model."""
+    sharp, depth, fov = scene
+    common = dict(fov_deg=fov, focus_m=FOCUS, pupil_diameter_mm=6.0, n_max=2, key=KEY, psf_size=41,
+                  border="keep", depth_edges="keep", psf_method="splat", camera_blur="off", noise_sigma=0.01,
+                  symmetry_starts=False)
+    fitter = ImageFitter(sharp, depth, sharp_pixels="integrated", model_discrepancy="spread", **common)
+    other = ImageFitter(sharp, depth, sharp_pixels="point", model_discrepancy="off", **common)
+    assert fitter.alternative_names[0] == "sharp pixels point"
+    theta0 = jnp.asarray([0.1, 0.3, -0.15, 0.0, 0.0, 1.0, 0.0], jnp.float32)
+    own = fitter.predict(theta0)
+    _, _, _, at = fitter._solve(theta0, own, fitter._scene, fitter._w)
+    shift = np.asarray(fitter._discrepancy_shifts(theta0, fitter._scene, fitter._w, *at))[0]
+    eps = 0.25  # a quarter of the way to the other model: inside the linear regime
+    refit, _, _, _ = fitter._solve(theta0, own + eps * (other.predict(theta0) - own), fitter._scene, fitter._w)
+    actual = (np.asarray(refit) - np.asarray(theta0)) / eps
+    jac_r = np.asarray(at[1], np.float64)
+    sigma = np.sqrt(np.diag(np.linalg.inv(jac_r.T @ jac_r)))[:3]  # the noise-only errors (σ = 0.01)
+    assert np.max(np.abs(actual[:3]) / sigma) > 1.0  # the conventions differ by more than the noise
+    # Defocus and astigmatism: within 10% (measured 3%). The oblique astigmatism c3 of this eye is not
+    # linear over eps (measured: refit −0.006 per unit at eps = 0.25, +0.025 at eps = 1; linear
+    # response +0.007): the linear term is a first-order estimate, no more.
+    assert np.all(np.abs(shift[1:3] - actual[1:3]) < 0.1 * np.abs(actual[1:3])), (shift, actual, sigma)

@@ -1182,7 +1182,8 @@ class ImageFitter:
             parts.append("the camera blur taken as known" + (" (measured)" if self.transfer is not None else " (none)"))
         if discrepancy:
             parts.append("model discrepancy: the spread of the answer across the forward models "
-                         + ", ".join(discrepancy) + " (linear response, each difference a 1-σ error)")
+                         + ", ".join(discrepancy) + f" (linear response, each difference "
+                         f"{self.settings.discrepancy_scale:g} σ)")
         else:
             parts.append("no model-discrepancy term")
         return "; ".join(parts)
@@ -1201,7 +1202,7 @@ class ImageFitter:
             needed = wave_samples_needed(self.pupil_diameter_mm, slope,
                                          self.psf_size * self.pixel_arcmin * ARCMIN_IN_MRAD, self.settings.wavelength_nm)
             used[self.alternative_names.index("psf wave")] &= needed <= self._alternative_wave_samples
-        shifts = shifts[np.asarray(used, bool)]
+        shifts = shifts[np.asarray(used, bool)] * self.settings.discrepancy_scale
         disc = shifts.T @ shifts
         names = [n for n, u in zip(self.alternative_names, used) if u]
         return dataclasses.replace(fit, covariance=fit.covariance + disc, discrepancy_covariance=disc,
@@ -1340,8 +1341,8 @@ class ImageFitter:
         samples = min(int(math.ceil(needed / 64) * 64), FIT_WAVE_MAX_PUPIL_SAMPLES)  # coarse steps: fewer compilations
         samples = samples if samples >= needed else default_pupil_samples(needed)
         if samples <= FIT_WAVE_MAX_PUPIL_SAMPLES:
-            warn(f"the fitted wavefront (max |∇W| = {slope:.2f} mrad) is steeper than the {psf.pupil_samples}-sample "
-                 f"pupil grid compiled for it holds: refitting with {samples} samples")
+            warn(f"the fitted wavefront (max |∇W| = {slope:.2f} mrad) on the {psf.size}-pixel PSF grid needs {needed} "
+                 f"pupil samples, more than the {psf.pupil_samples} compiled: refitting with {samples} samples")
             new_psf = psf.replace(pupil_samples=samples)
         else:
             warn(f"the fitted wavefront (max |∇W| = {slope:.2f} mrad) needs {samples} pupil samples for wave optics "

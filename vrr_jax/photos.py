@@ -136,7 +136,7 @@ def simulate_photo(scene: LayeredScene, eye: Eye, *, focus_m: float, key: PRNGKe
     crop = (slice(m, h - m), slice(m, w - m))
     image = full
     if any(s != 0 for s in shift_px):
-        from .inverse import fourier_shift
+        from .camera import fourier_shift
 
         dtype = jnp.result_type(float)
         image = np.asarray(fourier_shift(jnp.asarray(full, dtype), jnp.asarray(shift_px, dtype)), np.float64)

@@ -430,7 +430,8 @@ class FitSettings(_Base):
     ``sharp_pixels`` ``"integrated"`` (the sharp image's pixels integrate light, as a photo's do: one
     pixel sinc is divided out of the pixel-integrated PSFs) or ``"point"`` (point samples);
     ``model_discrepancy`` ``"spread"`` (the intervals include the spread of the answer across the
-    plausible forward models: :mod:`vrr_jax.inverse`, "Honest uncertainty") or ``"off"``;
+    plausible forward models: :mod:`vrr_jax.inverse`, "Model discrepancy") or ``"off"``, each
+    alternative's difference taken as ``discrepancy_scale`` σ;
     ``symmetry_starts``: also start from the point reflection and the x / y mirrors of the answer.
     """
 
@@ -453,6 +454,7 @@ class FitSettings(_Base):
     camera_blur: Literal["auto", "fit", "off"] = "auto"
     sharp_pixels: Literal["integrated", "point"] = "integrated"
     model_discrepancy: Literal["spread", "off"] = "spread"
+    discrepancy_scale: float = 1.0
     symmetry_starts: bool = True
 
     def __post_init__(self):
@@ -483,6 +485,7 @@ class FitSettings(_Base):
         self._choice("camera_blur", ("auto", "fit", "off"))
         self._choice("sharp_pixels", ("integrated", "point"))
         self._choice("model_discrepancy", ("spread", "off"))
+        self._number("discrepancy_scale")
         self._flag("symmetry_starts")
 
     @classmethod
