@@ -105,8 +105,12 @@ photo can still differ from every member of the model family; with ``model_discr
 (default) the covariance adds ``Σ_k Δθ_k Δθ_kᵀ``, Δθ_k the linear response of the answer to the
 difference between this model's prediction and a plausible alternative forward model's at the
 solution — the other pixel convention and the other PSF method (geometric rays against wave
-optics) — each difference taken as a 1-σ error (:meth:`ImageFitter._with_discrepancy`). The fit
-file's ``uncertainty`` says what the error bars include.
+optics) — each difference taken as ``discrepancy_scale`` σ (:meth:`ImageFitter._with_discrepancy`).
+That linear spread is a first-order estimate and, measured on photos that share no code with the
+model, too small: the errors there are ~2× the reported σ with heavy tails. So the covariance is
+then scaled by ``uncertainty_scale`` (λ) — a factor calibrated on the independent camera generator's
+photos (``experiments/discrepancy_calibration.py``; BENCHMARKS), never on the benchmark photos it is
+measured on. The fit file's ``uncertainty`` says what the error bars include.
 """
 
 from __future__ import annotations
@@ -1181,9 +1185,13 @@ class ImageFitter:
         if s.camera_blur != "fit":
             parts.append("the camera blur taken as known" + (" (measured)" if self.transfer is not None else " (none)"))
         if discrepancy:
+            s = self.settings
             parts.append("model discrepancy: the spread of the answer across the forward models "
                          + ", ".join(discrepancy) + f" (linear response, each difference "
-                         f"{self.settings.discrepancy_scale:g} σ)")
+                         f"{s.discrepancy_scale:g} σ)")
+            if s.uncertainty_scale != 1.0 or s.uncertainty_floor_um > 0:
+                parts.append(f"then scaled by {s.uncertainty_scale:g} with a floor of {s.uncertainty_floor_um:g} µm "
+                             f"per coefficient (calibrated on independent photos)")
         else:
             parts.append("no model-discrepancy term")
         return "; ".join(parts)
@@ -1205,7 +1213,10 @@ class ImageFitter:
         shifts = shifts[np.asarray(used, bool)] * self.settings.discrepancy_scale
         disc = shifts.T @ shifts
         names = [n for n, u in zip(self.alternative_names, used) if u]
-        return dataclasses.replace(fit, covariance=fit.covariance + disc, discrepancy_covariance=disc,
+        s = self.settings
+        cov = s.uncertainty_scale**2 * (fit.covariance + disc)
+        cov[:self.n_fit, :self.n_fit] += s.uncertainty_floor_um**2 * np.eye(self.n_fit)
+        return dataclasses.replace(fit, covariance=cov, discrepancy_covariance=cov - fit.covariance,
                                    uncertainty=self._uncertainty_words(names))
 
     def _returns_to(self, first: ImageFit, theta, at_solution, obs) -> bool:

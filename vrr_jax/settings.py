@@ -431,7 +431,9 @@ class FitSettings(_Base):
     pixel sinc is divided out of the pixel-integrated PSFs) or ``"point"`` (point samples);
     ``model_discrepancy`` ``"spread"`` (the intervals include the spread of the answer across the
     plausible forward models: :mod:`vrr_jax.inverse`, "Model discrepancy") or ``"off"``, each
-    alternative's difference taken as ``discrepancy_scale`` σ;
+    alternative's difference taken as ``discrepancy_scale`` σ; with ``"spread"`` the covariance is
+    then multiplied by ``uncertainty_scale``² and ``uncertainty_floor_um``² added to each
+    coefficient's variance (calibrated on independent photos: BENCHMARKS);
     ``symmetry_starts``: also start from the point reflection and the x / y mirrors of the answer.
     """
 
@@ -455,6 +457,8 @@ class FitSettings(_Base):
     sharp_pixels: Literal["integrated", "point"] = "integrated"
     model_discrepancy: Literal["spread", "off"] = "spread"
     discrepancy_scale: float = 1.0
+    uncertainty_scale: float = 2.5  # calibrated on the independent camera generator (BENCHMARKS)
+    uncertainty_floor_um: float = 0.0
     symmetry_starts: bool = True
 
     def __post_init__(self):
@@ -486,6 +490,8 @@ class FitSettings(_Base):
         self._choice("sharp_pixels", ("integrated", "point"))
         self._choice("model_discrepancy", ("spread", "off"))
         self._number("discrepancy_scale")
+        self._number("uncertainty_scale")
+        self._number("uncertainty_floor_um", allow_zero=True)
         self._flag("symmetry_starts")
 
     @classmethod
