@@ -268,3 +268,32 @@ def test_fit_image_flags_reach_the_fit_settings():
     assert _settings_from_flags(FitSettings, _parser().parse_args(base), FIT_FLAGS) == FitSettings()
     with pytest.raises(UsageError, match="--psf-size"):
         _settings_from_flags(FitSettings, _parser().parse_args(base + ["--psf-size", "60"]), FIT_FLAGS)
+
+
+def test_fit_image_takes_one_measured_camera_and_checks_it(tmp_path, capsys):
+    """--camera-psf / --camera-mtf: one measured camera, validated before any fit (a bad table is a
+    one-line error naming the flag, exit 2); the camera flags parse."""
+    sharp = tmp_path / "s.npy"
+    np.save(sharp, np.full((24, 24, 3), 0.5))
+    depth = tmp_path / "d.npy"
+    np.save(depth, np.full((24, 24), 1.0))
+    psf = tmp_path / "psf.npy"
+    np.save(psf, np.ones((3, 3)) / 9)
+    mtf = tmp_path / "mtf.csv"
+    mtf.write_text("0, 1\n0.5, 0.4\n")
+    base = ["fit-image", "--sharp", str(sharp), "--depth", str(depth), "--observed", str(sharp), "--fov-deg", "2",
+            "--pupil-diameter-mm", "4", "-o", str(tmp_path / "fit.json")]
+    assert main(base + ["--camera-psf", str(psf), "--camera-mtf", str(mtf)]) == 2
+    assert "one measured camera" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exited:
+        main(base + ["--camera-blur", "sometimes"])
+    assert exited.value.code == 2 and "--camera-blur" in capsys.readouterr().err
+    np.testing.assert_allclose(io.read_array(mtf, "--camera-mtf", ndim=2), [[0, 1], [0.5, 0.4]])
+    bad = tmp_path / "bad.csv"
+    bad.write_text("0, x\n")
+    with pytest.raises(ValueError, match="--camera-mtf .*not a numeric array"):
+        io.read_array(bad, "--camera-mtf", ndim=2)
+    vector = tmp_path / "v.npy"
+    np.save(vector, np.ones(3))
+    with pytest.raises(ValueError, match="expected a finite 2-D array"):
+        io.read_array(vector, "--camera-psf", ndim=2)
