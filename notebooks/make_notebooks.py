@@ -108,9 +108,11 @@ FIT = [
                   "observed = add_gaussian_noise(clean, 0.01, seed=0)"),
     new_markdown_cell("## Fit\nLevenberg–Marquardt through the renderer (splat PSFs), restarted from the twin. "
                       "This photo is the model's own render, so this is a *self-consistency* check and the model is "
-                      "trusted everywhere (`border='keep', depth_edges='keep'`); for a photo made by an independent "
-                      "model (exact occlusion, scene beyond the frame, sensor noise, 8-bit) use "
-                      "`vrr_jax.photos.simulate_photo`, and keep the defaults."),
+                      "trusted everywhere (`border='keep', depth_edges='keep'`). The camera model (a fitted blur) and "
+                      "the calibrated model-error factor (`uncertainty_scale` = 2.5) stay on, so the error bars are "
+                      "those a real photo would get. Accuracy and coverage on photos that share no code with the "
+                      "model — `../shared/data/camera-photos-v1` and `experiments/independent_camera.py` — are in "
+                      "BENCHMARKS (\"Fits of photos that share no code with the model\")."),
     new_code_cell("fit = vrr.fit_image(sharp, depth_m, observed, fov_deg=scene.fov_deg, focus_m=1.5, pupil_diameter_mm=6.0,\n"
                   "                    n_max=2, key=key, psf_size=41, border='keep', depth_edges='keep',\n"
                   "                    psf_method='splat')  # self-consistency: our own splat render\n"
