@@ -16,8 +16,11 @@ Ladder:
    models n ≤ 4).
 
     .venv/bin/python experiments/inverse_camera.py [--eyes 30] [--size 64]
+    .venv/bin/python experiments/inverse_camera.py --time 128 256
 
-Output: experiments/results/inverse_camera.{csv,md,png}.
+Output: experiments/results/inverse_camera.{csv,md,png}; with ``--time``, the wall time of two fits
+(eyes 60 and 61, ``+ camera`` photos with a 0.3 px blur) per size on one compiled fitter, the first
+with setup and compilation: experiments/results/inverse_camera_timing.json.
 """
 
 from __future__ import annotations
@@ -50,7 +53,11 @@ def main() -> None:
     p.add_argument("--eyes", type=int, default=30)
     p.add_argument("--size", type=int, default=64)
     p.add_argument("--tag", default="")
+    p.add_argument("--time", type=int, nargs="+", metavar="SIZE", help="only time fits at these photo sizes")
     args = p.parse_args()
+    if args.time:
+        time_fits(args.time)
+        return
     eyes = np.asarray(json.loads(EYES.read_text())["OD_right_eyes"], np.float64)[10:10 + args.eyes, :28]
     eyes[:, :3] = 0.0
     n = args.size
@@ -87,6 +94,31 @@ def main() -> None:
             print(row, flush=True)
         write_csv(RESULTS / f"inverse_camera{args.tag}.csv", rows)
     summarize(rows, args.tag)
+
+
+def time_fits(sizes) -> None:
+    eyes = np.asarray(json.loads(EYES.read_text())["OD_right_eyes"], np.float64)[:, :15]
+    eyes[:, :3] = 0.0
+    out = {"machine": machine(), "fits": []}
+    for n in sizes:
+        scene, focus = ic.make_scene("shelf", n, MARGIN)
+        sharp, depth = ic.sharp_and_depth(scene)
+        photos = [ic.take_photo(ic.render_eye_image(scene, eyes[k], focus_m=focus, pupil_diameter_mm=PUPIL,
+                                                    pixel_arcmin=PIXEL_ARCMIN, n_rays=1024, seed=k),
+                                scene, n, seed=k, camera_sigma_px=0.3) for k in (60, 61)]
+        t0 = time.perf_counter()  # the photos are made first: what is timed is the user's part
+        fitter = ImageFitter(sharp, depth, fov_deg=scene.wide_px * PIXEL_ARCMIN / 60, focus_m=focus,
+                             pupil_diameter_mm=PUPIL, n_max=N_MAX, key=jax.random.key(0), observed_shape=(n, n))
+        for k, photo in zip((60, 61), photos):
+            t1 = time.perf_counter()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                fit = fitter.fit(photo.observed)
+            t2 = time.perf_counter()
+            out["fits"].append(dict(size=n, eye=k, seconds=t2 - t1, seconds_with_setup_and_compilation=t2 - t0,
+                                    **{k_: v for k_, v in score(fit, eyes[k]).items() if k_ in ("rms_error_um", "max_abs_z")}))
+            print(out["fits"][-1], flush=True)
+    (RESULTS / "inverse_camera_timing.json").write_text(json.dumps(out, indent=1) + "\n")
 
 
 def summarize(rows, tag="") -> None:
