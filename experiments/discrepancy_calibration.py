@@ -1,5 +1,5 @@
 """Calibrate the fit's model-error terms on the independent camera generator's fits
-(``inverse_camera.csv``, made with the defaults κ = λ = 1, no floor; never on camera-photos-v1,
+(``inverse_camera.csv``, fitted at κ = λ = 1 with no floor; never on camera-photos-v1,
 which is only measured): the coverage of the 68% / 95% intervals, pooled over every coefficient of
 every fit, and the share of fits with every coefficient within 3σ, when each coefficient's variance
 σ²_total (the fit's, noise + discrepancy at κ = 1) becomes

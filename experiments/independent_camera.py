@@ -40,6 +40,7 @@ import numpy as np
 from scipy import ndimage, special
 
 FINE = 4  # fine samples per sensor pixel and axis
+MAX_SHIFT_PX = 24  # the largest ray shift the per-ray render allows (sensor pixels)
 ARCMIN_MRAD = math.pi / (180 * 60) * 1e3
 
 
@@ -178,7 +179,7 @@ def _accumulate(planes, shifts):
     shifted per ray by ``shifts`` [R, P, 2] fine pixels (cols, rows; bilinear), cropped to the render
     region (the planes' centre, less ``pad`` = the largest shift)."""
     p, hf, wf, _ = planes.shape
-    pad = 24 * FINE  # the largest shift allowed (fine px); checked on the host
+    pad = MAX_SHIFT_PX * FINE  # the largest shift allowed (fine px); checked on the host
     h, w = hf - 2 * pad, wf - 2 * pad
 
     def one_ray(acc, s):
@@ -217,13 +218,13 @@ def render_eye_image(scene: Scene, zernike_um, *, focus_m: float, pupil_diameter
         shifts.append(np.stack([-ax / fine_mrad, -ay / fine_mrad], axis=-1))  # subject frame (−x); rows down (−y)
     shifts = np.stack(shifts, axis=1)  # [R, P, 2]
     big = float(np.abs(shifts).max())
-    if big + 1 > 24 * FINE:
-        raise ValueError(f"ray shifts of {big / FINE:.1f} px exceed the generator's 24-px allowance")
+    if big + 1 > MAX_SHIFT_PX * FINE:
+        raise ValueError(f"ray shifts of {big / FINE:.1f} px exceed the generator's {MAX_SHIFT_PX}-px allowance")
     planes = np.concatenate([scene.textures, scene.alpha_fine()[..., None]], axis=-1)
     # Trim the planes so that the render region is the wide scene less 8 px per side.
-    trim = scene.pad_px * FINE + 8 * FINE - 24 * FINE
+    trim = (scene.pad_px + 8 - MAX_SHIFT_PX) * FINE
     if trim < 0:
-        raise ValueError("pad_px too small for the generator's 24-px shift allowance")
+        raise ValueError(f"pad_px too small for the generator's {MAX_SHIFT_PX}-px shift allowance")
     if trim:
         planes = planes[:, trim:-trim, trim:-trim]
     return np.asarray(_accumulate(jnp.asarray(planes, jnp.float32), jnp.asarray(shifts, jnp.float32)), np.float64)

@@ -6,7 +6,8 @@ reported σ, interval coverage.
 Eyes: measured right eyes of the Indiana Aberration Study (``../shared/data/thibos2002``,
 ``OD_right_eyes[10:10+N]`` at 6 mm; camera-photos-v1 used eyes 0–5), piston and tilt zero; 64×64
 photos at 3.75′ with 16 px of known scene around them, two scenes (``shelf``, ``frame``), 6 mm pupil,
-550 nm; fits with the defaults and n_max = 4 (j = 3…14), the wide sharp scene given.
+550 nm; fits with the defaults and n_max = 4 (j = 3…14), the wide sharp scene given, except
+``uncertainty_scale = 1``: these fits are the input of its calibration (``discrepancy_calibration.py``).
 
 Ladder:
 1. ``rays + Airy + pixels`` — truth to n = 4, Gaussian noise σ = 0.01, float.
@@ -70,7 +71,7 @@ def main() -> None:
             sharp, depth = ic.sharp_and_depth(scene)
             fitters[name] = ImageFitter(sharp, depth, fov_deg=scene.wide_px * PIXEL_ARCMIN / 60, focus_m=focus,
                                         pupil_diameter_mm=PUPIL, n_max=N_MAX, key=jax.random.key(0),
-                                        observed_shape=(n, n))
+                                        observed_shape=(n, n), uncertainty_scale=1.0)
         rng = np.random.default_rng(1000 + i)
         low = eye.copy()
         low[15:] = 0.0

@@ -814,18 +814,18 @@ class ImageFitter:
                                transfer=transfer)
             return out[m_r:m_r + h_o, m_c:m_c + w_o]
 
-        def camera(img, cam):
+        def camera(img, cam, sharp_pixels=s.sharp_pixels):
             """The photo of a rendered frame: the camera's optics, then gain and offset."""
-            return cam[2] * camera_filter(img, cam) + cam[3]
+            return cam[2] * camera_filter(img, cam, sharp_pixels) + cam[3]
 
-        def make_predict(render_settings):
+        def make_predict(render_settings, sharp_pixels=s.sharp_pixels):
             def render_eye(c_fit, scene):
                 c = jnp.concatenate([jnp.zeros(3, c_fit.dtype), c_fit])
                 return render_planned(scene[0], scene[1], base.with_zernike(c), setup, settings=render_settings,
                                       key=key, check_inputs=False)[0]  # checked once in __init__ / fit
 
             def predict(theta, scene):
-                return camera(render_eye(theta[:n_fit], scene), theta[n_fit:])
+                return camera(render_eye(theta[:n_fit], scene), theta[n_fit:], sharp_pixels)
 
             def jacobian(theta, scene):
                 """∂predict/∂theta [h, w, C, P]: forward tangents through the render for the n_fit
@@ -834,8 +834,8 @@ class ImageFitter:
                 c_fit, cam = theta[:n_fit], theta[n_fit:]
                 img, d_img = jax.vmap(lambda t: jax.jvp(lambda c: render_eye(c, scene), (c_fit,), (t,)),
                                       out_axes=(None, -1))(jnp.eye(n_fit, dtype=theta.dtype))
-                d_c = cam[2] * jax.vmap(lambda d: camera_filter(d, cam), in_axes=-1, out_axes=-1)(d_img)
-                return jnp.concatenate([d_c, jax.jacfwd(lambda k: camera(img, k))(cam)], axis=-1)
+                d_c = cam[2] * jax.vmap(lambda d: camera_filter(d, cam, sharp_pixels), in_axes=-1, out_axes=-1)(d_img)
+                return jnp.concatenate([d_c, jax.jacfwd(lambda k: camera(img, k, sharp_pixels))(cam)], axis=-1)
 
             return predict, jacobian
 
@@ -957,16 +957,17 @@ class ImageFitter:
             scores = (s2 * jac_r * residual[:, None]).reshape(shape + (-1,))
             return rss, 0.5 * rss, s2 * (jac_r.T @ jac_r), tile_meat(scores), resid
 
-        alternatives = self._alternative_models(make_predict, camera_filter, refine_sub)
+        alternatives = self._alternative_models(make_predict, refine_sub)
 
         @jit_fast_compile
-        def discrepancy_shifts(theta, scene, w, residual, jac_r):
+        def discrepancy_shifts(theta, obs, scene, w, residual, jac_r):
             """Linear response of the fitted θ to each plausible alternative forward model (the
             module docstring's model discrepancy): ``Δθ_k = (J_rᵀ J_r)⁻¹ J_rᵀ √w (μ_k − μ) / σ_s``,
-            ``μ`` this model's prediction, from the solve's own weighted Jacobian ``J_r``. [K, P]."""
-            pred = predict(theta, scene)
+            ``μ`` this model's prediction, from the solve's own weighted residuals ``r = √w (μ − obs)/σ_s``
+            (so ``√w μ = σ_s r + √w obs``: no render of μ) and Jacobian ``J_r``. [K, P]."""
             root_w = jnp.sqrt(w)[..., None]
-            scores = jnp.stack([jac_r.T @ ((alt(theta, scene) - pred) * root_w).ravel() / sigma
+            weighted_pred = sigma * residual + (root_w * obs).ravel()
+            scores = jnp.stack([jac_r.T @ ((alt(theta, scene) * root_w).ravel() - weighted_pred) / sigma
                                 for alt in alternatives.values()])
             return jnp.linalg.solve(jac_r.T @ jac_r, scores.T).T
 
@@ -977,7 +978,7 @@ class ImageFitter:
         self._predict = jax.jit(predict)  # plain jit: called under a user's own jit (the posterior's)
         self._nll = jax.jit(neg_log_likelihood)
 
-    def _alternative_models(self, make_predict, camera_filter, refine_sub) -> dict:
+    def _alternative_models(self, make_predict, refine_sub) -> dict:
         """The plausible forward models the answer's spread is taken over (``model_discrepancy``):
         the other pixel convention of the sharp image (:mod:`vrr_jax.camera`) and the other PSF
         method (geometric rays against wave optics: diffraction modelled or not), each a function
@@ -985,19 +986,8 @@ class ImageFitter:
         s = self.settings
         if s.model_discrepancy == "off" or s.noise_model != "gaussian":
             return {}
-        n_fit = self.n_fit
-        (m_r, m_c), (h_o, w_o) = self.margin, self.shape[:2]
         other = "point" if s.sharp_pixels == "integrated" else "integrated"
-        key, setup, base = self.key, self.setup, self.base
-
-        def other_pixels(theta, scene):
-            c = jnp.concatenate([jnp.zeros(3, theta.dtype), theta[:n_fit]])
-            img = render_planned(scene[0], scene[1], base.with_zernike(c), setup, settings=s.render, key=key,
-                                 check_inputs=False)[0]
-            cam = theta[n_fit:]
-            return cam[2] * camera_filter(img, cam, sharp_pixels=other) + cam[3]
-
-        out = {f"sharp pixels {other}": other_pixels}
+        out = {f"sharp pixels {other}": make_predict(s.render, sharp_pixels=other)[0]}
         psf = s.render.psf
         self._alternative_wave_samples = None
         if psf.method == "wave":
@@ -1172,10 +1162,11 @@ class ImageFitter:
                                      self.camera_psf, self.camera_mtf),
                         fitter=self, camera_blur_var_px2=float(theta[n_fit + 4]) if s.camera_blur == "fit" else float("nan"),
                         start=start, log_evidence=float(-nll + 0.5 * logdet) if sign > 0 else float("nan"),
-                        uncertainty=self._uncertainty_words(False), **goodness)
+                        uncertainty=self._uncertainty_words(None), **goodness)
 
-    def _uncertainty_words(self, discrepancy: list[str] | bool) -> str:
-        """What a fit's covariance includes, in words (the fit file's ``uncertainty``)."""
+    def _uncertainty_words(self, discrepancy: list[str] | None) -> str:
+        """What a fit's covariance includes, in words (the fit file's ``uncertainty``): ``discrepancy``
+        the alternative models whose spread it includes, None when no model-error step was applied."""
         s = self.settings
         parts = [{"robust": "noise (Fisher information, widened by the cluster-robust sandwich where the residuals "
                             f"are not white, {s.tile_px}-px tiles)",
@@ -1184,11 +1175,10 @@ class ImageFitter:
                                                                    else "")]
         if s.camera_blur != "fit":
             parts.append("the camera blur taken as known" + (" (measured)" if self.transfer is not None else " (none)"))
-        if discrepancy:
-            s = self.settings
+        if discrepancy is not None:
             parts.append("model discrepancy: the spread of the answer across the forward models "
-                         + ", ".join(discrepancy) + f" (linear response, each difference "
-                         f"{s.discrepancy_scale:g} σ)")
+                         + ", ".join(discrepancy) + f" (linear response, each difference {s.discrepancy_scale:g} σ)"
+                         if discrepancy else "model discrepancy: no alternative forward model applies at this solution")
             if s.uncertainty_scale != 1.0 or s.uncertainty_floor_um > 0:
                 parts.append(f"then scaled by {s.uncertainty_scale:g} with a floor of {s.uncertainty_floor_um:g} µm "
                              f"per coefficient (calibrated on independent photos)")
@@ -1203,12 +1193,11 @@ class ImageFitter:
         if self._discrepancy_shifts is None or at_solution is None:
             return fit
         theta = jnp.asarray(fit.theta, self.dtype)
-        shifts = np.asarray(self._discrepancy_shifts(theta, self._scene, self._w, *at_solution), np.float64)
+        obs = jnp.asarray(fit.data.observed, self.dtype)
+        shifts = np.asarray(self._discrepancy_shifts(theta, obs, self._scene, self._w, *at_solution), np.float64)
         used = [np.all(np.isfinite(row)) for row in shifts]
         if self._alternative_wave_samples is not None:  # the wave alternative's pupil grid must hold the answer
-            slope = max_ray_angle_mrad(fit.eye, np.asarray(self.setup.defocus_D))
-            needed = wave_samples_needed(self.pupil_diameter_mm, slope,
-                                         self.psf_size * self.pixel_arcmin * ARCMIN_IN_MRAD, self.settings.wavelength_nm)
+            needed = self._pupil_samples_needed(fit.zernike_um)[1]
             used[self.alternative_names.index("psf wave")] &= needed <= self._alternative_wave_samples
         shifts = shifts[np.asarray(used, bool)] * self.settings.discrepancy_scale
         disc = shifts.T @ shifts
@@ -1335,6 +1324,13 @@ class ImageFitter:
                 kept.append((label, c))
         return kept
 
+    def _pupil_samples_needed(self, zernike_um) -> tuple[float, int]:
+        """The answer's largest ray angle over the model's depths (mrad) and the pupil samples a wave
+        PSF on the model's grid needs for it (:func:`~vrr_jax.psf.wave_samples_needed`)."""
+        slope = max_ray_angle_mrad(self._eye(zernike_um), np.asarray(self.setup.defocus_D))
+        return slope, wave_samples_needed(self.pupil_diameter_mm, slope,
+                                          self.psf_size * self.pixel_arcmin * ARCMIN_IN_MRAD, self.settings.wavelength_nm)
+
     def _finer_pupil_grid(self, zernike_um) -> "ImageFitter | None":
         """A fitter with a finer wave-optics pupil grid when the answer's wavefront is steeper than the
         compiled grid samples (the grid is fixed before the eye is known, from ``aberration_mrad``), or
@@ -1343,20 +1339,17 @@ class ImageFitter:
         psf = self.settings.render.psf
         if psf.method != "wave":
             return None
-        eye = self._eye(zernike_um)
-        slope = max_ray_angle_mrad(eye, np.asarray(self.setup.defocus_D))
-        needed = wave_samples_needed(self.pupil_diameter_mm, slope, psf.size * self.pixel_arcmin * ARCMIN_IN_MRAD,
-                                     self.settings.wavelength_nm)
+        slope, needed = self._pupil_samples_needed(zernike_um)
         if needed <= psf.pupil_samples:
             return None
-        samples = min(int(math.ceil(needed / 64) * 64), FIT_WAVE_MAX_PUPIL_SAMPLES)  # coarse steps: fewer compilations
-        samples = samples if samples >= needed else default_pupil_samples(needed)
+        samples = int(math.ceil(needed / 64) * 64)  # coarse steps: fewer compilations
         if samples <= FIT_WAVE_MAX_PUPIL_SAMPLES:
             warn(f"the fitted wavefront (max |∇W| = {slope:.2f} mrad) on the {psf.size}-pixel PSF grid needs {needed} "
                  f"pupil samples, more than the {psf.pupil_samples} compiled: refitting with {samples} samples")
             new_psf = psf.replace(pupil_samples=samples)
         else:
-            warn(f"the fitted wavefront (max |∇W| = {slope:.2f} mrad) needs {samples} pupil samples for wave optics "
+            warn(f"the fitted wavefront (max |∇W| = {slope:.2f} mrad) needs {default_pupil_samples(needed)} pupil samples "
+                 f"for wave optics "
                  f"(> {FIT_WAVE_MAX_PUPIL_SAMPLES}): refitting with geometric (splat) PSFs; diffraction in the photo "
                  f"is not modelled")
             new_psf = psf.replace(method="splat", pupil_samples=None)

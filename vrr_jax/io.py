@@ -714,16 +714,15 @@ def read_array(path: str | Path, what: str, *, ndim: int) -> np.ndarray:
     """A small numeric table or array from ``.npy`` or ``.csv`` (comma- or space-separated, ``#``
     comments): finite real numbers, ``ndim`` dimensions; ``what`` names it in errors (a flag)."""
     path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".npy", ".csv", ".txt"):
+        raise ValueError(f"{what} {path}: expected .npy or .csv")
     try:
-        if path.suffix.lower() == ".npy":
-            a = np.load(path, allow_pickle=False)
-        elif path.suffix.lower() in (".csv", ".txt"):
-            a = np.loadtxt(path, delimiter="," if path.suffix.lower() == ".csv" else None, ndmin=2)
-        else:
-            raise ValueError(f"{what} {path}: expected .npy or .csv")
+        a = (np.load(path, allow_pickle=False) if suffix == ".npy"
+             else np.loadtxt(path, delimiter="," if suffix == ".csv" else None, ndmin=2))
+    except FileNotFoundError:
+        raise
     except (OSError, ValueError) as err:
-        if isinstance(err, FileNotFoundError) or (isinstance(err, ValueError) and str(err).startswith(what)):
-            raise
         raise ValueError(f"{what} {path}: not a numeric array ({err})") from None
     if a.dtype.kind not in "fiu" or a.ndim != ndim or not np.all(np.isfinite(a)):
         raise ValueError(f"{what} {path}: expected a finite {ndim}-D array of real numbers, got {a.dtype} {a.shape}")
