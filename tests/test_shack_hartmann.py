@@ -136,7 +136,9 @@ def test_bad_images_raise(reference):
         slopes_from_spots(img[:-2], reference, **GEOMETRY)
     with pytest.raises(ValueError, match="reference_image shows 0 spots"):
         slopes_from_spots(img, np.zeros_like(img), **GEOMETRY)
-    with pytest.raises(ValueError, match="larger than the sensor"):
+    # a pupil beyond what the spots light (6 mm here) is caught at the outermost reference lenslets, even when
+    # it is larger than the sensor
+    with pytest.raises(ValueError, match="illuminated\\) pupil is smaller"):
         slopes_from_spots(img, reference, **{**GEOMETRY, "pupil_diameter_mm": 9.0})
 
 

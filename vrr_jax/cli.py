@@ -144,15 +144,20 @@ def _cmd_fit_slopes(args) -> int:
     from .slope_fit import fit_slopes
 
     _check_outputs({"-o": _check_output(args.output, (".json",))},
-                   {"slopes": args.slopes, "--spots": args.spots, "--reference": args.reference})
+                   {"slopes": args.slopes, "--spots": args.spots, "--reference": args.reference, "--dark": args.dark,
+                    "--reference-dark": args.reference_dark})
     if args.spots:
-        missing = [n for n in ("reference", "pixel_size_um", "lenslet_pitch_mm", "focal_length_mm") if getattr(args, n) is None]
+        missing = [n for n in ("reference", "pixel_size_um", "focal_length_mm") if getattr(args, n) is None]
         if missing:
             raise UsageError(f"--spots needs {', '.join('--' + m.replace('_', '-') for m in missing)}")
+        frames = {"spot_image": args.spots, "reference_image": args.reference, "dark_image": args.dark,
+                  "reference_dark_image": args.reference_dark}
+        frames = {k: io.read_sensor_image(v) for k, v in frames.items() if v is not None}  # all read before any work
+        options = {k: getattr(args, k) for k in ("lenslet_layout", "electrons_per_count", "reference_frames",
+                                                 "pupil_centre") if getattr(args, k) is not None}
         meas = slopes_from_spots(
-            io.read_sensor_image(args.spots), io.read_sensor_image(args.reference),
-            pixel_size_um=args.pixel_size_um, lenslet_pitch_mm=args.lenslet_pitch_mm,
-            focal_length_mm=args.focal_length_mm, pupil_diameter_mm=args.pupil_diameter_mm)
+            **frames, pixel_size_um=args.pixel_size_um, lenslet_pitch_mm=args.lenslet_pitch_mm,
+            focal_length_mm=args.focal_length_mm, pupil_diameter_mm=args.pupil_diameter_mm, **options)
         print(meas.report(), file=sys.stderr)
         import warnings
 
@@ -177,8 +182,11 @@ def _cmd_fit_slopes(args) -> int:
                          lenslet_pitch_mm=args.lenslet_pitch_mm, wavelength_nm=args.wavelength_nm)
     else:
         raise UsageError("give a slopes CSV or --spots IMAGE --reference IMAGE")
-    print(f"{fit.n_lenslets} lenslets, residual {fit.residual_rms_mrad:.4g} mrad RMS, "
-          f"condition number {fit.condition_number:.3g}", file=sys.stderr)
+    spot_residual = (f" ({fit.residual_rms_mrad * args.focal_length_mm:.3g} µm of spot motion)"
+                     if args.spots else "")
+    noise = (f", chi2/dof {fit.reduced_chi2:.3g} against the centroid noise" if fit.reduced_chi2 is not None else "")
+    print(f"{fit.n_lenslets} lenslets, residual {fit.residual_rms_mrad:.4g} mrad RMS{spot_residual}, "
+          f"condition number {fit.condition_number:.3g}{noise}", file=sys.stderr)
     fit.eye.save(args.output)
     print(f"wrote {args.output}: {fit.eye.refraction()}")
     return 0
@@ -194,7 +202,8 @@ def _cmd_simulate_spots(args) -> int:
                     "--reference": _check_output(args.reference, (".npy", ".png", ".tif", ".tiff"), "--reference")},
                    {"--eye": _eye_file(args.eye)})
     eye = _load_eye(args.eye)
-    lenslets = LensletArray(args.lenslet_pitch_mm, args.focal_length_mm, args.pixel_size_um, args.sensor_pixels)
+    lenslets = LensletArray(args.lenslet_pitch_mm, args.focal_length_mm, args.pixel_size_um, args.sensor_pixels,
+                            layout=args.layout)
     key = jax.random.key(args.seed) if args.photons_per_spot > 0 else None
     spots = simulate_spots(eye, lenslets, key=key, photons_per_spot=max(args.photons_per_spot, 1.0),
                            read_noise_e=args.read_noise_e)
@@ -254,6 +263,19 @@ def _cmd_simulate_slopes(args) -> int:
           f"(slopes at the lenslet centres{f', noise {args.noise_mrad} mrad' if args.noise_mrad > 0 else ''}); "
           f"fit it with: vrr fit-slopes {args.output} --pupil-diameter-mm {pupil:g}")
     return 0
+
+
+def _pupil_centre(text: str):
+    """An argparse type: ``image``, ``reference`` or ``X_MM,Y_MM``."""
+    if text in ("image", "reference"):
+        return text
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'image', 'reference' or X_MM,Y_MM, got {text!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise argparse.ArgumentTypeError(f"the pupil centre must be finite, got {text!r}")
+    return (x, y)
 
 
 def _number_or_auto(kind, minimum: float):
@@ -537,10 +559,23 @@ def _parser() -> argparse.ArgumentParser:
 
     f = _command(sub, "fit-slopes", help="fit Zernike coefficients to Shack-Hartmann slopes or spot images")
     f.add_argument("slopes", nargs="?", help="CSV with x_mm,y_mm,slope_x_mrad,slope_y_mrad[,weight]")
-    f.add_argument("--spots", help="spot image (.npy/.png/.tif) instead of a CSV")
-    f.add_argument("--reference", help="flat-wavefront reference spot image")
+    f.add_argument("--spots", help="spot frame instead of a CSV: .npy, 8/16-bit .png/.tif (raw counts, not "
+                   "sRGB), or MATLAB .mat (FILE.mat:VARIABLE when it holds several)")
+    f.add_argument("--reference", help="flat-wavefront reference frame (the lenslet layout is read from it)")
+    f.add_argument("--dark", help="dark frame subtracted from the spot frame (and from the reference unless "
+                   "--reference-dark)")
+    f.add_argument("--reference-dark", help="the reference's own dark frame")
     f.add_argument("--pixel-size-um", type=_POSITIVE, help="sensor pixel pitch (with --spots)")
-    f.add_argument("--lenslet-pitch-mm", type=_POSITIVE, help="also: average the model over each lenslet")
+    f.add_argument("--lenslet-pitch-mm", type=_POSITIVE, help="lenslet pitch; with --spots, checked against the "
+                   "reference (default: read from it); with a CSV, average the model over square lenslets")
+    f.add_argument("--lenslet-layout", choices=["auto", "square", "hex"], help="what the array is; a reference "
+                   "that contradicts it is an error (default: auto, read from the reference)")
+    f.add_argument("--pupil-centre", type=_pupil_centre, help="'image' (default), 'reference' (the middle of the "
+                   "reference's spots) or X_MM,Y_MM from the image centre")
+    f.add_argument("--electrons-per-count", type=_POSITIVE, help="photo-electrons per frame unit, for the "
+                   "centroid noise (default: 1, a frame in electrons)")
+    f.add_argument("--reference-frames", type=_number(float, minimum=1, exclusive=False),
+                   help="frames averaged into the reference (inf: noise-free; default: 1)")
     f.add_argument("--focal-length-mm", type=_POSITIVE, help="lenslet focal length (with --spots)")
     f.add_argument("--pupil-diameter-mm", type=_POSITIVE, required=True, help="the measured pupil")
     f.add_argument("--n-max", type=_count(1), default=6, help="highest radial order fitted (default: 6)")
@@ -554,6 +589,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--focal-length-mm", type=_POSITIVE, default=24.0, help="lenslet focal length (default: 24)")
     s.add_argument("--pixel-size-um", type=_POSITIVE, default=10.0, help="sensor pixel pitch (default: 10)")
     s.add_argument("--sensor-pixels", type=_count(16), default=720, help="sensor side in pixels (default: 720)")
+    s.add_argument("--layout", choices=["square", "hex"], default="square", help="lenslet lattice (default: square)")
     s.add_argument("--photons-per-spot", type=_number(float, minimum=0, exclusive=False), default=5000.0,
                    help="photons per spot; 0 for a noise-free image (default: 5000)")
     s.add_argument("--read-noise-e", type=_number(float, minimum=0, exclusive=False), default=3.0,

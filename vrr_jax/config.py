@@ -15,7 +15,10 @@ sub-folder and collects one ``sweep.csv`` table.
     seed: 0
     output_dir: runs
     eye: {preset: lasik-post}          # or {file: eye.json}, or {population: stats.json, population_size: 8};
-                                       # + age_years: 45 (focus_m is then a target), spectacles: true
+                                       # + age_years: 45 (focus_m is then a target), spectacles: true;
+                                       # or {aberrometer: {spots: img.mat, reference: flat.mat, dark: dark.mat,
+                                       #   pixel_size_um: 7.4, focal_length_mm: 18, pupil_diameter_mm: 4,
+                                       #   pupil_centre: reference, n_max: 5, wavelength_nm: 632.8}}
     scene: {name: room, downsample: 1} # room | eye-chart | motorcycle | {file: in.exr} (+ depth, fov_deg)
     optics: {psf_method: histogram, n_rays: 1000000, tolerance: 0.005}   # "auto" for psf_method / n_rays;
                                        # pupil_diameter_mm, wavelengths_nm + spectral_weights (wave),
@@ -54,6 +57,27 @@ class ConfigError(ValueError):
 
 
 @dataclasses.dataclass
+class AberrometerConfig:
+    """eye.aberrometer: the eye measured from Shack–Hartmann frames (vrr_jax.shack_hartmann.slopes_from_spots,
+    then a Zernike fit to n_max at wavelength_nm). Options left null take slopes_from_spots's defaults."""
+
+    spots: str | None = None  # spot frame: .npy, .png/.tif, .mat (FILE.mat:VARIABLE)
+    reference: str | None = None  # flat-wavefront reference frame
+    dark: str | None = None
+    reference_dark: str | None = None
+    pixel_size_um: float | None = None
+    focal_length_mm: float | None = None
+    pupil_diameter_mm: float | None = None  # the Zernike normalisation pupil
+    lenslet_pitch_mm: float | None = None
+    lenslet_layout: str | None = None
+    pupil_centre: str | list[float] | None = None  # image | reference | [x_mm, y_mm]
+    electrons_per_count: float | None = None
+    reference_frames: float | None = None
+    n_max: int = 6
+    wavelength_nm: float = 550.0
+
+
+@dataclasses.dataclass
 class EyeConfig:
     preset: str | None = "lasik-post"
     file: str | None = None
@@ -66,6 +90,7 @@ class EyeConfig:
     age_years: float | None = None
     accommodation_lag_per_D: float = 0.0
     spectacles: bool = False  # behind a full correction of the eye's second-order refraction
+    aberrometer: AberrometerConfig | None = None  # the eye measured from Shack–Hartmann frames instead
 
 
 @dataclasses.dataclass
@@ -381,6 +406,34 @@ def _existing_file(key: str, value, *, builtin_ok: bool = False) -> None:
         raise ConfigError(f"{key}: no such file {value!r}")
 
 
+def _validate_aberrometer(e: EyeConfig) -> None:
+    """eye.aberrometer: the frames exist, the geometry is given and positive, the options are valid."""
+    from .lenslet_lattice import LAYOUTS
+
+    a = e.aberrometer
+    _require(e.file is None and e.population is None, "eye.aberrometer", "the only source of the eye (not with "
+             "eye.file or eye.population)", "both")
+    for key in ("spots", "reference", "pixel_size_um", "focal_length_mm", "pupil_diameter_mm"):
+        _require(getattr(a, key) is not None, f"eye.aberrometer.{key}", "given", None)
+    for key in ("spots", "reference", "dark", "reference_dark"):
+        value = getattr(a, key)
+        if value is not None and ".mat:" in value.lower():
+            value = value[:value.lower().rindex(".mat:") + 4]
+        _existing_file(f"eye.aberrometer.{key}", value)
+    for key in ("pixel_size_um", "focal_length_mm", "pupil_diameter_mm", "lenslet_pitch_mm", "electrons_per_count",
+                "wavelength_nm"):
+        _positive(f"eye.aberrometer.{key}", getattr(a, key))
+    _require(a.reference_frames is None or a.reference_frames >= 1, "eye.aberrometer.reference_frames",
+             "a number >= 1 (inf: a noise-free reference)", a.reference_frames)
+    _require(a.lenslet_layout in (None, "auto", *LAYOUTS), "eye.aberrometer.lenslet_layout",
+             f"one of {['auto', *LAYOUTS]}", a.lenslet_layout)
+    c = a.pupil_centre
+    _require(c is None or c in ("image", "reference") or (isinstance(c, list) and len(c) == 2
+             and all(math.isfinite(v) for v in c)), "eye.aberrometer.pupil_centre",
+             "'image', 'reference' or [x_mm, y_mm]", c)
+    _require(1 <= a.n_max <= 10, "eye.aberrometer.n_max", "an integer in [1, 10]", a.n_max)
+
+
 def validate_config(config: RunConfig) -> RunConfig:
     """Check every value of ``config`` (names, choices, ranges, input files) — before a run writes
     anything. Raises :class:`ConfigError` naming the key."""
@@ -402,6 +455,8 @@ def validate_config(config: RunConfig) -> RunConfig:
     _require(e.age_years is None or 0 <= e.age_years <= 120, "eye.age_years", "an age between 0 and 120", e.age_years)
     _require(0 <= e.accommodation_lag_per_D < 1, "eye.accommodation_lag_per_D", "a fraction in [0, 1)",
              e.accommodation_lag_per_D)
+    if e.aberrometer is not None:
+        _validate_aberrometer(e)
     if sc.file is None:
         _require(sc.name in SCENES, "scene.name", f"one of {list(SCENES)} (or scene.file)", sc.name)
     else:

@@ -288,11 +288,23 @@ def check_covariance(mean, cov, *, positive_from: int = 0) -> None:
                              f"{positive_from})") from None
 
 
-def read_sensor_image(path: str | Path) -> np.ndarray:
-    """A grey sensor image as float64 counts (RGB files are refused: a sensor is monochrome)."""
-    path = Path(path)
-    image_shape(path)
-    img = _npload(path) if path.suffix.lower() == ".npy" else _opaque(_imread(path), path)
+def read_sensor_image(path: str | Path, variable: str | None = None) -> np.ndarray:
+    """A grey sensor frame as float64 in the file's own units (counts; RGB files are refused: a sensor is
+    monochrome). ``.npy``; 8/16-bit PNG or TIFF (the stored integers, *not* sRGB-decoded: a sensor frame is
+    linear); MATLAB ``.mat`` (v5–v7.2) — the one 2-D numeric variable it holds, or ``variable`` (also written
+    ``FILE.mat:NAME``)."""
+    text = str(path)
+    if variable is None and ".mat:" in text.lower():
+        cut = text.lower().rindex(".mat:") + 4
+        text, variable = text[:cut], text[cut + 1:]
+    path = Path(text)
+    if path.suffix.lower() == ".mat":
+        img = _mat_array(path, variable)
+    else:
+        if variable is not None:
+            raise ValueError(f"{path}: a variable name ({variable!r}) is only for .mat files")
+        image_shape(path)
+        img = _npload(path) if path.suffix.lower() == ".npy" else _opaque(_imread(path), path)
     if img.dtype.kind not in "fiu":
         raise ValueError(f"{path}: a sensor image holds real counts, got dtype {img.dtype}")
     img = np.asarray(img, dtype=np.float64)
@@ -301,6 +313,37 @@ def read_sensor_image(path: str | Path) -> np.ndarray:
     if img.ndim != 2:
         raise ValueError(f"{path}: expected a single-channel sensor image, got shape {img.shape}")
     return img
+
+
+def _mat_array(path: Path, variable: str | None) -> np.ndarray:
+    """A numeric array from a MATLAB v5 ``.mat`` file: ``variable``, or the only 2-D numeric one."""
+    import scipy.io
+
+    _check_readable(path)
+    try:
+        data = scipy.io.loadmat(path)
+    except NotImplementedError:  # v7.3 files are HDF5
+        raise ValueError(f"{path}: a MATLAB v7.3 (HDF5) file; save it with save(..., '-v7') or as .npy") from None
+    except Exception as err:
+        raise ValueError(f"{path}: not a readable MATLAB .mat file ({' '.join(str(err).split())})") from None
+    arrays = {k: v for k, v in data.items() if not k.startswith("__") and isinstance(v, np.ndarray)
+              and v.dtype.kind in "fiu" and v.ndim == 2 and min(v.shape) > 1}
+    if variable is not None:
+        if variable not in data or variable.startswith("__"):
+            raise ValueError(f"{path}: no variable {variable!r} (it holds {sorted(k for k in data if not k.startswith('__'))})")
+        arr = data[variable]
+        if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu" or arr.ndim != 2:
+            raise ValueError(f"{path}: variable {variable!r} is not a 2-D numeric array")
+        shape = arr.shape
+    elif len(arrays) == 1:
+        arr = next(iter(arrays.values()))
+        shape = arr.shape
+    else:
+        raise ValueError(f"{path}: {len(arrays)} 2-D numeric variables ({sorted(arrays)}); name one "
+                         f"({path.name}:NAME on the command line)")
+    if shape[0] * shape[1] > MAX_IMAGE_PIXELS:
+        raise ValueError(f"{path}: {shape[1]} x {shape[0]} px is larger than {MAX_IMAGE_PIXELS:,} pixels")
+    return arr
 
 
 def write_sensor_image(path: str | Path, image) -> Path:

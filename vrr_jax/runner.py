@@ -99,13 +99,39 @@ def _resolve_eyes(cfg: EyeConfig, seed: int):
         return eyes if cfg.population_size > 1 else eyes[0]
     if cfg.population_size != 1:
         raise ConfigError("eye.population_size needs eye.population (a statistics file)")
-    eye = Eye.load(cfg.file) if cfg.file else preset(cfg.preset or "aberration-free")
+    if cfg.aberrometer is not None:
+        eye = _measured_eye(cfg.aberrometer)
+    else:
+        eye = Eye.load(cfg.file) if cfg.file else preset(cfg.preset or "aberration-free")
     eye = eye.with_pupil(cfg.pupil_diameter_mm) if cfg.pupil_diameter_mm else eye
     if cfg.spectacles:
         from .accommodation import corrected
 
         eye = corrected(eye)
     return eye
+
+
+def _measured_eye(a):
+    """The eye fitted from eye.aberrometer's Shack–Hartmann frames; an untrustworthy fit is an error."""
+    from . import io
+    from .shack_hartmann import slopes_from_spots
+
+    frames = {"spot_image": a.spots, "reference_image": a.reference, "dark_image": a.dark,
+              "reference_dark_image": a.reference_dark}
+    try:
+        frames = {k: io.read_sensor_image(v) for k, v in frames.items() if v is not None}
+        options = {k: getattr(a, k) for k in ("lenslet_pitch_mm", "lenslet_layout", "electrons_per_count",
+                                              "reference_frames") if getattr(a, k) is not None}
+        if a.pupil_centre is not None:
+            options["pupil_centre"] = a.pupil_centre if isinstance(a.pupil_centre, str) else tuple(a.pupil_centre)
+        meas = slopes_from_spots(**frames, pixel_size_um=a.pixel_size_um, focal_length_mm=a.focal_length_mm,
+                                 pupil_diameter_mm=a.pupil_diameter_mm, **options)
+        fit = meas.fit(a.n_max, wavelength_nm=a.wavelength_nm)
+    except ValueError as err:
+        raise ConfigError(f"eye.aberrometer: {err}") from None
+    if fit.untrustworthy:
+        raise ConfigError(f"eye.aberrometer: the fit is untrustworthy: {fit.untrustworthy}")
+    return fit.eye
 
 
 def _provenance() -> dict:

@@ -46,6 +46,7 @@ from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from .messages import warn
 from .eye import Eye
+from .lenslet_lattice import LAYOUTS, LensletLayout, aperture_vertices, detect_layout, lattice_sites
 from .slope_fit import SlopeFit, fit_slopes
 from .zernike import wavefront_um
 
@@ -64,13 +65,20 @@ MAX_SENSOR_PIXELS = 8192  # a simulated sensor's side (an 8192² float64 frame i
 
 
 class LensletArray(eqx.Module):
-    """A square lenslet lattice in front of a sensor. Lenslet centres at ``(i + lattice_offset) * pitch_mm``."""
+    """A lenslet lattice in front of a sensor (:mod:`vrr_jax.lenslet_lattice`: square or hexagonal cells).
+
+    Square lattice: centres at ``(i + lattice_offset) * pitch_mm`` on both axes. Hexagonal lattice
+    (``layout="hex"``): horizontal rows ``√3/2 pitch`` apart, alternate rows offset by half a pitch, a
+    lenslet centred on the optical axis (``lattice_offset`` shifts it by that many pitches along x), each
+    lenslet a hexagon of inradius ``pitch/2``.
+    """
 
     pitch_mm: float = eqx.field(static=True, default=0.4)
     focal_length_mm: float = eqx.field(static=True, default=24.0)
     pixel_size_um: float = eqx.field(static=True, default=10.0)
     sensor_pixels: int = eqx.field(static=True, default=720)
     lattice_offset: float = eqx.field(static=True, default=0.0)
+    layout: str = eqx.field(static=True, default="square")
 
     def __check_init__(self):
         for name in ("pitch_mm", "focal_length_mm", "pixel_size_um"):
@@ -80,6 +88,8 @@ class LensletArray(eqx.Module):
             raise ValueError(f"sensor_pixels must be an integer in [16, {MAX_SENSOR_PIXELS}], got {self.sensor_pixels!r}")
         if self.pitch_mm * 1000 / self.pixel_size_um < 6:
             raise ValueError("a lenslet must span at least 6 pixels (pitch_mm*1000/pixel_size_um >= 6)")
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {self.layout!r}")
 
     @property
     def pitch_px(self) -> float:
@@ -89,21 +99,33 @@ class LensletArray(eqx.Module):
     def sensor_size_mm(self) -> float:
         return self.sensor_pixels * self.pixel_size_um / 1000.0
 
+    def aperture_mm(self) -> np.ndarray:
+        """``[V, 2]`` vertices (mm) of one lenslet's cell, relative to its centre."""
+        return aperture_vertices(self.layout, self.pitch_mm)
+
     def centres_mm(self) -> tuple[np.ndarray, np.ndarray]:
-        """All lenslet centres whose square lies on the sensor."""
-        half = 0.5 * self.sensor_size_mm - 0.5 * self.pitch_mm
-        i_max = int(math.floor(half / self.pitch_mm + abs(self.lattice_offset))) + 1
-        i = np.arange(-i_max, i_max + 1) + self.lattice_offset
-        c = i * self.pitch_mm
-        c = c[np.abs(c) <= half + 1e-9]
-        xx, yy = np.meshgrid(c, c[::-1], indexing="xy")
-        return xx.ravel(), yy.ravel()
+        """All lenslet centres whose cell lies on the sensor."""
+        half = 0.5 * self.sensor_size_mm
+        verts = self.aperture_mm()
+        reach_x, reach_y = np.max(np.abs(verts), axis=0)
+        sites = lattice_sites(self.layout, self.pitch_mm, 0.0, (0.0, 0.0), math.sqrt(2) * half + self.pitch_mm)
+        sites = sites + np.array([self.lattice_offset * self.pitch_mm, 0.0 if self.layout == "hex"
+                                  else self.lattice_offset * self.pitch_mm])
+        on = (np.abs(sites[:, 0]) <= half - reach_x + 1e-9) & (np.abs(sites[:, 1]) <= half - reach_y + 1e-9)
+        sites = sites[on]
+        order = np.lexsort((np.round(sites[:, 0], 9), -np.round(sites[:, 1], 9)))  # rows top to bottom, then x
+        return sites[order, 0], sites[order, 1]
 
     def fully_inside(self, x_mm, y_mm, pupil_diameter_mm: float) -> np.ndarray:
-        """Lenslets whose whole square lies inside the pupil (the farthest corner within R)."""
-        h = 0.5 * self.pitch_mm
-        corner = np.hypot(np.abs(x_mm) + h, np.abs(y_mm) + h)
-        return corner <= 0.5 * pupil_diameter_mm * (1 + 1e-9)
+        """Lenslets whose whole cell lies inside the pupil (the farthest vertex within R)."""
+        return cells_inside(np.asarray(x_mm), np.asarray(y_mm), self.aperture_mm(), pupil_diameter_mm)
+
+
+def cells_inside(x_mm, y_mm, aperture_mm, pupil_diameter_mm: float) -> np.ndarray:
+    """Which cells (centres ``x_mm, y_mm``, vertices ``aperture_mm`` relative to them) lie wholly inside the pupil."""
+    vx = np.asarray(x_mm)[:, None] + aperture_mm[None, :, 0]
+    vy = np.asarray(y_mm)[:, None] + aperture_mm[None, :, 1]
+    return np.max(np.hypot(vx, vy), axis=1) <= 0.5 * pupil_diameter_mm * (1 + 1e-9)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -144,14 +166,22 @@ def simulate_spots(
     illuminated_diameter_mm: float | None = None,
     oversample: int = 3,
     window_lenslets: float = 2.0,
+    scatter_fraction: float = 0.0,
+    scatter_width_mm: float = 1.0,
 ) -> Float[Array, "rows cols"]:
     """Simulate a Shack–Hartmann spot image (photo-electrons per pixel) for ``eye``.
 
     The pupil of ``illuminated_diameter_mm`` (default: the eye's pupil) is lit; partially lit edge
     lenslets are simulated too, as on a real device. With ``key`` the image gets Poisson photon noise
     and Gaussian read noise of ``read_noise_e``; without it the image is the noise-free expectation.
-    A flat reference image is :func:`flat_reference`.
+    ``scatter_fraction`` of the light (0 ≤ f < 1) is scattered into a Gaussian halo of σ
+    ``scatter_width_mm`` centred on the axis (the haze of a real eye's frame). ``photons_per_spot`` is the
+    light a fully lit lenslet collects. A flat reference image is :func:`flat_reference`.
     """
+    if not 0 <= scatter_fraction < 1:
+        raise ValueError(f"scatter_fraction must be in [0, 1), got {scatter_fraction}")
+    if not scatter_width_mm > 0:
+        raise ValueError(f"scatter_width_mm must be positive, got {scatter_width_mm}")
     lam_mm = eye.wavelength_nm * 1e-6
     pupil_d = eye.pupil_diameter_mm if illuminated_diameter_mm is None else illuminated_diameter_mm
     lit_r = 0.5 * pupil_d
@@ -160,20 +190,22 @@ def simulate_spots(
     n = lenslets.sensor_pixels
 
     cx, cy = lenslets.centres_mm()
-    lit = np.hypot(np.maximum(np.abs(cx) - 0.5 * pitch, 0), np.maximum(np.abs(cy) - 0.5 * pitch, 0)) < lit_r
-    cx, cy = cx[lit], cy[lit]
-    if cx.size == 0:
-        raise ValueError("no lenslet is illuminated: pupil smaller than one lenslet or off the sensor")
-
     window_px = int(round(window_lenslets * lenslets.pitch_px))
-    # Pupil samples per lenslet side: the MFT of S samples repeats every λf/δu on the sensor, which
-    # must exceed the window (no aliasing of one spot into its own window).
+    # Pupil samples per lenslet: a square of the cell's extent, masked to the cell. The MFT of S samples
+    # repeats every λf/δu on the sensor, which must exceed the window (no aliasing of a spot into its own window).
+    verts = lenslets.aperture_mm()
+    side = 2.0 * float(np.max(np.abs(verts)))
     window_mm = window_px * pix_mm
-    s = max(16, int(math.ceil(1.25 * window_mm * pitch / (lam_mm * f))))
-    offs = (np.arange(s) + 0.5) / s * pitch - 0.5 * pitch
+    s = max(16, int(math.ceil(1.25 * window_mm * side / (lam_mm * f))))
+    offs = (np.arange(s) + 0.5) / s * side - 0.5 * side
+    in_cell = _inside_polygon(offs[None, :], -offs[:, None], verts)  # [S(y), S(x)], rows toward -y
     ux = cx[:, None] + offs[None, :]
     uy = cy[:, None] - offs[None, :]  # rows of the field go toward -y like image rows
-    amp = (ux[:, None, :] ** 2 + uy[:, :, None] ** 2 <= lit_r**2).astype(np.float64)
+    amp = ((ux[:, None, :] ** 2 + uy[:, :, None] ** 2 <= lit_r**2) & in_cell[None]).astype(np.float64)
+    lit = amp.reshape(cx.size, -1).any(axis=1)  # partially lit edge lenslets are simulated too
+    if not lit.any():
+        raise ValueError("no lenslet is illuminated: pupil smaller than one lenslet or off the sensor")
+    cx, cy, ux, uy, amp = cx[lit], cy[lit], ux[lit], uy[lit], amp[lit]
 
     # First pixel (row/col index) of each lenslet's window; sub-pixel sample positions on the sensor.
     col_c = cx / pix_mm + 0.5 * (n - 1)
@@ -190,18 +222,33 @@ def simulate_spots(
         pupil_radius_mm=float(eye.pupil_radius_mm), wavelength_mm=float(lam_mm), focal_length_mm=float(f),
     )
     irr = irr.reshape(cx.size, window_px, oversample, window_px, oversample).mean(axis=(2, 4))
-    electrons = irr * (photons_per_spot * pix_mm**2 / pitch**2)
+    cell_area = 0.5 * abs(float(np.sum(verts[:, 0] * np.roll(verts[:, 1], -1) - np.roll(verts[:, 0], -1) * verts[:, 1])))
+    electrons = irr * (photons_per_spot * pix_mm**2 / cell_area)
 
     pad = window_px
     sensor = jnp.zeros((n + 2 * pad, n + 2 * pad), dtype)
     rows = (row0 + pad)[:, None, None] + np.arange(window_px)[None, :, None]
     cols = (col0 + pad)[:, None, None] + np.arange(window_px)[None, None, :]
     sensor = sensor.at[rows, cols].add(electrons)[pad:-pad, pad:-pad] + background_e
+    if scatter_fraction > 0:  # light scattered in the eye: a broad Gaussian halo about the axis
+        centre = 0.5 * (n - 1)
+        r2 = ((np.arange(n) - centre)[:, None] ** 2 + (np.arange(n) - centre)[None, :] ** 2) * pix_mm**2
+        halo = np.exp(-0.5 * r2 / scatter_width_mm**2)
+        total = float(jnp.sum(electrons))
+        sensor = sensor + jnp.asarray(halo / halo.sum() * scatter_fraction / (1 - scatter_fraction) * total, dtype)
     if key is not None:
         k_shot, k_read = jax.random.split(key)
         sensor = jax.random.poisson(k_shot, sensor).astype(dtype)
         sensor = sensor + read_noise_e * jax.random.normal(k_read, sensor.shape, dtype)
     return sensor
+
+
+def _inside_polygon(x, y, verts: np.ndarray) -> np.ndarray:
+    """Whether points (broadcast ``x``, ``y``) lie inside the convex counter-clockwise polygon ``verts``."""
+    inside = np.ones(np.broadcast_shapes(np.shape(x), np.shape(y)), dtype=bool)
+    for a, b in zip(verts, np.roll(verts, -1, axis=0)):
+        inside &= (b[0] - a[0]) * (y - a[1]) - (b[1] - a[1]) * (x - a[0]) >= 0
+    return inside
 
 
 def flat_reference(lenslets: LensletArray = LensletArray()) -> Float[Array, "N N"]:
@@ -217,7 +264,8 @@ def flat_reference(lenslets: LensletArray = LensletArray()) -> Float[Array, "N N
 # ---------------------------------------------------------------------------------------------
 @partial(jax.jit, static_argnames=("method", "iterations"))
 def centroid_patches(patches, origin_rc, search_half_px, window_half_px, threshold=0.1,
-                     method: str = "windowed", iterations: int = 6, background=None, noise_sigma=None):
+                     method: str = "windowed", iterations: int = 6, background=None, noise_sigma=None,
+                     electrons_per_count=1.0):
     """Sub-pixel spot centroids in image pixel coordinates for a batch of patches.
 
     patches: [L, P, P] image patches; origin_rc: [L, 2] (row, col) of each lenslet's spot origin in
@@ -226,7 +274,13 @@ def centroid_patches(patches, origin_rc, search_half_px, window_half_px, thresho
     ``max(threshold * peak, 3σ_background)``, re-centred on the estimate each iteration (start: the brightest 3×3 sum in the search window).
     ``method="cog"``: the plain centre of gravity of the whole search window (biased; for comparison).
     ``background`` / ``noise_sigma`` ([L]) default to each patch's median and MAD-based σ.
-    Returns (centroid_rc [L, 2], energy [L] in the search window, width_px [L] RMS radius).
+    Returns (centroid_rc [L, 2], energy [L] in the search window, width_px [L] RMS radius, sigma_rc [L, 2]).
+
+    ``sigma_rc`` is the centroid's 1-σ noise (px): the centre of gravity ``r̂ = Σ w_i r_i / Σ w_i`` over the
+    pixels it uses moves by ``Σ (r_i − r̂) δ_i / Σ w_i`` for pixel noise ``δ_i``, so
+    ``var r̂ = Σ (r_i − r̂)² σ_i² / (Σ w_i)²`` with ``σ_i² = σ_background² + max(I_i, 0) / electrons_per_count``
+    (the background's measured scatter plus the spot's own shot noise; ``electrons_per_count`` converts the
+    frame's units to photo-electrons: 1 for a frame in electrons).
     """
     if background is None:
         background = jnp.median(patches, axis=(1, 2))
@@ -250,9 +304,16 @@ def centroid_patches(patches, origin_rc, search_half_px, window_half_px, thresho
             width = jnp.sqrt(jnp.sum(weights * ((rr - r) ** 2 + (cc - c) ** 2)) / safe)
             return jnp.stack([r, c]), width
 
+        def noise(weights, est):
+            used = weights > 0
+            var_pix = jnp.where(used, sigma**2 + jnp.maximum(img, 0.0) / electrons_per_count, 0.0)
+            total = jnp.maximum(jnp.sum(weights), jnp.finfo(img.dtype).tiny)
+            return jnp.sqrt(jnp.stack([jnp.sum((rr - est[0]) ** 2 * var_pix), jnp.sum((cc - est[1]) ** 2 * var_pix)])) / total
+
         if method == "cog":
-            est, width = cog(jnp.where(search, jnp.maximum(img, 0.0), 0.0))
-            return est, energy, width
+            weights = jnp.where(search, jnp.maximum(img, 0.0), 0.0)
+            est, width = cog(weights)
+            return est, energy, width, noise(weights, est)
 
         box = jax.scipy.signal.convolve2d(img, jnp.ones((3, 3), img.dtype), mode="same")
         flat = jnp.argmax(jnp.where(search, box, -jnp.inf))
@@ -269,8 +330,9 @@ def centroid_patches(patches, origin_rc, search_half_px, window_half_px, thresho
         est, _ = jax.lax.scan(step, est, None, length=iterations)
         win = (jnp.abs(rr - est[0]) <= window_half_px) & (jnp.abs(cc - est[1]) <= window_half_px)
         peak = jnp.max(jnp.where(win, img, -jnp.inf))
-        _, width = cog(jnp.where(win, jnp.maximum(img - jnp.maximum(threshold * peak, noise_floor), 0.0), 0.0))
-        return est, energy, width
+        weights = jnp.where(win, jnp.maximum(img - jnp.maximum(threshold * peak, noise_floor), 0.0), 0.0)
+        _, width = cog(weights)
+        return est, energy, width, noise(weights, est)
 
     return jax.vmap(one)(patches, origin_rc, background, noise_sigma)
 
@@ -286,7 +348,8 @@ class Exclusion:
 
 @dataclasses.dataclass(frozen=True)
 class SlopeMeasurement:
-    """Lenslet centres (mm, pupil frame) and the wavefront slopes they measured (mrad)."""
+    """Lenslet centres (mm, pupil frame), the wavefront slopes they measured (mrad) and their centroid noise
+    (1 σ, mrad), with the lenslet layout read from the reference (None for slopes given as numbers)."""
 
     x_mm: np.ndarray
     y_mm: np.ndarray
@@ -296,14 +359,54 @@ class SlopeMeasurement:
     pupil_diameter_mm: float
     excluded: tuple[Exclusion, ...] = ()
     sorted_spots: bool = False  # spots were assigned by unwrapping (they had left their lenslets' areas)
+    slope_sigma_x_mrad: np.ndarray | None = None
+    slope_sigma_y_mrad: np.ndarray | None = None
+    layout: LensletLayout | None = None
+    pupil_centre_mm: tuple[float, float] = (0.0, 0.0)  # from the image centre (x right, y up)
 
     @property
     def n_lenslets(self) -> int:
         return int(self.x_mm.shape[0])
 
+    @property
+    def lenslet_aperture_mm(self) -> np.ndarray | None:
+        """The vertices of a lenslet's cell (mm, relative to its centre): the square of the pitch when no
+        layout was read, None (gradient at the centre) for an irregular layout."""
+        if self.layout is None:
+            return aperture_vertices("square", self.lenslet_pitch_mm)
+        return self.layout.aperture_mm()
+
+    @property
+    def normalised_beyond_lenslets(self) -> bool:
+        """The normalisation pupil reaches more than half a pitch beyond the lenslets' cells."""
+        return self.covered_radius_mm < 0.5 * self.pupil_diameter_mm - 0.5 * self.lenslet_pitch_mm
+
+    @property
+    def covered_radius_mm(self) -> float:
+        """How far from the pupil centre the used lenslets' cells reach (mm)."""
+        cell = self.lenslet_aperture_mm
+        cell = np.zeros((1, 2)) if cell is None else cell
+        return float(np.max(np.hypot(self.x_mm[:, None] + cell[None, :, 0], self.y_mm[:, None] + cell[None, :, 1])))
+
     def report(self) -> str:
-        lines = [f"{self.n_lenslets} lenslets measured, {len(self.excluded)} excluded"
-                 + (" (spots sorted: they had left their lenslets' areas)" if self.sorted_spots else "")]
+        lines = []
+        if self.layout is not None:
+            lines.append(self.layout.describe())
+            if len(self.layout.missing_mm):
+                lines += [f"  lattice site without a spot at ({x:+.2f}, {y:+.2f}) mm" for x, y in self.layout.missing_mm]
+        lines.append(f"{self.n_lenslets} lenslets measured, {len(self.excluded)} excluded"
+                     + (" (spots sorted: they had left their lenslets' areas)" if self.sorted_spots else ""))
+        radius = 0.5 * self.pupil_diameter_mm
+        line = (f"pupil centre ({self.pupil_centre_mm[0]:+.3f}, {self.pupil_centre_mm[1]:+.3f}) mm from the image "
+                f"centre; Zernike normalisation radius {radius:.3f} mm; the lenslets' cells reach r = "
+                f"{self.covered_radius_mm:.3f} mm")
+        if self.normalised_beyond_lenslets:
+            line += (": the modes are normalised over a pupil larger than was measured (the fit's condition number "
+                     "says how well they are still told apart)")
+        lines.append(line)
+        if self.slope_sigma_x_mrad is not None:
+            lines.append(f"centroid noise: median {np.median(np.hypot(self.slope_sigma_x_mrad, self.slope_sigma_y_mrad)):.3g} "
+                         f"mrad per lenslet")
         lines += [f"  excluded lenslet at ({e.x_mm:+.2f}, {e.y_mm:+.2f}) mm: {e.reason}" for e in self.excluded]
         return "\n".join(lines)
 
@@ -315,9 +418,16 @@ class SlopeMeasurement:
         when spots were sorted but the fit leaves more than 1% unexplained or more than 10% of the
         lenslets could not be assigned (the wavefront is beyond what sorting can unwrap).
         """
+        sigma = None if self.slope_sigma_x_mrad is None else np.concatenate([self.slope_sigma_x_mrad,
+                                                                             self.slope_sigma_y_mrad])
+        aperture = self.lenslet_aperture_mm
         fit = fit_slopes(self.x_mm, self.y_mm, self.slope_x_mrad, self.slope_y_mrad,
                          pupil_diameter_mm=self.pupil_diameter_mm, n_max=n_max,
-                         lenslet_pitch_mm=self.lenslet_pitch_mm, **kwargs)
+                         lenslet_aperture_mm=aperture, slope_sigma_mrad=sigma, **kwargs)
+        if self.normalised_beyond_lenslets:
+            notes = (f"{fit.eye.notes}; normalised over {self.pupil_diameter_mm:g} mm, lenslets reach "
+                     f"{2 * self.covered_radius_mm:.3g} mm (condition number {fit.condition_number:.3g})")
+            fit = dataclasses.replace(fit, eye=dataclasses.replace(fit.eye, notes=notes))
         slope_rms = float(np.sqrt(np.mean(np.concatenate([self.slope_x_mrad, self.slope_y_mrad]) ** 2)))
         out_of_range = sum("out of window" in e.reason for e in self.excluded)
         if self.sorted_spots:
@@ -357,13 +467,15 @@ def _check_image(name: str, image) -> np.ndarray:
     return img
 
 
-def _centroid(patches: np.ndarray, origin: np.ndarray, search_half, window_half, threshold, method):
+def _centroid(patches: np.ndarray, origin: np.ndarray, search_half, window_half, threshold, method,
+              electrons_per_count=1.0):
     """:func:`centroid_patches` with the background statistics computed in NumPy (XLA's CPU sort is slow)."""
     background = np.median(patches, axis=(1, 2))
     sigma = 1.4826 * np.median(np.abs(patches - background[:, None, None]), axis=(1, 2))
     as_jnp = partial(jnp.asarray, dtype=jnp.result_type(float))
     out = centroid_patches(as_jnp(patches), as_jnp(origin), search_half, window_half, threshold, method=method,
-                           background=as_jnp(background), noise_sigma=as_jnp(sigma))
+                           background=as_jnp(background), noise_sigma=as_jnp(sigma),
+                           electrons_per_count=electrons_per_count)
     return tuple(np.asarray(a, dtype=np.float64) for a in out)
 
 
@@ -388,7 +500,7 @@ def _detect_spots(image: np.ndarray, pitch_px: float, threshold: float, window_h
         return peaks.reshape(0, 2)
     size = int(2 * math.ceil(0.5 * pitch_px)) + 1
     patches, tl = _patches(image, peaks, size)
-    c, _, _ = _centroid(patches, peaks - tl, 0.3 * pitch_px, window_half, threshold, method)
+    c, *_ = _centroid(patches, peaks - tl, 0.3 * pitch_px, window_half, threshold, method)
     return c + tl
 
 
@@ -447,22 +559,46 @@ def slopes_from_spots(
     reference_image: ArrayLike,
     *,
     pixel_size_um: float,
-    lenslet_pitch_mm: float,
     focal_length_mm: float,
     pupil_diameter_mm: float,
+    lenslet_pitch_mm: float | None = None,
+    lenslet_layout: str = "auto",
+    dark_image: ArrayLike | None = None,
+    reference_dark_image: ArrayLike | None = None,
+    electrons_per_count: float = 1.0,
+    reference_frames: float = 1.0,
+    pupil_centre: str | tuple[float, float] = "image",
     method: str = "windowed",
     threshold: float = 0.1,
     min_energy_fraction: float = 0.3,
     strict: bool = False,
     spot_sorting: str = "auto",
 ) -> SlopeMeasurement:
-    """Wavefront slopes at each fully illuminated lenslet from a spot image and a flat reference.
+    """Wavefront slopes at each lenslet inside the pupil from a spot image and a flat reference.
 
     Images are ``[row, col]``: col → +x, rows grow downward (row → -y), the optical axis at the image
-    centre. Reference spots (a flat wavefront) give each lenslet's centre and spot origin; lenslets
-    whose square is not wholly inside ``pupil_diameter_mm`` are not used. For each lenslet the spot is
-    centroided inside that lenslet's area (see the module docstring) and
-    ``slope_mrad = (spot - reference) * pixel_size_um / focal_length_mm`` (y sign flipped for rows).
+    centre; an instrument whose camera is mirrored or rotated is corrected before (the frame alone
+    cannot say). Steps:
+
+    1. ``dark_image`` is subtracted from the spot image and ``reference_dark_image`` (default: the same
+       dark frame) from the reference; then a smooth background (a rolling minimum over 1.5 pitches,
+       averaged over as much: a scatter halo, stray light) is removed from both.
+    2. The lenslet layout is read from the reference's spots (:func:`vrr_jax.lenslet_lattice.detect_layout`:
+       square, hexagonal or irregular; missing or masked lenslets reported). ``lenslet_layout`` and
+       ``lenslet_pitch_mm`` say what the array should be (None / ``"auto"``: read them); a frame that
+       contradicts them is an error.
+    3. The pupil is centred on ``pupil_centre``: ``"image"`` (the image centre, the convention above),
+       ``"reference"`` (the mean of the reference's spots: the middle of the lit lenslet array, where a real
+       instrument's beam is) or ``(x_mm, y_mm)`` from the image centre; lenslet positions are then relative
+       to it. Lenslets whose cell lies wholly inside ``pupil_diameter_mm`` are used. That pupil is the Zernike
+       normalisation: it may be larger than the area the lenslets cover (the report states both, and the
+       fit its condition number), but not so large that they cover less than 60% of its radius.
+    4. Each spot is centroided inside its lenslet's area (module docstring);
+       ``slope_mrad = (spot - reference) * pixel_size_um / focal_length_mm`` (y sign flipped for rows),
+       and its centroid noise (:func:`centroid_patches`, ``electrons_per_count`` converting the frame to
+       photo-electrons) becomes ``slope_sigma_*_mrad``, which the fit propagates into its covariance. The
+       reference's own centroid noise is added, divided by √``reference_frames`` (frames averaged into it;
+       ``math.inf`` for a noise-free reference such as :func:`flat_reference`).
 
     Lenslets are excluded, with a reason in ``result.excluded``, when their spot is missing (less
     than ``min_energy_fraction`` of the median spot energy), has left its lenslet's area, is too wide
@@ -472,28 +608,61 @@ def slopes_from_spots(
     ``spot_sorting``: ``"auto"`` (default) re-assigns the spots by unwrapping from the centre (module
     docstring) when any spot has left its lenslet's area; ``"always"`` / ``"never"`` force it.
     """
-    spots, ref = _check_measurement(spot_image, reference_image, pixel_size_um=pixel_size_um,
-                                    lenslet_pitch_mm=lenslet_pitch_mm, focal_length_mm=focal_length_mm,
-                                    pupil_diameter_mm=pupil_diameter_mm, method=method, spot_sorting=spot_sorting)
-    geometry = _Lattice(pitch_px=lenslet_pitch_mm / (pixel_size_um / 1000.0), pixel_mm=pixel_size_um / 1000.0,
-                        shape=spots.shape, threshold=threshold, method=method)
-    ref_rc, x_l, y_l, ref_width = _reference_lenslets(ref, geometry, lenslet_pitch_mm, focal_length_mm,
-                                                      pixel_size_um, pupil_diameter_mm)
-    spot_rc, energy, width, out_of_area, unassigned, sorted_spots = _measure_spots(
-        spots, ref_rc, x_l, y_l, geometry, min_energy_fraction, spot_sorting, lenslet_pitch_mm=lenslet_pitch_mm,
-        focal_length_mm=focal_length_mm, pixel_size_um=pixel_size_um)
+    spots, ref = _check_measurement(spot_image, reference_image, dark_image, reference_dark_image,
+                                    pixel_size_um=pixel_size_um, lenslet_pitch_mm=lenslet_pitch_mm,
+                                    focal_length_mm=focal_length_mm, pupil_diameter_mm=pupil_diameter_mm,
+                                    method=method, spot_sorting=spot_sorting, electrons_per_count=electrons_per_count,
+                                    reference_frames=reference_frames)
+    pixel_mm = pixel_size_um / 1000.0
+    layout, ref_rc_all = _read_layout(ref, pixel_mm, lenslet_pitch_mm, lenslet_layout, threshold, method)
+    pitch_mm = layout.pitch_mm
+    geometry = _Lattice(pitch_px=pitch_mm / pixel_mm, pixel_mm=pixel_mm, shape=spots.shape, threshold=threshold,
+                        method=method)
+    spots = _without_background(spots, geometry.pitch_px)
+    ref = _without_background(ref, geometry.pitch_px)
+    centre_mm = _pupil_centre_mm(pupil_centre, ref_rc_all, geometry)
+    ref_rc, x_l, y_l, ref_width, ref_sigma = _reference_lenslets(ref, ref_rc_all, layout, geometry, centre_mm,
+                                                                 pupil_diameter_mm, electrons_per_count)
+    spot_rc, energy, width, sigma, out_of_area, unassigned, sorted_spots = _measure_spots(
+        spots, ref_rc, x_l, y_l, geometry, min_energy_fraction, spot_sorting, electrons_per_count,
+        lenslet_pitch_mm=pitch_mm, focal_length_mm=focal_length_mm, pixel_size_um=pixel_size_um)
     d_rc = spot_rc - ref_rc
     reasons = _quality_control(d_rc, spot_rc, energy, width, ref_width, out_of_area, unassigned, sorted_spots,
                                geometry, min_energy_fraction)
     ok = np.array([r is None for r in reasons])
-    excluded = _check_usable(reasons, x_l, y_l, pupil_diameter_mm, lenslet_pitch_mm, strict)
+    excluded = _check_usable(reasons, x_l, y_l, pupil_diameter_mm, pitch_mm, strict)
     scale = pixel_size_um / focal_length_mm  # px → µm, / mm → mrad
-    return SlopeMeasurement(
+    noise = np.hypot(sigma, ref_sigma / math.sqrt(reference_frames)) * scale
+    measurement = SlopeMeasurement(
         x_mm=x_l[ok], y_mm=y_l[ok],
         slope_x_mrad=d_rc[ok, 1] * scale, slope_y_mrad=-d_rc[ok, 0] * scale,
-        lenslet_pitch_mm=float(lenslet_pitch_mm), pupil_diameter_mm=float(pupil_diameter_mm),
+        lenslet_pitch_mm=float(pitch_mm), pupil_diameter_mm=float(pupil_diameter_mm),
         excluded=excluded, sorted_spots=sorted_spots,
+        slope_sigma_x_mrad=noise[ok, 1], slope_sigma_y_mrad=noise[ok, 0],
+        layout=layout, pupil_centre_mm=tuple(float(v) for v in centre_mm),
     )
+    if measurement.normalised_beyond_lenslets:
+        warn(f"the Zernike normalisation pupil ({pupil_diameter_mm:g} mm) is larger than the lenslets cover "
+             f"({2 * measurement.covered_radius_mm:.3g} mm): the coefficients are normalised over a pupil the "
+             f"frame did not measure (the fit's condition number says how well the modes are told apart; "
+             f"eye.with_pupil({2 * measurement.covered_radius_mm:.3g}) is the measured part)")
+    return measurement
+
+
+def _pupil_centre_mm(pupil_centre, ref_rc, g) -> np.ndarray:
+    """The pupil centre (x, y) in mm from the image centre (see :func:`slopes_from_spots`)."""
+    rows, cols = g.shape
+    if isinstance(pupil_centre, str):
+        if pupil_centre == "image":
+            return np.zeros(2)
+        if pupil_centre == "reference":
+            mean = ref_rc.mean(axis=0)
+            return np.array([(mean[1] - 0.5 * (cols - 1)) * g.pixel_mm, (0.5 * (rows - 1) - mean[0]) * g.pixel_mm])
+        raise ValueError(f"pupil_centre must be 'image', 'reference' or (x_mm, y_mm), got {pupil_centre!r}")
+    centre = np.asarray(pupil_centre, dtype=np.float64)
+    if centre.shape != (2,) or not np.all(np.isfinite(centre)):
+        raise ValueError(f"pupil_centre must be 'image', 'reference' or (x_mm, y_mm), got {pupil_centre!r}")
+    return centre
 
 
 @dataclasses.dataclass(frozen=True)
@@ -515,62 +684,114 @@ class _Lattice:
         return max(3.0, 0.25 * self.pitch_px)
 
 
-def _check_measurement(spot_image, reference_image, *, pixel_size_um, lenslet_pitch_mm, focal_length_mm,
-                       pupil_diameter_mm, method, spot_sorting):
-    """Both images checked and of one shape; every number positive; the lenslets resolvable; the pupil on the sensor."""
+def _check_measurement(spot_image, reference_image, dark_image, reference_dark_image, *, pixel_size_um,
+                       lenslet_pitch_mm, focal_length_mm, pupil_diameter_mm, method, spot_sorting,
+                       electrons_per_count, reference_frames):
+    """Both images (less their dark frames) checked and of one shape; every number positive; the lenslets resolvable."""
     spots = _check_image("spot_image", spot_image)
     ref = _check_image("reference_image", reference_image)
     if spots.shape != ref.shape:
         raise ValueError(f"spot_image {spots.shape} and reference_image {ref.shape} differ in shape")
-    for name, v in (("pixel_size_um", pixel_size_um), ("lenslet_pitch_mm", lenslet_pitch_mm),
-                    ("focal_length_mm", focal_length_mm), ("pupil_diameter_mm", pupil_diameter_mm)):
+    if reference_dark_image is None:
+        reference_dark_image = dark_image
+    for name, dark in (("dark_image", dark_image), ("reference_dark_image", reference_dark_image)):
+        if dark is not None and _check_image(name, dark).shape != spots.shape:
+            raise ValueError(f"{name} {np.shape(dark)} and the spot image {spots.shape} differ in shape")
+    if dark_image is not None:
+        spots = spots - _check_image("dark_image", dark_image)
+    if reference_dark_image is not None:
+        ref = ref - _check_image("reference_dark_image", reference_dark_image)
+    numbers = {"pixel_size_um": pixel_size_um, "focal_length_mm": focal_length_mm,
+               "pupil_diameter_mm": pupil_diameter_mm, "electrons_per_count": electrons_per_count}
+    if not reference_frames >= 1:
+        raise ValueError(f"reference_frames must be >= 1 (math.inf: a noise-free reference), got {reference_frames}")
+    if lenslet_pitch_mm is not None:
+        numbers["lenslet_pitch_mm"] = lenslet_pitch_mm
+    for name, v in numbers.items():
         if not (v > 0 and math.isfinite(v)):
             raise ValueError(f"{name} must be a positive number, got {v}")
     if method not in ("windowed", "cog"):
         raise ValueError(f"method must be 'windowed' or 'cog', got {method!r}")
     if spot_sorting not in ("auto", "always", "never"):
         raise ValueError(f"spot_sorting must be 'auto', 'always' or 'never', got {spot_sorting!r}")
-    pix_mm = pixel_size_um / 1000.0
-    pitch_px = lenslet_pitch_mm / pix_mm
-    if pitch_px < 6:
-        raise ValueError(f"lenslet pitch is only {pitch_px:.1f} pixels; need >= 6 to centroid")
-    sensor_half_mm = 0.5 * min(spots.shape) * pix_mm
-    if 0.5 * pupil_diameter_mm > sensor_half_mm:
-        raise ValueError(f"pupil {pupil_diameter_mm} mm is larger than the sensor ({2 * sensor_half_mm:.2f} mm)")
+    if lenslet_pitch_mm is not None and lenslet_pitch_mm / (pixel_size_um / 1000.0) < 6:
+        raise ValueError(f"lenslet pitch is only {lenslet_pitch_mm / (pixel_size_um / 1000.0):.1f} pixels; "
+                         f"need >= 6 to centroid")
     return spots, ref
 
 
-def _reference_lenslets(ref, g: _Lattice, lenslet_pitch_mm, focal_length_mm, pixel_size_um, pupil_diameter_mm):
-    """Step 1 — reference spots: detect, centroid, keep the lenslets wholly inside the pupil.
-    Returns their spot positions [N, 2] (row, col), centres x, y (mm) and spot widths."""
+def _without_background(image: np.ndarray, pitch_px: float) -> np.ndarray:
+    """``image`` less its smooth background: a rolling minimum over 1.5 pitches, averaged over as much
+    (spots are at most a pitch apart, so every window holds background; a scatter halo varies slowly)."""
+    from scipy.ndimage import minimum_filter, uniform_filter
+
+    size = int(math.ceil(1.5 * pitch_px)) | 1
+    return image - uniform_filter(minimum_filter(image, size=size, mode="nearest"), size=size, mode="nearest")
+
+
+def _read_layout(ref, pixel_mm, lenslet_pitch_mm, lenslet_layout, threshold, method):
+    """Step 1 — every spot of the reference, centroided, and the layout they form (mm, pupil frame)."""
     from skimage.feature import peak_local_max
 
-    rows, cols = g.shape
-    peaks = peak_local_max(ref, min_distance=max(2, int(0.35 * g.pitch_px)), threshold_rel=0.2, exclude_border=False)
+    rows, cols = ref.shape
+    guess_px = (lenslet_pitch_mm / pixel_mm) if lenslet_pitch_mm is not None else _spacing_px(ref)
+    ref = _without_background(ref, guess_px)
+    peaks = peak_local_max(ref, min_distance=max(2, int(0.35 * guess_px)), threshold_rel=0.2, exclude_border=False)
     if peaks.shape[0] < 3:
         raise ValueError(f"reference_image shows {peaks.shape[0]} spots; need a flat-wavefront lattice image")
-    peak_r_mm = np.hypot(peaks[:, 1] - 0.5 * (cols - 1), 0.5 * (rows - 1) - peaks[:, 0]) * g.pixel_mm
-    peaks = peaks[peak_r_mm <= 0.5 * pupil_diameter_mm + lenslet_pitch_mm]  # only lenslets that can qualify
-    ref_patches, ref_tl = _patches(ref, peaks.astype(np.float64), g.patch_px)
-    ref_c, _, ref_width = _centroid(ref_patches, peaks - ref_tl, 0.5 * g.pitch_px, g.window_half, g.threshold,
-                                    g.method)
+    patch = int(2 * math.ceil(guess_px))
+    ref_patches, ref_tl = _patches(ref, peaks.astype(np.float64), patch)
+    ref_c, *_ = _centroid(ref_patches, peaks - ref_tl, 0.5 * guess_px, max(3.0, 0.25 * guess_px),
+                                       threshold, method)
     ref_rc = ref_c + ref_tl
-    x_l = (ref_rc[:, 1] - 0.5 * (cols - 1)) * g.pixel_mm
-    y_l = (0.5 * (rows - 1) - ref_rc[:, 0]) * g.pixel_mm
-    inside = LensletArray(lenslet_pitch_mm, focal_length_mm, pixel_size_um, max(rows, cols)).fully_inside(
-        x_l, y_l, pupil_diameter_mm)
+    xy = np.stack([(ref_rc[:, 1] - 0.5 * (cols - 1)) * pixel_mm, (0.5 * (rows - 1) - ref_rc[:, 0]) * pixel_mm], 1)
+    layout = detect_layout(xy, layout=lenslet_layout, pitch_mm=lenslet_pitch_mm)
+    if layout.pitch_mm / pixel_mm < 6:
+        raise ValueError(f"the reference's lenslets are only {layout.pitch_mm / pixel_mm:.1f} pixels apart; "
+                         f"need >= 6 to centroid")
+    return layout, ref_rc
+
+
+def _spacing_px(image: np.ndarray) -> float:
+    """The spot spacing of a lattice image (px) when no pitch is given: the median nearest-peak distance."""
+    from skimage.feature import peak_local_max
+
+    peaks = peak_local_max(image, min_distance=3, threshold_rel=0.2, exclude_border=False).astype(np.float64)
+    if peaks.shape[0] < 3:
+        raise ValueError(f"reference_image shows {peaks.shape[0]} spots; need a flat-wavefront lattice image")
+    d = np.hypot(*(peaks[None, :, :] - peaks[:, None, :]).transpose(2, 0, 1))
+    np.fill_diagonal(d, np.inf)
+    return float(np.median(d.min(axis=1)))
+
+
+def _reference_lenslets(ref, ref_rc, layout, g: _Lattice, centre_mm, pupil_diameter_mm, electrons_per_count):
+    """Step 2 — the reference lenslets whose cell lies wholly inside the pupil, centroided again on the
+    background-free reference: spot positions [N, 2] (row, col), centres x, y (mm from the pupil centre),
+    widths, centroid noise."""
+    rows, cols = g.shape
+    x_l = (ref_rc[:, 1] - 0.5 * (cols - 1)) * g.pixel_mm - centre_mm[0]
+    y_l = (0.5 * (rows - 1) - ref_rc[:, 0]) * g.pixel_mm - centre_mm[1]
+    cell = layout.aperture_mm()
+    inside = cells_inside(x_l, y_l, cell if cell is not None else np.zeros((1, 2)), pupil_diameter_mm)
     if inside.sum() < 3:
         raise ValueError(f"only {inside.sum()} reference lenslets lie wholly inside the {pupil_diameter_mm} mm pupil")
-    return ref_rc[inside], x_l[inside], y_l[inside], ref_width[inside]
+    patches, tl = _patches(ref, ref_rc[inside], g.patch_px)
+    c, _, width, sigma = _centroid(patches, ref_rc[inside] - tl, 0.5 * g.pitch_px, g.window_half, g.threshold,
+                                   g.method, electrons_per_count)
+    rc = c + tl
+    return (rc, (rc[:, 1] - 0.5 * (cols - 1)) * g.pixel_mm - centre_mm[0],
+            (0.5 * (rows - 1) - rc[:, 0]) * g.pixel_mm - centre_mm[1], width, sigma)
 
 
-def _measure_spots(spots, ref_rc, x_l, y_l, g: _Lattice, min_energy_fraction, spot_sorting, **optics):
-    """Step 2 — measured spots, searched inside each lenslet's area around its reference spot; when
+def _measure_spots(spots, ref_rc, x_l, y_l, g: _Lattice, min_energy_fraction, spot_sorting, electrons_per_count,
+                   **optics):
+    """Step 3 — measured spots, searched inside each lenslet's area around its reference spot; when
     spots left their areas, assigned by unwrapping (module docstring) and centroided around the
-    assigned spot. Returns positions, energies, widths, the out-of-area and unassigned flags, and
-    whether spot sorting ran."""
+    assigned spot. Returns positions, energies, widths, centroid noise, the out-of-area and unassigned
+    flags, and whether spot sorting ran."""
     patches, tl = _patches(spots, ref_rc, g.patch_px)
-    c, energy, width = _centroid(patches, ref_rc - tl, 0.5 * g.pitch_px, g.window_half, g.threshold, g.method)
+    c, energy, width, sigma = _centroid(patches, ref_rc - tl, 0.5 * g.pitch_px, g.window_half, g.threshold, g.method,
+                                        electrons_per_count)
     spot_rc = c + tl
     out_of_area = np.max(np.abs(spot_rc - ref_rc), axis=1) > 0.5 * g.pitch_px - 1.0
     lit = energy >= min_energy_fraction * np.median(energy)  # a dark lenslet is a missing spot, not a moved one
@@ -582,10 +803,11 @@ def _measure_spots(spots, ref_rc, x_l, y_l, g: _Lattice, min_energy_fraction, sp
         unassigned = np.isnan(guess[:, 0])
         guess = np.where(unassigned[:, None], ref_rc, guess)
         patches, tl = _patches(spots, guess, g.patch_px)
-        c, energy, width = _centroid(patches, guess - tl, 0.3 * g.pitch_px, g.window_half, g.threshold, g.method)
+        c, energy, width, sigma = _centroid(patches, guess - tl, 0.3 * g.pitch_px, g.window_half, g.threshold,
+                                            g.method, electrons_per_count)
         spot_rc = c + tl
         out_of_area = np.hypot(*(spot_rc - guess).T) > 0.3 * g.pitch_px  # drifted off the assigned spot
-    return spot_rc, energy, width, out_of_area, unassigned, sorted_spots
+    return spot_rc, energy, width, sigma, out_of_area, unassigned, sorted_spots
 
 
 def _quality_control(d_rc, spot_rc, energy, width, ref_width, out_of_area, unassigned, sorted_spots, g: _Lattice,
@@ -619,10 +841,11 @@ def _check_usable(reasons, x_l, y_l, pupil_diameter_mm, lenslet_pitch_mm, strict
     are left, or (``strict``) any failed."""
     ok = np.array([r is None for r in reasons])
     missing = np.array([r is not None and r.startswith("missing") for r in reasons])
-    rim = np.hypot(x_l, y_l) > 0.5 * pupil_diameter_mm - 1.5 * lenslet_pitch_mm
+    radius = np.hypot(x_l, y_l)
+    rim = radius > min(0.5 * pupil_diameter_mm, radius.max()) - 1.5 * lenslet_pitch_mm  # the outer reference lenslets
     if rim.any() and missing[rim].mean() > 0.3:
         raise ValueError(
-            f"no spot at {missing[rim].mean():.0%} of the lenslets near the edge of the {pupil_diameter_mm} mm "
+            f"no spot at {missing[rim].mean():.0%} of the outermost reference lenslets inside the {pupil_diameter_mm} mm "
             f"pupil: the measured (illuminated) pupil is smaller; pass the pupil actually measured")
     excluded = tuple(Exclusion(float(x_l[i]), float(y_l[i]), reasons[i]) for i in np.flatnonzero(~ok))
     if strict and excluded:

@@ -2,15 +2,21 @@ r"""Modal wavefront reconstruction: least-squares Zernike fit to Shack–Hartman
 
 Model. Lenslet ``l`` at centre ``(x_l, y_l)`` mm measures the wavefront gradient in µm/mm = mrad.
 A diffraction spot's intensity centroid is exactly the *average* gradient over the lenslet's
-aperture, so when ``lenslet_pitch_mm`` is given the design matrix averages ``∂Z_j/∂x`` over each
-square lenslet (Gauss–Legendre, exact for the polynomial degrees involved); without it the
-gradient is taken at the centre. With ``R`` the pupil radius::
+aperture, so when ``lenslet_aperture_mm`` (the cell's vertices: a square, a hexagon — see
+:mod:`vrr_jax.lenslet_lattice`) or ``lenslet_pitch_mm`` (a square cell) is given the design matrix averages
+``∂Z_j/∂x`` over each lenslet (:func:`vrr_jax.lenslet_lattice.polygon_quadrature`, exact for the polynomial
+degrees involved); without either the gradient is taken at the centre. With ``R`` the pupil radius::
 
     s_x,l = sum_{j>=1} c_j <∂Z_j/∂ξ>_l / R,    s_y,l = sum_{j>=1} c_j <∂Z_j/∂η>_l / R
 
 Piston (j = 0) has no slope and is not fitted (it stays 0). The weighted least squares
 ``min || sqrt(w) (G c - s) ||²`` is solved with optimistix's Gauss–Newton (one step solves a
 linear problem; the second confirms convergence) with a QR linear solve.
+
+Errors. ``standard_error_um`` comes from the residuals (it includes whatever the model misses).
+With the slopes' own 1-σ noise (``slope_sigma_mrad``: a Shack–Hartmann frame's centroid noise) the
+estimator ``ĉ = G⁺ s`` has covariance ``G⁺ diag(σ²) G⁺ᵀ`` (``covariance_um2``), and ``reduced_chi2`` =
+``Σ (r/σ)² / (2N − J)`` says whether that noise explains the residuals (≈ 1) or the model misses more.
 
 Conditioning. The condition number is that of the weighted design with columns in units of
 ``1/R``. Above ``max_condition_number`` (default 1e3 — a well-spread lattice at n_max = 6 sits near
@@ -30,6 +36,7 @@ import optimistix as optx
 from jaxtyping import ArrayLike
 
 from .eye import Eye
+from .lenslet_lattice import aperture_vertices, polygon_quadrature
 from .zernike import basis_grad, n_modes
 
 __all__ = ["SlopeFit", "fit_slopes", "slope_design_matrix", "DEFAULT_MAX_CONDITION_NUMBER"]
@@ -48,22 +55,34 @@ class SlopeFit:
     standard_error_um: np.ndarray
     converged: bool
     untrustworthy: str = ""  # why the fit is not to be trusted ("" when it is): set by the measurement's checks
+    covariance_um2: np.ndarray | None = None  # [J, J] from the slopes' noise (piston row/column 0), when given
+    reduced_chi2: float | None = None  # residuals against the slopes' noise, when given
+
+    @property
+    def noise_error_um(self) -> np.ndarray | None:
+        """1-σ error of each coefficient from the slopes' noise alone (None without it)."""
+        return None if self.covariance_um2 is None else np.sqrt(np.diag(self.covariance_um2))
 
 
 def slope_design_matrix(x_mm, y_mm, *, pupil_radius_mm: float, n_max: int,
-                        lenslet_pitch_mm: float | None = None) -> jax.Array:
-    """``[2N, J-1]`` matrix mapping coefficients j = 1..J-1 (µm) to slopes (x rows, then y rows; mrad)."""
+                        lenslet_pitch_mm: float | None = None, lenslet_aperture_mm=None) -> jax.Array:
+    """``[2N, J-1]`` matrix mapping coefficients j = 1..J-1 (µm) to slopes (x rows, then y rows; mrad).
+
+    The gradient is averaged over each lenslet's cell: ``lenslet_aperture_mm`` ``[V, 2]`` (vertices relative
+    to the centre) or the square of ``lenslet_pitch_mm``; with neither, taken at the centre."""
+    if lenslet_pitch_mm is not None and lenslet_aperture_mm is not None:
+        raise ValueError("give lenslet_pitch_mm (a square cell) or lenslet_aperture_mm, not both")
     x = jnp.asarray(x_mm) / pupil_radius_mm
     y = jnp.asarray(y_mm) / pupil_radius_mm
-    if lenslet_pitch_mm is None:
+    if lenslet_pitch_mm is not None:
+        lenslet_aperture_mm = aperture_vertices("square", lenslet_pitch_mm)
+    if lenslet_aperture_mm is None:
         gx, gy = basis_grad(x, y, n_max)
     else:
-        order = n_max // 2 + 1  # Gauss–Legendre with q points is exact to degree 2q - 1 >= n_max - 1
-        nodes, weights = np.polynomial.legendre.leggauss(order)
-        half = 0.5 * lenslet_pitch_mm / pupil_radius_mm
-        ox, oy = np.meshgrid(nodes * half, nodes * half, indexing="xy")
-        w = np.outer(weights, weights).ravel() / 4.0
-        gx, gy = basis_grad(x[:, None] + ox.ravel(), y[:, None] + oy.ravel(), n_max)
+        # the gradient has degree n_max - 1: q points are exact to degree 2q - 2
+        nodes, w = polygon_quadrature(lenslet_aperture_mm, n_max // 2 + 1)
+        nodes = nodes / pupil_radius_mm
+        gx, gy = basis_grad(x[:, None] + nodes[:, 0], y[:, None] + nodes[:, 1], n_max)
         gx = jnp.einsum("lqj,q->lj", gx, w)
         gy = jnp.einsum("lqj,q->lj", gy, w)
     return jnp.concatenate([gx[:, 1:], gy[:, 1:]], axis=0) / pupil_radius_mm
@@ -130,6 +149,8 @@ def fit_slopes(
     n_max: int,
     weights: ArrayLike | None = None,
     lenslet_pitch_mm: float | None = None,
+    lenslet_aperture_mm: ArrayLike | None = None,
+    slope_sigma_mrad: ArrayLike | None = None,
     wavelength_nm: float = 550.0,
     max_condition_number: float = DEFAULT_MAX_CONDITION_NUMBER,
     id: str = "",
@@ -139,7 +160,8 @@ def fit_slopes(
 
     Raises ``ValueError`` naming the problem for NaN slopes, no lenslets, lenslets outside the pupil,
     a pupil far larger than the lenslets cover, more modes than measurements, or a design whose
-    condition number exceeds ``max_condition_number``.
+    condition number exceeds ``max_condition_number``. ``slope_sigma_mrad`` (``[N]`` for both axes or
+    ``[2N]``, x then y) is each slope's 1-σ noise, propagated into ``covariance_um2`` (module docstring).
     """
     as_np = lambda a: np.asarray(a, dtype=np.float64)  # noqa: E731
     x, y, sx, sy = map(as_np, (x_mm, y_mm, slope_x_mrad, slope_y_mrad))
@@ -148,8 +170,10 @@ def fit_slopes(
     _check_inputs(x, y, sx, sy, w, radius, n_max)
 
     dtype = jnp.result_type(float)
+    sigma = _slope_sigma(slope_sigma_mrad, x.shape[0])
     design = slope_design_matrix(jnp.asarray(x, dtype), jnp.asarray(y, dtype), pupil_radius_mm=radius,
-                                 n_max=n_max, lenslet_pitch_mm=lenslet_pitch_mm)
+                                 n_max=n_max, lenslet_pitch_mm=lenslet_pitch_mm,
+                                 lenslet_aperture_mm=lenslet_aperture_mm)
     slopes = jnp.asarray(np.concatenate([sx, sy]), dtype)
     if w is not None:
         root_w = jnp.asarray(np.sqrt(np.concatenate([w, w])), dtype)
@@ -174,6 +198,15 @@ def fit_slopes(
     gram = np.asarray(design_w, np.float64).T @ np.asarray(design_w, np.float64)
     se = np.sqrt(np.clip(np.diag(np.linalg.pinv(gram)) * sigma2, 0, None))
 
+    covariance, chi2 = None, None
+    if sigma is not None:
+        g_w = np.asarray(design_w, np.float64)
+        root = np.sqrt(np.concatenate([w, w])) if w is not None else np.ones(2 * x.shape[0])
+        pinv = np.linalg.pinv(g_w) * root[None, :]  # ĉ = pinv · s
+        covariance = np.zeros((coef.shape[0] + 1,) * 2)
+        covariance[1:, 1:] = (pinv * sigma**2) @ pinv.T
+        chi2 = float(np.sum((resid / np.maximum(sigma, np.finfo(float).tiny)) ** 2) / dof)
+
     zernike = jnp.concatenate([jnp.zeros(1, dtype), coef])
     return SlopeFit(
         eye=Eye(zernike, float(pupil_diameter_mm), float(wavelength_nm), id, eye, f"fitted to {x.shape[0]} lenslets"),
@@ -182,4 +215,21 @@ def fit_slopes(
         n_lenslets=int(x.shape[0]),
         standard_error_um=np.concatenate([[0.0], se]),
         converged=bool(ok),
+        covariance_um2=covariance,
+        reduced_chi2=chi2,
     )
+
+
+def _slope_sigma(slope_sigma_mrad, n: int) -> np.ndarray | None:
+    """The slopes' 1-σ noise as ``[2N]`` (x rows then y rows), checked."""
+    if slope_sigma_mrad is None:
+        return None
+    sigma = np.asarray(slope_sigma_mrad, np.float64).ravel()
+    if sigma.size == n:
+        sigma = np.concatenate([sigma, sigma])
+    if sigma.size != 2 * n:
+        raise ValueError(f"slope_sigma_mrad must hold {n} or {2 * n} values (one per lenslet, or x then y), "
+                         f"got {sigma.size}")
+    if not np.all(np.isfinite(sigma)) or np.any(sigma < 0):
+        raise ValueError("slope_sigma_mrad must be finite and non-negative")
+    return sigma
