@@ -274,7 +274,8 @@ def centroid_patches(patches, origin_rc, search_half_px, window_half_px, thresho
     ``max(threshold * peak, 3σ_background)``, re-centred on the estimate each iteration (start: the brightest 3×3 sum in the search window).
     ``method="cog"``: the plain centre of gravity of the whole search window (biased; for comparison).
     ``background`` / ``noise_sigma`` ([L]) default to each patch's median and MAD-based σ.
-    Returns (centroid_rc [L, 2], energy [L] in the search window, width_px [L] RMS radius, sigma_rc [L, 2]).
+    Returns (centroid_rc [L, 2], energy [L], width_px [L] RMS radius, sigma_rc [L, 2]); the energy is summed
+    over the final centroid window within the search window (``"windowed"``) or the search window (``"cog"``).
 
     ``sigma_rc`` is the centroid's 1-σ noise (px): the centre of gravity ``r̂ = Σ w_i r_i / Σ w_i`` over the
     pixels it uses moves by ``Σ (r_i − r̂) δ_i / Σ w_i`` for pixel noise ``δ_i``, so
@@ -332,7 +333,9 @@ def centroid_patches(patches, origin_rc, search_half_px, window_half_px, thresho
         peak = jnp.max(jnp.where(win, img, -jnp.inf))
         weights = jnp.where(win, jnp.maximum(img - jnp.maximum(threshold * peak, noise_floor), 0.0), 0.0)
         _, width = cog(weights)
-        return est, energy, width, noise(weights, est)
+        # the spot's energy in its own window (within the search area, which a window walking off toward a
+        # neighbour's spot leaves): a quarter of the search area's background noise
+        return est, jnp.sum(jnp.where(win & search, img, 0.0)), width, noise(weights, est)
 
     return jax.vmap(one)(patches, origin_rc, background, noise_sigma)
 
@@ -581,8 +584,8 @@ def slopes_from_spots(
     cannot say). Steps:
 
     1. ``dark_image`` is subtracted from the spot image and ``reference_dark_image`` (default: the same
-       dark frame) from the reference; then a smooth background (a rolling minimum over 1.5 pitches,
-       averaged over as much: a scatter halo, stray light) is removed from both.
+       dark frame) from the reference; then a smooth background (the median of boxes of 2 × 2 pitches,
+       interpolated: a scatter halo, stray light) is removed from both.
     2. The lenslet layout is read from the reference's spots (:func:`vrr_jax.lenslet_lattice.detect_layout`:
        square, hexagonal or irregular; missing or masked lenslets reported). ``lenslet_layout`` and
        ``lenslet_pitch_mm`` say what the array should be (None / ``"auto"``: read them); a frame that
@@ -721,12 +724,23 @@ def _check_measurement(spot_image, reference_image, dark_image, reference_dark_i
 
 
 def _without_background(image: np.ndarray, pitch_px: float) -> np.ndarray:
-    """``image`` less its smooth background: a rolling minimum over 1.5 pitches, averaged over as much
-    (spots are at most a pitch apart, so every window holds background; a scatter halo varies slowly)."""
-    from scipy.ndimage import minimum_filter, uniform_filter
+    """``image`` less its smooth background (a scatter halo, stray light, a dark-frame residue): the median of
+    each box of 2 × 2 pitches (spots cover a few percent of it, so the median is the background's, unbiased
+    for symmetric noise), interpolated linearly between box centres (as astronomy's mesh backgrounds)."""
+    from scipy.ndimage import map_coordinates
 
-    size = int(math.ceil(1.5 * pitch_px)) | 1
-    return image - uniform_filter(minimum_filter(image, size=size, mode="nearest"), size=size, mode="nearest")
+    box = max(8, int(round(2 * pitch_px)))
+    rows, cols = image.shape
+    nr, nc = max(1, round(rows / box)), max(1, round(cols / box))
+    r_edges = np.linspace(0, rows, nr + 1).round().astype(int)
+    c_edges = np.linspace(0, cols, nc + 1).round().astype(int)
+    mesh = np.array([[np.median(image[r_edges[i]:r_edges[i + 1], c_edges[j]:c_edges[j + 1]]) for j in range(nc)]
+                     for i in range(nr)])
+    # pixel centre → fractional box index (box centres at integer indices)
+    r_idx = (np.arange(rows) + 0.5) / rows * nr - 0.5
+    c_idx = (np.arange(cols) + 0.5) / cols * nc - 0.5
+    rr, cc = np.meshgrid(r_idx, c_idx, indexing="ij")
+    return image - map_coordinates(mesh, [rr, cc], order=1, mode="nearest")
 
 
 def _read_layout(ref, pixel_mm, lenslet_pitch_mm, lenslet_layout, threshold, method):
