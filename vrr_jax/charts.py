@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["contact_sheet", "psf_chart", "fit_chart", "residual_chart", "save_figure", "new_figure"]
+__all__ = ["contact_sheet", "psf_chart", "fit_chart", "residual_chart", "save_figure", "new_figure",
+           "shack_hartmann_chart"]
 
 
 def new_figure(nrows: int = 1, ncols: int = 1, **subplots):
@@ -154,4 +155,75 @@ def quality_chart(path: str | Path, quality) -> Path:
     right.set_ylim(0, 1.02)
     fig.suptitle(f"image quality at {quality.defocus_D:+g} D ({quality.psf_method} PSFs); {quality.acuity_text()}",
                  fontsize=9)
+    return save_figure(fig, path)
+
+
+def shack_hartmann_chart(path: str | Path, spot_image, measurement, wavefront_um, *, pixel_size_um: float,
+                         focal_length_mm: float, arrow_gain: float | None = None, title: str = "") -> Path:
+    """A Shack–Hartmann measurement at a glance: the spot frame (square-root stretch) with each used spot's
+    motion from its reference as an arrow (× ``arrow_gain``, default: the longest drawn 0.6 pitch), the
+    lenslet map (each used cell drawn and coloured by the slope it measured; excluded lenslets red,
+    lattice sites without a spot black ×, the normalisation pupil dashed) and the fitted wavefront over
+    the normalisation pupil (``wavefront_um``: :func:`vrr_jax.metrics.wavefront_map_um`; NaN outside).
+
+    ``measurement``: a :class:`vrr_jax.shack_hartmann.SlopeMeasurement` (pupil frame: +x right, +y up, mm
+    from its ``pupil_centre_mm``; the frame's rows grow toward −y)."""
+    from matplotlib.patches import Circle, Polygon
+
+    m = measurement
+    img = np.asarray(spot_image, np.float64)
+    rows, cols = img.shape
+    pix_mm = pixel_size_um / 1000.0
+    cx, cy = m.pupil_centre_mm
+    col = (np.asarray(m.x_mm) + cx) / pix_mm + 0.5 * (cols - 1)
+    row = 0.5 * (rows - 1) - (np.asarray(m.y_mm) + cy) / pix_mm
+    d_col = np.asarray(m.slope_x_mrad) * focal_length_mm / pixel_size_um  # spot motion, px
+    d_row = -np.asarray(m.slope_y_mrad) * focal_length_mm / pixel_size_um
+    longest = float(np.max(np.hypot(d_col, d_row))) or 1.0
+    gain = arrow_gain or 0.6 * m.lenslet_pitch_mm / pix_mm / longest
+
+    fig, (a, b, c) = new_figure(1, 3, figsize=(14.0, 4.4), constrained_layout=True)
+    a.imshow(np.sqrt(np.clip(img - np.median(img), 0.0, None)), cmap="gray", origin="upper")
+    a.quiver(col, row, gain * d_col, -gain * d_row, color="tab:orange", angles="xy", scale_units="xy", scale=1.0,
+             width=0.003)
+    a.set_title(f"spot frame; arrows: spot motion × {gain:.0f} (longest {longest:.2f} px)", fontsize=9)
+    a.set_xlabel("column (+x)")
+    a.set_ylabel("row (−y)")
+
+    cell = m.lenslet_aperture_mm
+    slope = np.hypot(m.slope_x_mrad, m.slope_y_mrad)
+    import matplotlib
+
+    cmap = matplotlib.colormaps["viridis"]
+    norm = matplotlib.colors.Normalize(vmin=0.0, vmax=float(slope.max()) or 1.0)
+    for x, y, s in zip(m.x_mm, m.y_mm, slope):
+        if cell is not None:
+            b.add_patch(Polygon(cell + [x, y], closed=True, facecolor=cmap(norm(s)), edgecolor="0.3", lw=0.4))
+        else:
+            b.add_patch(Circle((x, y), 0.4 * m.lenslet_pitch_mm, facecolor=cmap(norm(s)), edgecolor="0.3", lw=0.4))
+    for e in m.excluded:
+        b.plot(e.x_mm, e.y_mm, "s", color="tab:red", ms=5)
+    if m.layout is not None and len(m.layout.missing_mm):
+        missing = np.asarray(m.layout.missing_mm) - [cx, cy]
+        b.plot(missing[:, 0], missing[:, 1], "kx", ms=7)
+    r = 0.5 * m.pupil_diameter_mm
+    b.add_patch(Circle((0.0, 0.0), r, fill=False, ls="--", color="k", lw=0.8))
+    b.set_xlim(-1.05 * r, 1.05 * r)
+    b.set_ylim(-1.05 * r, 1.05 * r)
+    b.set_aspect("equal")
+    fig.colorbar(matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap), ax=b, label="|slope| (mrad)")
+    kind = m.layout.describe().replace(", ", "\n", 1) if m.layout is not None else ""
+    b.set_title(f"{m.n_lenslets} lenslets used, {len(m.excluded)} excluded; {kind}", fontsize=8)
+    b.set_xlabel("x (mm, +x right)")
+    b.set_ylabel("y (mm, +y up)")
+
+    w = np.asarray(wavefront_um, np.float64)
+    lim = float(np.nanmax(np.abs(w)))
+    im = c.imshow(w, cmap="RdBu_r", extent=(-r, r, -r, r), vmin=-lim, vmax=lim)
+    fig.colorbar(im, ax=c, label="wavefront (µm)")
+    c.set_title(f"fitted wavefront over the {m.pupil_diameter_mm:g} mm normalisation pupil", fontsize=9)
+    c.set_xlabel("x (mm, +x right)")
+    c.set_ylabel("y (mm, +y up)")
+    if title:
+        fig.suptitle(title, fontsize=9)
     return save_figure(fig, path)
