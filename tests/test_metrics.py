@@ -185,3 +185,24 @@ def test_visual_strehl_of_eyes():
         metrics.NeuralCSF((1.0, 2.0), (1.0, 1.0))
     with pytest.raises(ValueError, match="non-negative"):
         metrics.NeuralCSF((0.0, 2.0), (1.0, -1.0))
+
+
+def test_mtf_profile_against_the_analytic_and_the_ring_average():
+    """The MTF along one direction: the analytic diffraction-limited curve at any angle; for an astigmatic eye
+    (c(2,2) only) the x profile of +c is the y profile of −c; the mean over directions is pupil_metrics's
+    ring average."""
+    f = np.linspace(0.0, 90.0, 31)
+    flat = vrr.Eye(np.zeros(15), 3.0, LAM_NM)
+    for angle in (0.0, 37.0, 90.0):
+        np.testing.assert_allclose(metrics.mtf_profile(flat, f, angle),
+                                   metrics.diffraction_limited_mtf(f, 3.0, LAM_NM), atol=2e-3)
+    c = np.zeros(15)
+    c[osa_from_nm(2, 2)] = 0.15
+    plus, minus = vrr.Eye(c, 3.0, LAM_NM), vrr.Eye(-c, 3.0, LAM_NM)
+    np.testing.assert_allclose(metrics.mtf_profile(plus, f, 0.0), metrics.mtf_profile(minus, f, 90.0), atol=1e-6)
+    assert np.max(np.abs(metrics.mtf_profile(plus, f, 0.0) - metrics.mtf_profile(plus, f, 45.0))) > 0.05
+    ring = metrics.pupil_metrics(plus, at_cpd=(10.0, 20.0))
+    angles = np.linspace(0.0, 180.0, 181)[:-1]
+    for at, expected in zip(ring.at_cpd, ring.mtf_at):
+        profile_mean = np.mean([metrics.mtf_profile(plus, np.array([at]), a)[0] for a in angles[::6]])
+        assert profile_mean == pytest.approx(expected, abs=0.01)

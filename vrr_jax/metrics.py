@@ -73,7 +73,7 @@ from .units import ARCMIN_IN_MRAD
 __all__ = ["strehl_ratio", "otf", "radial_mtf", "pupil_metrics", "PupilMetrics", "encircled_energy", "diffraction_limited_mtf",
            "airy_encircled_energy", "cutoff_cpd", "wavefront_map_um", "wavefront_peak_to_valley_um", "CAMPBELL_GREEN_LOG10_POLY",
            "NeuralCSF", "VisualStrehl",
-           "visual_strehl", "ImageQuality", "image_quality", "metric_refraction"]
+           "visual_strehl", "ImageQuality", "image_quality", "metric_refraction", "mtf_profile"]
 
 _DEG_PER_ARCMIN = 1.0 / 60.0
 
@@ -434,9 +434,7 @@ def pupil_metrics(eye: Eye, defocus_D: float = 0.0, neural_csf: NeuralCSF | None
     csf = NeuralCSF.or_default(neural_csf)
     d = eye.pupil_diameter_mm
     g = float(max_ray_angle_mrad(eye, np.array([defocus_D])))  # max |∇W| (µm/mm)
-    wanted = int(math.ceil(d * g / (eye.wavelength_nm * 1e-3) / METRIC_WAVES_PER_SAMPLE))
-    n = int(np.clip(wanted, METRIC_MIN_PUPIL_SAMPLES, METRIC_MAX_PUPIL_SAMPLES))
-    n += n % 2
+    n = _metric_pupil_samples(eye, defocus_D)
     amplitude, phase = _pupil_field(eye, defocus_D, n)
     m = 2 * n
     cutoff = cutoff_cpd(d, eye.wavelength_nm)
@@ -481,6 +479,39 @@ def pupil_metrics(eye: Eye, defocus_D: float = 0.0, neural_csf: NeuralCSF | None
     return PupilMetrics(strehl=float(strehl), mtf_cpd=np.arange(n_bins) * step, mtf=radial(o), mtf_dl=radial(o_dl),
                         at_cpd=at, mtf_at=tuple(mtf_at), visual=visual, pupil_samples=n, frequency_step_cpd=float(step), cutoff_cpd=float(cutoff),
                         waves_per_sample=float(d * g / (eye.wavelength_nm * 1e-3) / n))
+
+
+def _metric_pupil_samples(eye: Eye, defocus_D: float) -> int:
+    """Pupil samples across for at most λ/8 of wavefront between samples, within the metric's bounds (even)."""
+    g = float(max_ray_angle_mrad(eye, np.array([defocus_D])))  # max |∇W| (µm/mm)
+    wanted = int(math.ceil(eye.pupil_diameter_mm * g / (eye.wavelength_nm * 1e-3) / METRIC_WAVES_PER_SAMPLE))
+    n = int(np.clip(wanted, METRIC_MIN_PUPIL_SAMPLES, METRIC_MAX_PUPIL_SAMPLES))
+    return n + n % 2
+
+
+def mtf_profile(eye: Eye, f_cpd: ArrayLike, angle_deg: float, defocus_D: float = 0.0) -> np.ndarray:
+    """The MTF along one direction of the frequency plane: ``|OTF(f cos a, f sin a)|`` at ``f_cpd``
+    (cycles/degree) for a grating whose bars vary along ``angle_deg`` from +x (0: along x, the sagittal
+    MTF of an on-axis point in a lens designer's terms; 90: along y, the tangential one). The OTF is the
+    pupil's autocorrelation on :func:`pupil_metrics`'s grid, interpolated (cubic) between bins; 0 beyond
+    the cutoff."""
+    import scipy.fft as sfft
+    from scipy.ndimage import map_coordinates
+
+    n = _metric_pupil_samples(eye, defocus_D)
+    amplitude, phase = _pupil_field(eye, defocus_D, n)
+    m = 2 * n
+    field = (amplitude * np.exp(1j * phase)).astype(np.complex64)
+    intensity = np.abs(sfft.fft2(field, s=(m, m), workers=-1)) ** 2
+    o = sfft.fft2(intensity, workers=-1)
+    mag = np.fft.fftshift(np.abs(o / o[0, 0].real))  # rows ky, columns kx, both from −n to n − 1
+    step = cutoff_cpd(eye.pupil_diameter_mm, eye.wavelength_nm) / n
+    f = np.asarray(f_cpd, np.float64)
+    a = math.radians(angle_deg)
+    # rows of the pupil grid run toward −y, so the OTF's row index runs toward −f_y
+    rows, cols = n - f * math.sin(a) / step, n + f * math.cos(a) / step
+    out = map_coordinates(mag, [rows, cols], order=3, mode="nearest")
+    return np.where(f <= n * step, np.clip(out, 0.0, None), 0.0)
 
 
 def _quality_psf(eye: Eye, defocus_D: float, pixel: float, size: int, key) -> tuple[np.ndarray, str]:
