@@ -230,11 +230,76 @@ RGBD = [
                   "assert info.auto.predicted_error['total'] <= 0.005"),
 ]
 
+REAL_FRAMES = [
+    new_markdown_cell("# Real Shack–Hartmann frames → an eye → what it sees → predicted acuity\n\n"
+                      "A lab's own frames: a flat-wavefront reference, a dark frame and a measurement, here the example "
+                      "frames of the open MSHWFS toolbox (127 hexagonal lenslets, 300 µm pitch, f = 18 mm, 7.4 µm "
+                      "pixels, 632.8 nm; GPL-3 data read from `../shared/data/shwfs-mshwfs`, never copied). Without "
+                      "them the notebook simulates a hexagonal frame and writes it to disk the same way. The lenslet "
+                      "layout is read from the reference, not assumed; the orientation is the frame's own (columns "
+                      "→ +x, rows → −y)."),
+    new_code_cell("SMALL = False  # the test suite sets True"),
+    new_code_cell("import math, pathlib, tempfile\n\nimport jax\nimport matplotlib.pyplot as plt\nimport numpy as np\n"
+                  "import scipy.io\nfrom IPython.display import Image, display\n\nimport vrr_jax as vrr\n"
+                  "from vrr_jax import io, metrics\nfrom vrr_jax.charts import shack_hartmann_chart\n"
+                  "from vrr_jax.scenes import eye_chart\n"
+                  "from vrr_jax.shack_hartmann import LensletArray, flat_reference, simulate_spots, slopes_from_spots\n\n"
+                  "work = pathlib.Path(tempfile.mkdtemp(prefix='vrr-notebook-'))  # this notebook's files: not beside it\n"
+                  "data = pathlib.Path(vrr.__file__).resolve().parents[2] / 'shared' / 'data' / 'shwfs-mshwfs'"),
+    new_markdown_cell("## The frames\nMATLAB `.mat` (v5), `.npy` and 8/16-bit PNG/TIFF read as the counts they hold "
+                      "(a sensor frame is linear: no sRGB decoding)."),
+    new_code_cell("if data.is_dir():\n"
+                  "    files = {k: data / f'{v}.mat' for k, v in (('spots', 'img'), ('reference', 'sh_flat'), ('dark', 'sh_flat_bg'))}\n"
+                  "    geometry = dict(pixel_size_um=7.4, lenslet_pitch_mm=0.3, focal_length_mm=18.0, pupil_diameter_mm=4.0,\n"
+                  "                    pupil_centre='reference', electrons_per_count=65535.0)\n"
+                  "    wavelength_nm = 632.8\n"
+                  "else:  # a simulated hexagonal frame, written as a lab's files would be\n"
+                  "    lenslets = LensletArray(pitch_mm=0.3, focal_length_mm=18.0, pixel_size_um=7.4, sensor_pixels=540, layout='hex')\n"
+                  "    eye = vrr.preset('lasik-post').with_pupil(3.6)\n"
+                  "    dark = np.full((540, 540), 20.0)\n"
+                  "    frames = {'spots': np.asarray(simulate_spots(eye, lenslets, key=jax.random.key(0), read_noise_e=3.0)) + dark,\n"
+                  "              'reference': np.asarray(flat_reference(lenslets)) + dark, 'dark': dark}\n"
+                  "    files = {k: work / f'{k}.mat' for k in frames}\n"
+                  "    for k, f in files.items():\n"
+                  "        scipy.io.savemat(f, {k: frames[k]})\n"
+                  "    geometry = dict(pixel_size_um=7.4, lenslet_pitch_mm=0.3, focal_length_mm=18.0, pupil_diameter_mm=3.6)\n"
+                  "    wavelength_nm = 550.0\n"
+                  "frames = {k: io.read_sensor_image(f) for k, f in files.items()}\n"
+                  "print({k: v.shape for k, v in frames.items()})"),
+    new_markdown_cell("## Slopes and the fit\nDark frame subtracted, layout read from the reference, every lenslet "
+                      "inside the normalisation pupil used; the centroid noise goes into the coefficients' covariance."),
+    new_code_cell("meas = slopes_from_spots(frames['spots'], frames['reference'], dark_image=frames['dark'], **geometry)\n"
+                  "print(meas.report())\n"
+                  "fit = meas.fit(n_max=5, wavelength_nm=wavelength_nm)\n"
+                  "eye = fit.eye\n"
+                  "print(f'{fit.n_lenslets} lenslets, residual {fit.residual_rms_mrad:.3f} mrad '\n"
+                  "      f'({fit.residual_rms_mrad * geometry[\"focal_length_mm\"]:.2f} µm of spot motion), '\n"
+                  "      f'condition number {fit.condition_number:.2f}, chi2/dof {fit.reduced_chi2:.3g} against the centroid noise')\n"
+                  "chart_path = shack_hartmann_chart(work / 'measurement.png', frames['spots'] - frames['dark'], meas,\n"
+                  "                                  metrics.wavefront_map_um(eye), pixel_size_um=geometry['pixel_size_um'],\n"
+                  "                                  focal_length_mm=geometry['focal_length_mm'])\n"
+                  "display(Image(filename=str(chart_path)))"),
+    new_markdown_cell("## The eye\nRefraction (second-order and paraxial) and image quality with its predicted acuity."),
+    new_code_cell("print('second-order:', eye.refraction())\n"
+                  "print('paraxial:    ', vrr.clinical.paraxial_refraction(eye.zernike_um, eye.pupil_diameter_mm))\n"
+                  "quality = metrics.image_quality(eye)\nprint(quality.summary())"),
+    new_markdown_cell("## What this eye sees\nAn eye chart row at 6 m, through the measured wavefront."),
+    new_code_cell("chart = eye_chart(pixel_arcmin=1.0, distance_m=6.0)\nimage, depth = chart.flatten()\n"
+                  "if SMALL:\n    image, depth = image[:64, :96], depth[:64, :96]\n"
+                  "seen = np.asarray(vrr.render(image, depth, eye, fov_deg=image.shape[1] / 60, focus_m=math.inf,\n"
+                  "                             key=jax.random.key(1), n_rays=50_000 if SMALL else 1_000_000, on_clip='ignore'))\n"
+                  "fig, axes = plt.subplots(1, 2, figsize=(11, 4))\n"
+                  "for ax, im, title in zip(axes, (np.asarray(image), seen), ('chart', quality.acuity_text())):\n"
+                  "    ax.imshow(io.linear_to_srgb(np.clip(im, 0, 1))); ax.set_title(title); ax.axis('off')"),
+    new_code_cell("assert meas.layout.kind == 'hex' and not meas.excluded and fit.condition_number < 10\n"
+                  "assert np.isfinite(seen).all()"),
+]
+
 
 def main():
     for name, cells in (("01_quickstart", QUICKSTART), ("02_lasik_before_after", LASIK),
                         ("03_fit_aberrations_from_a_photo", FIT), ("04_spots_to_fit_to_render", SPOTS),
-                        ("05_bring_your_own_rgbd", RGBD)):
+                        ("05_bring_your_own_rgbd", RGBD), ("06_real_shack_hartmann_frames", REAL_FRAMES)):
         nb = new_notebook(cells=cells, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3",
                                                                 "language": "python"}})
         path = HERE / f"{name}.ipynb"

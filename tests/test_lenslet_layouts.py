@@ -215,3 +215,42 @@ def test_real_hexagonal_frame():
     with pytest.raises(ValueError, match="do not lie on a square lattice"):
         slopes_from_spots(frames["img"], frames["sh_flat"], pixel_size_um=7.4, focal_length_mm=18.0,
                           pupil_diameter_mm=4.0, lenslet_layout="square")
+
+
+def test_command_line_and_config_take_lab_frames(tmp_path, capsys):
+    """`vrr fit-slopes --spots --reference --dark` on hexagonal .mat frames (FILE.mat:VARIABLE); a pitch the
+    reference contradicts is a one-line error (exit 2) with nothing written; the config's eye.aberrometer
+    section measures the run's eye the same way and names its bad keys."""
+    import scipy.io
+
+    from vrr_jax.cli import main
+    from vrr_jax.config import ConfigError, load_config
+    from vrr_jax.runner import run_config
+
+    lenslets = LensletArray(layout="hex", sensor_pixels=400)  # 4 mm of sensor
+    truth = vrr.preset("lasik-post").with_pupil(3.6)
+    dark = np.full((400, 400), 20.0)
+    spots = np.asarray(simulate_spots(truth, lenslets, key=jax.random.key(6), read_noise_e=3.0)) + dark
+    scipy.io.savemat(tmp_path / "frames.mat", {"img": spots, "flat": np.asarray(flat_reference(lenslets)) + dark,
+                                               "bg": dark})
+    frames = [f"{tmp_path / 'frames.mat'}:{name}" for name in ("img", "flat", "bg")]
+    common = ["fit-slopes", "--spots", frames[0], "--reference", frames[1], "--dark", frames[2],
+              "--pixel-size-um", "10", "--focal-length-mm", "24", "--pupil-diameter-mm", "3.6", "--n-max", "4",
+              "--reference-frames", "inf"]
+    assert main(common + ["--lenslet-layout", "hex", "-o", str(tmp_path / "eye.json")]) == 0
+    err = capsys.readouterr().err
+    assert "hexagonal lenslet layout" in err and "chi2/dof" in err
+    assert rms_error_um(vrr.Eye.load(tmp_path / "eye.json"), truth) < 0.005
+    assert main(common + ["--lenslet-pitch-mm", "0.3", "-o", str(tmp_path / "bad.json")]) == 2
+    assert "lenslet_pitch_mm=0.3" in capsys.readouterr().err and not (tmp_path / "bad.json").exists()
+
+    section = {"spots": frames[0], "reference": frames[1], "dark": frames[2], "pixel_size_um": 10.0,
+               "focal_length_mm": 24.0, "pupil_diameter_mm": 3.6, "n_max": 4, "reference_frames": math.inf}
+    with pytest.raises(ConfigError, match="eye.aberrometer.pupil_centre"):
+        load_config({"eye": {"aberrometer": {**section, "pupil_centre": "middle"}}})
+    with pytest.raises(ConfigError, match="eye.aberrometer.focal_length_mm: expected given"):
+        load_config({"eye": {"aberrometer": {k: v for k, v in section.items() if k != "focal_length_mm"}}})
+    cfg = load_config({"name": "lab", "output_dir": str(tmp_path / "runs"), "eye": {"aberrometer": section},
+                       "scene": {"name": "eye-chart", "downsample": 8}, "optics": {"n_rays": 20000}})
+    root = run_config(cfg)
+    assert rms_error_um(vrr.Eye.load(root / "eye.json"), truth) < 0.005

@@ -574,7 +574,7 @@ def _parser() -> argparse.ArgumentParser:
                    "reference's spots) or X_MM,Y_MM from the image centre")
     f.add_argument("--electrons-per-count", type=_POSITIVE, help="photo-electrons per frame unit, for the "
                    "centroid noise (default: 1, a frame in electrons)")
-    f.add_argument("--reference-frames", type=_number(float, minimum=1, exclusive=False),
+    f.add_argument("--reference-frames", type=_number(float, minimum=1, exclusive=False, allow_inf=True),
                    help="frames averaged into the reference (inf: noise-free; default: 1)")
     f.add_argument("--focal-length-mm", type=_POSITIVE, help="lenslet focal length (with --spots)")
     f.add_argument("--pupil-diameter-mm", type=_POSITIVE, required=True, help="the measured pupil")

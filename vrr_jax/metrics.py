@@ -73,7 +73,8 @@ from .units import ARCMIN_IN_MRAD
 __all__ = ["strehl_ratio", "otf", "radial_mtf", "pupil_metrics", "PupilMetrics", "encircled_energy", "diffraction_limited_mtf",
            "airy_encircled_energy", "cutoff_cpd", "wavefront_map_um", "wavefront_peak_to_valley_um", "CAMPBELL_GREEN_LOG10_POLY",
            "NeuralCSF", "VisualStrehl",
-           "visual_strehl", "ImageQuality", "image_quality", "metric_refraction", "mtf_profile"]
+           "visual_strehl", "ImageQuality", "image_quality", "metric_refraction", "mtf_profile", "otf_profile",
+           "polychromatic_otf_profile"]
 
 _DEG_PER_ARCMIN = 1.0 / 60.0
 
@@ -489,29 +490,67 @@ def _metric_pupil_samples(eye: Eye, defocus_D: float) -> int:
     return n + n % 2
 
 
-def mtf_profile(eye: Eye, f_cpd: ArrayLike, angle_deg: float, defocus_D: float = 0.0) -> np.ndarray:
-    """The MTF along one direction of the frequency plane: ``|OTF(f cos a, f sin a)|`` at ``f_cpd``
+def otf_profile(eye: Eye, f_cpd: ArrayLike, angle_deg: float, defocus_D: float = 0.0) -> np.ndarray:
+    """The OTF (complex) along one direction of the frequency plane, ``OTF(f cos a, f sin a)`` at ``f_cpd``
     (cycles/degree) for a grating whose bars vary along ``angle_deg`` from +x (0: along x, the sagittal
-    MTF of an on-axis point in a lens designer's terms; 90: along y, the tangential one). The OTF is the
-    pupil's autocorrelation on :func:`pupil_metrics`'s grid, interpolated (cubic) between bins; 0 beyond
-    the cutoff."""
+    direction of an on-axis point in a lens designer's terms; 90: along y, the tangential one); 0 beyond
+    the cutoff. The PSF is :func:`pupil_metrics`'s (``|FFT P|²`` at λ/2D on twice the pupil grid, its
+    reference point at the origin, so the OTFs of one eye at several wavelengths or defocus values add as
+    their PSFs do), and the OTF is its Fourier sum evaluated at each frequency directly,
+    ``Σ_x PSF(x) e^{−2πi f·x}``: exact at the FFT's bins and the trigonometric interpolation between them."""
     import scipy.fft as sfft
-    from scipy.ndimage import map_coordinates
 
     n = _metric_pupil_samples(eye, defocus_D)
     amplitude, phase = _pupil_field(eye, defocus_D, n)
     m = 2 * n
     field = (amplitude * np.exp(1j * phase)).astype(np.complex64)
-    intensity = np.abs(sfft.fft2(field, s=(m, m), workers=-1)) ** 2
-    o = sfft.fft2(intensity, workers=-1)
-    mag = np.fft.fftshift(np.abs(o / o[0, 0].real))  # rows ky, columns kx, both from −n to n − 1
-    step = cutoff_cpd(eye.pupil_diameter_mm, eye.wavelength_nm) / n
-    f = np.asarray(f_cpd, np.float64)
+    psf = (np.abs(sfft.fft2(field, s=(m, m), workers=-1)) ** 2).astype(np.float64)
+    psf /= psf.sum()
+    step = cutoff_cpd(eye.pupil_diameter_mm, eye.wavelength_nm) / n  # c/deg per OTF bin
+    f = np.asarray(f_cpd, np.float64).ravel()
     a = math.radians(angle_deg)
-    # rows of the pupil grid run toward −y, so the OTF's row index runs toward −f_y
-    rows, cols = n - f * math.sin(a) / step, n + f * math.cos(a) / step
-    out = map_coordinates(mag, [rows, cols], order=3, mode="nearest")
-    return np.where(f <= n * step, np.clip(out, 0.0, None), 0.0)
+    k = np.fft.fftfreq(m, d=1.0 / m)  # PSF sample index, centred on the origin
+    # rows of the pupil grid run toward −y, so the OTF's row frequency is −f_y
+    e_row = np.exp(-2j * np.pi * np.outer(-f * math.sin(a) / step, k) / m)
+    e_col = np.exp(-2j * np.pi * np.outer(f * math.cos(a) / step, k) / m)
+    out = np.einsum("fr,rc,fc->f", e_row, psf, e_col, optimize=True)
+    return np.where(f <= n * step, out, 0.0).reshape(np.shape(f_cpd))
+
+
+def polychromatic_otf_profile(eye: Eye, f_cpd: ArrayLike, angle_deg: float, wavelengths_nm: ArrayLike,
+                              weights: ArrayLike, *, focus_nm: float | None = None,
+                              defocus_D: float = 0.0) -> np.ndarray:
+    """The OTF along one direction (:func:`otf_profile`) of light of several wavelengths, weighted:
+    ``Σ_λ w_λ OTF_λ(f) / Σ_λ w_λ`` — the OTF of the PSF ``Σ w_λ PSF_λ / Σ w_λ`` (each PSF of unit volume).
+
+    ``weights`` (one per wavelength, ≥ 0): the light's spectrum times the detector's sensitivity (for a
+    cone class and an equal-energy light: the cone fundamental in energy units). Each wavelength sees the
+    eye's wavefront (taken as achromatic) plus its longitudinal chromatic defocus relative to ``focus_nm``
+    (default: the eye's measurement wavelength, the one in focus), Thibos et al.'s chromatic eye
+    (:func:`vrr_jax.pupil.chromatic_defocus_D`), and diffraction at its own wavelength."""
+    from .pupil import chromatic_defocus_D
+
+    lam = np.asarray(wavelengths_nm, np.float64).ravel()
+    w = np.asarray(weights, np.float64).ravel()
+    if lam.size == 0 or w.shape != lam.shape:
+        raise ValueError(f"need one weight per wavelength, got {w.size} weights for {lam.size} wavelengths")
+    if not (np.all(np.isfinite(w)) and np.all(w >= 0) and w.sum() > 0):
+        raise ValueError("weights must be finite, non-negative and not all zero")
+    if not np.all((lam > 0) & np.isfinite(lam)):
+        raise ValueError("wavelengths_nm must be positive")
+    focus = eye.wavelength_nm if focus_nm is None else float(focus_nm)
+    total = np.zeros(np.shape(f_cpd), np.complex128)
+    for wavelength, weight in zip(lam, w):
+        if weight > 0:
+            at = dataclasses.replace(eye, wavelength_nm=float(wavelength))
+            total = total + weight * otf_profile(at, f_cpd, angle_deg,
+                                                 defocus_D + float(chromatic_defocus_D(wavelength, focus)))
+    return total / w.sum()
+
+
+def mtf_profile(eye: Eye, f_cpd: ArrayLike, angle_deg: float, defocus_D: float = 0.0) -> np.ndarray:
+    """The MTF along one direction: ``|OTF|`` of :func:`otf_profile`."""
+    return np.abs(otf_profile(eye, f_cpd, angle_deg, defocus_D))
 
 
 def _quality_psf(eye: Eye, defocus_D: float, pixel: float, size: int, key) -> tuple[np.ndarray, str]:
