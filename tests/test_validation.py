@@ -12,6 +12,7 @@ import pytest
 import vrr_jax as vrr
 from vrr_jax.clinical import paraxial_refraction
 from vrr_jax.metrics import cutoff_cpd, mtf_profile, polychromatic_otf_profile
+from vrr_jax.psf import psf_stack
 from vrr_jax.zernike import osa_from_noll, slopes_mrad
 
 OPTICSTUDIO = Path(__file__).parent / "data" / "opticstudio_navarro"
@@ -59,17 +60,57 @@ def test_opticstudio_refraction_over_the_exit_pupil():
     assert abs(second_order.M - reference[(0.0, 0.0)][0]) > 0.1
 
 
+def opticstudio_cutoff_per_mm(c: np.ndarray) -> float:
+    """OpticStudio's FFT cutoff 1/(λ · working F/#) for coefficients ``c`` (see the MTF test)."""
+    radius_mm, to_retina_mm = exit_pupil()
+    _, slope_y = slopes_mrad(c, np.array([0.0]), np.array([radius_mm]), radius_mm)
+    na = N_VITREOUS * radius_mm / math.hypot(to_retina_mm, radius_mm) + abs(float(slope_y[0])) * 1e-3
+    return 2 * na / (WAVELENGTH_NM * 1e-6)
+
+
+def test_opticstudio_fft_psf_on_axis():
+    """Our wave-optics PSF against OpticStudio's FFT PSF (its central 41 × 41 samples, 0.9348 µm apart), on the
+    retinal scale of the MTF test (µm ↔ arcmin through the two cutoffs), centred on the PSF's centre of
+    symmetry (the file's labels are half a sample off it), both scaled to a peak of 1. Our PSF is computed
+    4× finer and sampled at OpticStudio's points. Measured: max |ΔPSF| 0.061 of the peak, correlation 0.9961
+    on the crop (0.9990 over the file's full 256² grid). On axis the PSF is symmetric under x and y flips, so
+    the two tools' axis orientations do not enter."""
+    with open(OPTICSTUDIO / "fft_psf_0_0_opticstudio_centre41.csv") as fh:
+        rows = list(csv.reader(fh))
+    x_um = np.array(rows[0][1:], float)
+    y_um = np.array([r[0] for r in rows[1:]], float)
+    theirs = np.array([r[1:] for r in rows[1:]], float)
+    step_um = float(np.mean(np.diff(x_um)))
+    c = opticstudio_zernike_um("0_0")
+    radius_mm, _ = exit_pupil()
+    eye = vrr.Eye(c, 2 * radius_mm, WAVELENGTH_NM)
+    mm_per_deg = cutoff_cpd(2 * radius_mm, WAVELENGTH_NM) / opticstudio_cutoff_per_mm(c)
+    sub = 4
+    pixel_arcmin = step_um * 1e-3 / mm_per_deg * 60 / sub
+    size = 41 * sub + 9
+    ours = np.asarray(psf_stack(eye, [0.0], pixel_arcmin=pixel_arcmin, method="wave", size=size,
+                                on_clip="ignore").psfs[0], np.float64)
+    centre = size // 2
+    # the crop's centre of symmetry (its centroid) is the chief ray
+    cx = float(np.sum(theirs * x_um[None, :]) / theirs.sum())
+    cy = float(np.sum(theirs * y_um[:, None]) / theirs.sum())
+    cols = np.rint(centre + sub * (x_um - cx) / step_um).astype(int)
+    rows_ = np.rint(centre + sub * (y_um - cy) / step_um).astype(int)
+    sampled = ours[np.ix_(rows_, cols)]
+    a, b = sampled / sampled.max(), theirs / theirs.max()
+    assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.995  # 0.9961 measured
+    assert np.abs(a - b).max() < 0.07  # 0.061 measured
+
+
 def test_opticstudio_fft_mtf_on_axis():
     """Our MTF profiles (pupil autocorrelation of the 45 coefficients) against OpticStudio's FFT MTF, 0–100
     c/mm. Frequency scale: OpticStudio's cutoff is 1/(λ · working F/#), the working F/# from the real
     marginal ray in the y–z plane: n' sin θ' = n' r / √(R² + r²) (paraxial exit pupil r, its distance R to the
     retina) plus the wavefront's slope at the top of the pupil (µm/mm = mrad). Measured: 0.0132 tangential
     (at 15 c/mm, the first zero), 0.0104 sagittal: the bar, 0.01, is missed (docs/validation.md says why)."""
-    radius_mm, to_retina_mm = exit_pupil()
+    radius_mm, _ = exit_pupil()
     c = opticstudio_zernike_um("0_0")
-    _, slope_y = slopes_mrad(c, np.array([0.0]), np.array([radius_mm]), radius_mm)
-    na = N_VITREOUS * radius_mm / math.hypot(to_retina_mm, radius_mm) + abs(float(slope_y[0])) * 1e-3
-    cutoff_per_mm = 2 * na / (WAVELENGTH_NM * 1e-6)
+    cutoff_per_mm = opticstudio_cutoff_per_mm(c)
     assert cutoff_per_mm == pytest.approx(262.8, abs=0.1)  # the file's MTF vanishes at 261-263 c/mm
     with open(OPTICSTUDIO / "fft_mtf_0_0_opticstudio.csv") as fh:
         rows = [r for r in csv.DictReader(fh) if float(r["frequency_tangential"]) <= 100.0]
