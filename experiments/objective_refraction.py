@@ -18,6 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
+import jax
 import numpy as np
 
 import vrr_jax as vrr
@@ -45,6 +46,7 @@ def main() -> None:
                      "paraxial_M_D": paraxial_refraction(c, PUPIL_MM).M,
                      "metric_M_D": metric_refraction(eye).M})
         print(rows[-1])
+        jax.clear_caches()  # each eye's PSF grid is its own shape: without this, 200 compilations fill the memory
     write_csv(RESULTS / "objective_refraction.csv", rows)
     table = []
     for key, name in (("least_squares_M_D", "least squares (2nd order)"), ("paraxial_M_D", "paraxial curvature"),

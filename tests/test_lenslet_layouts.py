@@ -254,3 +254,33 @@ def test_command_line_and_config_take_lab_frames(tmp_path, capsys):
                        "scene": {"name": "eye-chart", "downsample": 8}, "optics": {"n_rays": 20000}})
     root = run_config(cfg)
     assert rms_error_um(vrr.Eye.load(root / "eye.json"), truth) < 0.005
+
+
+def test_irregular_layout_is_said_and_modelled_at_the_centres():
+    """Spots on no lattice (a random layout, as of a custom array): warned, fitted with the gradient at each
+    spot, and a tilt comes back."""
+    rng = np.random.default_rng(8)
+    n, pixel_mm = 400, 0.01
+    sites = []
+    while len(sites) < 30:  # random points at least 0.35 mm apart inside 3.2 mm
+        p = rng.uniform(-1.6, 1.6, 2)
+        if np.hypot(*p) < 1.6 and all(np.hypot(*(p - q)) > 0.35 for q in sites):
+            sites.append(p)
+    sites = np.array(sites)
+    yy, xx = np.mgrid[0:n, 0:n]
+
+    def frame(shift_px):
+        img = np.zeros((n, n))
+        for x, y in sites:
+            col, row = x / pixel_mm + 0.5 * (n - 1) + shift_px[0], 0.5 * (n - 1) - y / pixel_mm + shift_px[1]
+            img += 1000.0 * np.exp(-0.5 * ((xx - col) ** 2 + (yy - row) ** 2) / 2.5**2)
+        return img
+
+    # 0.24 px to the right: slope_x = 0.24 px × 10 µm / 24 mm = 0.1 mrad, a tilt c2 = 0.1 × R / 2 µm
+    with pytest.warns(UserWarning, match="irregular layout"):
+        m = slopes_from_spots(frame((0.24, 0.0)), frame((0.0, 0.0)), pixel_size_um=10.0, focal_length_mm=24.0,
+                              pupil_diameter_mm=3.6, reference_frames=math.inf)
+    assert m.layout.kind == "irregular" and m.lenslet_aperture_mm is None
+    np.testing.assert_allclose(m.slope_x_mrad, 0.1, atol=0.006)  # sampled Gaussian spots: a few % of pixel locking
+    fit = m.fit(2)
+    assert float(fit.eye.zernike_um[2]) == pytest.approx(0.1 * 1.8 / 2, abs=0.003)  # x tilt Z(1,1): slope 2 c / R

@@ -222,9 +222,12 @@ def _fit_lattice(pts: np.ndarray, kind: str, pitch: float, angle_deg: float) -> 
     centre = np.mean(pts - ij @ basis, axis=0)
     offsets = np.hypot(*(pts - centre - ij @ basis).T) / pitch_fit
     unique = len({tuple(r) for r in ij.astype(int)}) == len(ij)
+    if not unique or abs(pitch_fit / pitch - 1) > 0.2 or offsets.max() > IRREGULAR_TOLERANCE:
+        # not this lattice: no missing sites to look for (a degenerate fit would span a huge index range)
+        return LensletLayout(kind, pitch_fit, angle, pts.shape[0], None, np.zeros((0, 2)),
+                             float(offsets.max()) if unique else math.inf)
     missing = _missing_sites(pts, kind, pitch_fit, angle, centre, ij)
-    return LensletLayout(kind, pitch_fit, angle, pts.shape[0], ij.astype(int) if unique else None, missing,
-                         float(offsets.max()) if unique else math.inf)
+    return LensletLayout(kind, pitch_fit, angle, pts.shape[0], ij.astype(int), missing, float(offsets.max()))
 
 
 def _missing_sites(pts, kind, pitch, angle, centre, ij) -> np.ndarray:

@@ -644,6 +644,10 @@ def slopes_from_spots(
         slope_sigma_x_mrad=noise[ok, 1], slope_sigma_y_mrad=noise[ok, 0],
         layout=layout, pupil_centre_mm=tuple(float(v) for v in centre_mm),
     )
+    if layout.kind == "irregular":
+        warn(f"the reference's {layout.n_spots} spots lie on no square or hexagonal lattice (one is "
+             f"{layout.max_offset_pitch:.2f} pitches off the best): an irregular layout, whose lenslet cells are "
+             f"unknown — the slopes are modelled at the spot centres, not averaged over cells")
     if measurement.normalised_beyond_lenslets:
         warn(f"the Zernike normalisation pupil ({pupil_diameter_mm:g} mm) is larger than the lenslets cover "
              f"({2 * measurement.covered_radius_mm:.3g} mm): the coefficients are normalised over a pupil the "
