@@ -168,7 +168,7 @@ def test_indiana_objective_refraction_orders_as_thibos_2004():
     """The Indiana eyes, measured through their correction (so a refraction matching the subjective one is ≈ 0):
     least squares (second order) is the most myopic, paraxial curvature near zero (Thibos et al. 2004), and the
     metric refraction (MTF area) lies between them (6 eyes here; all 200 in
-    experiments/objective_refraction.py: −0.258 / +0.028 D mean for least squares / paraxial)."""
+    experiments/objective_refraction.py: −0.258 / −0.138 / +0.028 D mean for least squares / metric / paraxial)."""
     import json
 
     eyes = np.asarray(json.loads(THIBOS_6MM.read_text())["eyes_OU"], np.float64)
