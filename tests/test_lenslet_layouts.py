@@ -108,15 +108,19 @@ def test_hexagonal_frame_recovery(hex_reference):
     assert rms_error_um(square.eye, truth) > rms_error_um(fit.eye, truth)
 
 
-def test_centroid_noise_predicts_the_coefficient_scatter(hex_reference):
-    """``covariance_um2`` from the centroid noise against the scatter of 10 noisy frames of one eye."""
-    truth = vrr.preset("keratoconus")
-    mean = np.asarray(simulate_spots(truth, HEX, photons_per_spot=2000.0))
+def test_centroid_noise_predicts_the_coefficient_scatter():
+    """``covariance_um2`` from the centroid noise against the scatter of 10 noisy frames of one eye (a 4 mm
+    hexagonal sensor, 3.6 mm pupil)."""
+    small = LensletArray(layout="hex", sensor_pixels=400)
+    reference = np.asarray(flat_reference(small))
+    truth = vrr.preset("keratoconus").with_pupil(3.6)
+    mean = np.asarray(simulate_spots(truth, small, photons_per_spot=2000.0))
     rng = np.random.default_rng(0)
     coefs, predicted = [], []
     for _ in range(10):
         img = rng.poisson(mean) + rng.normal(0.0, 3.0, mean.shape)
-        fit = slopes_from_spots(img, hex_reference, reference_frames=math.inf, **GEOMETRY).fit(4)
+        fit = slopes_from_spots(img, reference, reference_frames=math.inf, **{**GEOMETRY, "pupil_diameter_mm": 3.6}
+                                ).fit(4)
         coefs.append(np.asarray(fit.eye.zernike_um))
         predicted.append(np.diag(fit.covariance_um2))
     empirical = np.var(np.array(coefs), axis=0, ddof=1)[1:]

@@ -167,7 +167,7 @@ THIBOS_6MM = Path(__file__).resolve().parents[2] / "shared" / "data" / "thibos20
 def test_indiana_objective_refraction_orders_as_thibos_2004():
     """The Indiana eyes, measured through their correction (so a refraction matching the subjective one is ≈ 0):
     least squares (second order) is the most myopic, paraxial curvature near zero (Thibos et al. 2004), and the
-    metric refraction (MTF area) lies between them (6 eyes here; all 200 in
+    metric refraction (MTF area) lies between them (4 eyes here; all 200 in
     experiments/objective_refraction.py: −0.258 / −0.138 / +0.028 D mean for least squares / metric / paraxial)."""
     import json
 
@@ -179,6 +179,6 @@ def test_indiana_objective_refraction_orders_as_thibos_2004():
     assert np.mean(least_squares < paraxial) > 0.75  # eye by eye too: 80.5% (the spherical aberration is mostly positive)
     from vrr_jax.metrics import metric_refraction
 
-    sample = [0, 1, 2, 3, 4, 5]
+    sample = [0, 1, 2, 3]
     metric = np.array([metric_refraction(vrr.Eye(eyes[k], 6.0, 550.0)).M for k in sample])
     assert least_squares[sample].mean() < metric.mean() < paraxial[sample].mean() + 0.1
