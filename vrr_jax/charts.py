@@ -168,6 +168,7 @@ def shack_hartmann_chart(path: str | Path, spot_image, measurement, wavefront_um
 
     ``measurement``: a :class:`vrr_jax.shack_hartmann.SlopeMeasurement` (pupil frame: +x right, +y up, mm
     from its ``pupil_centre_mm``; the frame's rows grow toward −y)."""
+    import matplotlib
     from matplotlib.patches import Circle, Polygon
 
     m = measurement
@@ -192,8 +193,6 @@ def shack_hartmann_chart(path: str | Path, spot_image, measurement, wavefront_um
 
     cell = m.lenslet_aperture_mm
     slope = np.hypot(m.slope_x_mrad, m.slope_y_mrad)
-    import matplotlib
-
     cmap = matplotlib.colormaps["viridis"]
     norm = matplotlib.colors.Normalize(vmin=0.0, vmax=float(slope.max()) or 1.0)
     for x, y, s in zip(m.x_mm, m.y_mm, slope):

@@ -140,7 +140,7 @@ def _eye_plot(path: str, eye, quality, defocus_D: float) -> None:
 
 def _cmd_fit_slopes(args) -> int:
     from . import io
-    from .shack_hartmann import slopes_from_spots
+    from .shack_hartmann import FRAME_OPTIONS, slopes_from_frame_files
     from .slope_fit import fit_slopes
 
     _check_outputs({"-o": _check_output(args.output, (".json",))},
@@ -150,14 +150,10 @@ def _cmd_fit_slopes(args) -> int:
         missing = [n for n in ("reference", "pixel_size_um", "focal_length_mm") if getattr(args, n) is None]
         if missing:
             raise UsageError(f"--spots needs {', '.join('--' + m.replace('_', '-') for m in missing)}")
-        frames = {"spot_image": args.spots, "reference_image": args.reference, "dark_image": args.dark,
-                  "reference_dark_image": args.reference_dark}
-        frames = {k: io.read_sensor_image(v) for k, v in frames.items() if v is not None}  # all read before any work
-        options = {k: getattr(args, k) for k in ("lenslet_layout", "electrons_per_count", "reference_frames",
-                                                 "pupil_centre") if getattr(args, k) is not None}
-        meas = slopes_from_spots(
-            **frames, pixel_size_um=args.pixel_size_um, lenslet_pitch_mm=args.lenslet_pitch_mm,
-            focal_length_mm=args.focal_length_mm, pupil_diameter_mm=args.pupil_diameter_mm, **options)
+        meas = slopes_from_frame_files(
+            args.spots, args.reference, dark=args.dark, reference_dark=args.reference_dark,
+            pixel_size_um=args.pixel_size_um, focal_length_mm=args.focal_length_mm,
+            pupil_diameter_mm=args.pupil_diameter_mm, **{k: getattr(args, k) for k in FRAME_OPTIONS})
         print(meas.report(), file=sys.stderr)
         import warnings
 

@@ -408,6 +408,7 @@ def _existing_file(key: str, value, *, builtin_ok: bool = False) -> None:
 
 def _validate_aberrometer(e: EyeConfig) -> None:
     """eye.aberrometer: the frames exist, the geometry is given and positive, the options are valid."""
+    from .io import split_mat_variable
     from .lenslet_lattice import LAYOUTS
 
     a = e.aberrometer
@@ -417,9 +418,7 @@ def _validate_aberrometer(e: EyeConfig) -> None:
         _require(getattr(a, key) is not None, f"eye.aberrometer.{key}", "given", None)
     for key in ("spots", "reference", "dark", "reference_dark"):
         value = getattr(a, key)
-        if value is not None and ".mat:" in value.lower():
-            value = value[:value.lower().rindex(".mat:") + 4]
-        _existing_file(f"eye.aberrometer.{key}", value)
+        _existing_file(f"eye.aberrometer.{key}", None if value is None else split_mat_variable(value)[0])
     for key in ("pixel_size_um", "focal_length_mm", "pupil_diameter_mm", "lenslet_pitch_mm", "electrons_per_count",
                 "wavelength_nm"):
         _positive(f"eye.aberrometer.{key}", getattr(a, key))

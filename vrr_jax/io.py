@@ -25,7 +25,7 @@ __all__ = ["read_array", "read_slopes_csv", "write_slopes_csv", "read_sensor_ima
            "linear_to_srgb", "read_image", "read_depth", "read_rgbd", "check_depth", "write_png", "write_exr",
            "read_population_statistics", "check_covariance", "read_weights", "atomic_output", "write_text",
            "write_json", "image_shape", "MAX_IMAGE_PIXELS", "read_zernike_table", "write_zernike_table",
-           "check_linear_image"]
+           "check_linear_image", "split_mat_variable"]
 
 SLOPE_COLUMNS = ("x_mm", "y_mm", "slope_x_mrad", "slope_y_mrad")
 
@@ -293,11 +293,8 @@ def read_sensor_image(path: str | Path, variable: str | None = None) -> np.ndarr
     monochrome). ``.npy``; 8/16-bit PNG or TIFF (the stored integers, *not* sRGB-decoded: a sensor frame is
     linear); MATLAB ``.mat`` (v5–v7.2) — the one 2-D numeric variable it holds, or ``variable`` (also written
     ``FILE.mat:NAME``)."""
-    text = str(path)
-    if variable is None and ".mat:" in text.lower():
-        cut = text.lower().rindex(".mat:") + 4
-        text, variable = text[:cut], text[cut + 1:]
-    path = Path(text)
+    path, named = split_mat_variable(path)
+    variable = variable if variable is not None else named
     if path.suffix.lower() == ".mat":
         img = _mat_array(path, variable)
     else:
@@ -313,6 +310,15 @@ def read_sensor_image(path: str | Path, variable: str | None = None) -> np.ndarr
     if img.ndim != 2:
         raise ValueError(f"{path}: expected a single-channel sensor image, got shape {img.shape}")
     return img
+
+
+def split_mat_variable(path: str | Path) -> tuple[Path, str | None]:
+    """``FILE.mat:NAME`` → ``(FILE.mat, NAME)``; any other path → ``(path, None)``."""
+    text = str(path)
+    if ".mat:" in text.lower():
+        cut = text.lower().rindex(".mat:") + 4
+        return Path(text[:cut]), text[cut + 1:]
+    return Path(text), None
 
 
 def _mat_array(path: Path, variable: str | None) -> np.ndarray:

@@ -40,7 +40,7 @@ import numpy as np
 
 __all__ = [
     "LAYOUTS", "IRREGULAR_TOLERANCE", "LensletLayout", "aperture_vertices", "polygon_quadrature",
-    "lattice_sites", "detect_layout",
+    "polygon_area", "inside_polygon", "median_spacing", "lattice_sites", "detect_layout",
 ]
 
 LAYOUTS = ("square", "hex")
@@ -146,6 +146,29 @@ class LensletLayout:
         return text
 
 
+def median_spacing(points) -> float:
+    """The median distance from each point ``[N, 2]`` to its nearest neighbour (the pitch of a lattice)."""
+    pts = np.asarray(points, dtype=np.float64)
+    d = np.hypot(*(pts[None, :, :] - pts[:, None, :]).transpose(2, 0, 1))
+    np.fill_diagonal(d, np.inf)
+    return float(np.median(d.min(axis=1)))
+
+
+def polygon_area(vertices) -> float:
+    """The area of a polygon ``[V, 2]`` (the shoelace formula)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    return 0.5 * abs(float(np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1])))
+
+
+def inside_polygon(x, y, vertices) -> np.ndarray:
+    """Whether points (broadcast ``x``, ``y``) lie inside the convex counter-clockwise polygon ``vertices``."""
+    v = np.asarray(vertices, dtype=np.float64)
+    inside = np.ones(np.broadcast_shapes(np.shape(x), np.shape(y)), dtype=bool)
+    for a, b in zip(v, np.roll(v, -1, axis=0)):
+        inside &= (b[0] - a[0]) * (y - a[1]) - (b[1] - a[1]) * (x - a[0]) >= 0
+    return inside
+
+
 def _neighbour_vectors(points: np.ndarray, pitch: float) -> tuple[np.ndarray, np.ndarray]:
     """All vectors between spots closer than 1.25 pitches, and each spot's neighbour count."""
     d = points[None, :, :] - points[:, None, :]
@@ -173,9 +196,7 @@ def detect_layout(points_mm, *, layout: str = "auto", pitch_mm: float | None = N
         raise ValueError(f"lenslet layout must be 'auto' or one of {LAYOUTS}, got {layout!r}")
     if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 3:
         raise ValueError(f"need >= 3 reference spots to read a lenslet layout, got {pts.shape[0]}")
-    d = np.hypot(*(pts[None, :, :] - pts[:, None, :]).transpose(2, 0, 1))
-    np.fill_diagonal(d, np.inf)
-    spacing = float(np.median(d.min(axis=1)))
+    spacing = median_spacing(pts)
     if pitch_mm is not None and abs(spacing / pitch_mm - 1) > PITCH_TOLERANCE:
         raise ValueError(
             f"the reference's spots are {spacing * 1000:.1f} µm apart but lenslet_pitch_mm={pitch_mm:g} was given "

@@ -434,14 +434,11 @@ def pupil_metrics(eye: Eye, defocus_D: float = 0.0, neural_csf: NeuralCSF | None
 
     csf = NeuralCSF.or_default(neural_csf)
     d = eye.pupil_diameter_mm
-    g = float(max_ray_angle_mrad(eye, np.array([defocus_D])))  # max |∇W| (µm/mm)
-    n = _metric_pupil_samples(eye, defocus_D)
-    amplitude, phase = _pupil_field(eye, defocus_D, n)
+    p = _pupil_psf(eye, defocus_D)
+    n, amplitude, field, psf = p.samples, p.amplitude, p.field, p.psf
     m = 2 * n
     cutoff = cutoff_cpd(d, eye.wavelength_nm)
     step = cutoff / n  # the OTF's frequency bin (dx / λ cycles per radian, in c/deg)
-    field = (amplitude * np.exp(1j * phase)).astype(np.complex64)
-    psf = np.abs(sfft.fft2(field, s=(m, m), workers=-1)) ** 2  # the PSF at λ/2D, peak (Σ A)² when unaberrated
     peak_dl = float(amplitude.sum()) ** 2
     strehl = _refined_peak(field.astype(np.complex128), psf, m) / peak_dl
     def half_plane_otf(intensity):  # the OTF's half plane (the PSF is real: o(−f) = o(f)*), 1 at f = 0
@@ -479,15 +476,35 @@ def pupil_metrics(eye: Eye, defocus_D: float = 0.0, neural_csf: NeuralCSF | None
         mtf_at.append(float(np.mean(map_coordinates(mag, [r * np.sin(t) + n, r * np.cos(t)], order=3, mode="nearest"))))
     return PupilMetrics(strehl=float(strehl), mtf_cpd=np.arange(n_bins) * step, mtf=radial(o), mtf_dl=radial(o_dl),
                         at_cpd=at, mtf_at=tuple(mtf_at), visual=visual, pupil_samples=n, frequency_step_cpd=float(step), cutoff_cpd=float(cutoff),
-                        waves_per_sample=float(d * g / (eye.wavelength_nm * 1e-3) / n))
+                        waves_per_sample=p.waves_per_sample)
 
 
-def _metric_pupil_samples(eye: Eye, defocus_D: float) -> int:
-    """Pupil samples across for at most λ/8 of wavefront between samples, within the metric's bounds (even)."""
+@dataclasses.dataclass(frozen=True)
+class _PupilPSF:
+    """An eye's pupil function on the metrics' grid and its PSF (:func:`_pupil_psf`)."""
+
+    samples: int  # pupil samples across
+    amplitude: np.ndarray  # [n, n], 1 inside the disk
+    field: np.ndarray  # [n, n] complex64, A exp(2πi W/λ)
+    psf: np.ndarray  # [2n, 2n] |FFT P|² at λ/2D, peak (Σ A)² when unaberrated, its reference point at index 0
+    waves_per_sample: float  # the steepest wavefront step between pupil samples (waves)
+
+
+def _pupil_psf(eye: Eye, defocus_D: float) -> _PupilPSF:
+    """The pupil function on a grid with at most λ/8 of wavefront between samples (within the metrics'
+    bounds, an even count) and its PSF zero-padded to twice its size — what :func:`pupil_metrics` and
+    :func:`otf_profile` both start from."""
+    import scipy.fft as sfft
+
     g = float(max_ray_angle_mrad(eye, np.array([defocus_D])))  # max |∇W| (µm/mm)
-    wanted = int(math.ceil(eye.pupil_diameter_mm * g / (eye.wavelength_nm * 1e-3) / METRIC_WAVES_PER_SAMPLE))
-    n = int(np.clip(wanted, METRIC_MIN_PUPIL_SAMPLES, METRIC_MAX_PUPIL_SAMPLES))
-    return n + n % 2
+    waves_across = eye.pupil_diameter_mm * g / (eye.wavelength_nm * 1e-3)
+    n = int(np.clip(int(math.ceil(waves_across / METRIC_WAVES_PER_SAMPLE)), METRIC_MIN_PUPIL_SAMPLES,
+                    METRIC_MAX_PUPIL_SAMPLES))
+    n += n % 2
+    amplitude, phase = _pupil_field(eye, defocus_D, n)
+    field = (amplitude * np.exp(1j * phase)).astype(np.complex64)
+    psf = np.abs(sfft.fft2(field, s=(2 * n, 2 * n), workers=-1)) ** 2
+    return _PupilPSF(n, amplitude, field, psf, float(waves_across / n))
 
 
 def otf_profile(eye: Eye, f_cpd: ArrayLike, angle_deg: float, defocus_D: float = 0.0) -> np.ndarray:
@@ -498,14 +515,9 @@ def otf_profile(eye: Eye, f_cpd: ArrayLike, angle_deg: float, defocus_D: float =
     reference point at the origin, so the OTFs of one eye at several wavelengths or defocus values add as
     their PSFs do), and the OTF is its Fourier sum evaluated at each frequency directly,
     ``Σ_x PSF(x) e^{−2πi f·x}``: exact at the FFT's bins and the trigonometric interpolation between them."""
-    import scipy.fft as sfft
-
-    n = _metric_pupil_samples(eye, defocus_D)
-    amplitude, phase = _pupil_field(eye, defocus_D, n)
-    m = 2 * n
-    field = (amplitude * np.exp(1j * phase)).astype(np.complex64)
-    psf = (np.abs(sfft.fft2(field, s=(m, m), workers=-1)) ** 2).astype(np.float64)
-    psf /= psf.sum()
+    p = _pupil_psf(eye, defocus_D)
+    n, m = p.samples, 2 * p.samples
+    psf = p.psf.astype(np.float64) / p.psf.sum()
     step = cutoff_cpd(eye.pupil_diameter_mm, eye.wavelength_nm) / n  # c/deg per OTF bin
     f = np.asarray(f_cpd, np.float64).ravel()
     a = math.radians(angle_deg)

@@ -113,19 +113,13 @@ def _resolve_eyes(cfg: EyeConfig, seed: int):
 
 def _measured_eye(a):
     """The eye fitted from eye.aberrometer's Shack–Hartmann frames; an untrustworthy fit is an error."""
-    from . import io
-    from .shack_hartmann import slopes_from_spots
+    from .shack_hartmann import FRAME_OPTIONS, slopes_from_frame_files
 
-    frames = {"spot_image": a.spots, "reference_image": a.reference, "dark_image": a.dark,
-              "reference_dark_image": a.reference_dark}
     try:
-        frames = {k: io.read_sensor_image(v) for k, v in frames.items() if v is not None}
-        options = {k: getattr(a, k) for k in ("lenslet_pitch_mm", "lenslet_layout", "electrons_per_count",
-                                              "reference_frames") if getattr(a, k) is not None}
-        if a.pupil_centre is not None:
-            options["pupil_centre"] = a.pupil_centre if isinstance(a.pupil_centre, str) else tuple(a.pupil_centre)
-        meas = slopes_from_spots(**frames, pixel_size_um=a.pixel_size_um, focal_length_mm=a.focal_length_mm,
-                                 pupil_diameter_mm=a.pupil_diameter_mm, **options)
+        meas = slopes_from_frame_files(a.spots, a.reference, dark=a.dark, reference_dark=a.reference_dark,
+                                       pixel_size_um=a.pixel_size_um, focal_length_mm=a.focal_length_mm,
+                                       pupil_diameter_mm=a.pupil_diameter_mm,
+                                       **{k: getattr(a, k) for k in FRAME_OPTIONS})
         fit = meas.fit(a.n_max, wavelength_nm=a.wavelength_nm)
     except ValueError as err:
         raise ConfigError(f"eye.aberrometer: {err}") from None

@@ -44,9 +44,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
+from . import io
 from .messages import warn
 from .eye import Eye
-from .lenslet_lattice import LAYOUTS, LensletLayout, aperture_vertices, detect_layout, lattice_sites
+from .lenslet_lattice import (LAYOUTS, LensletLayout, aperture_vertices, detect_layout, inside_polygon,
+                              lattice_sites, median_spacing, polygon_area)
 from .slope_fit import SlopeFit, fit_slopes
 from .zernike import wavefront_um
 
@@ -55,6 +57,7 @@ __all__ = [
     "simulate_spots",
     "flat_reference",
     "slopes_from_spots",
+    "slopes_from_frame_files",
     "SlopeMeasurement",
     "Exclusion",
     "centroid_patches",
@@ -198,7 +201,7 @@ def simulate_spots(
     window_mm = window_px * pix_mm
     s = max(16, int(math.ceil(1.25 * window_mm * side / (lam_mm * f))))
     offs = (np.arange(s) + 0.5) / s * side - 0.5 * side
-    in_cell = _inside_polygon(offs[None, :], -offs[:, None], verts)  # [S(y), S(x)], rows toward -y
+    in_cell = inside_polygon(offs[None, :], -offs[:, None], verts)  # [S(y), S(x)], rows toward -y
     ux = cx[:, None] + offs[None, :]
     uy = cy[:, None] - offs[None, :]  # rows of the field go toward -y like image rows
     amp = ((ux[:, None, :] ** 2 + uy[:, :, None] ** 2 <= lit_r**2) & in_cell[None]).astype(np.float64)
@@ -222,8 +225,7 @@ def simulate_spots(
         pupil_radius_mm=float(eye.pupil_radius_mm), wavelength_mm=float(lam_mm), focal_length_mm=float(f),
     )
     irr = irr.reshape(cx.size, window_px, oversample, window_px, oversample).mean(axis=(2, 4))
-    cell_area = 0.5 * abs(float(np.sum(verts[:, 0] * np.roll(verts[:, 1], -1) - np.roll(verts[:, 0], -1) * verts[:, 1])))
-    electrons = irr * (photons_per_spot * pix_mm**2 / cell_area)
+    electrons = irr * (photons_per_spot * pix_mm**2 / polygon_area(verts))
 
     pad = window_px
     sensor = jnp.zeros((n + 2 * pad, n + 2 * pad), dtype)
@@ -241,14 +243,6 @@ def simulate_spots(
         sensor = jax.random.poisson(k_shot, sensor).astype(dtype)
         sensor = sensor + read_noise_e * jax.random.normal(k_read, sensor.shape, dtype)
     return sensor
-
-
-def _inside_polygon(x, y, verts: np.ndarray) -> np.ndarray:
-    """Whether points (broadcast ``x``, ``y``) lie inside the convex counter-clockwise polygon ``verts``."""
-    inside = np.ones(np.broadcast_shapes(np.shape(x), np.shape(y)), dtype=bool)
-    for a, b in zip(verts, np.roll(verts, -1, axis=0)):
-        inside &= (b[0] - a[0]) * (y - a[1]) - (b[1] - a[1]) * (x - a[0]) >= 0
-    return inside
 
 
 def flat_reference(lenslets: LensletArray = LensletArray()) -> Float[Array, "N N"]:
@@ -617,12 +611,11 @@ def slopes_from_spots(
                                     method=method, spot_sorting=spot_sorting, electrons_per_count=electrons_per_count,
                                     reference_frames=reference_frames)
     pixel_mm = pixel_size_um / 1000.0
-    layout, ref_rc_all = _read_layout(ref, pixel_mm, lenslet_pitch_mm, lenslet_layout, threshold, method)
+    layout, ref_rc_all, ref = _read_layout(ref, pixel_mm, lenslet_pitch_mm, lenslet_layout, threshold, method)
     pitch_mm = layout.pitch_mm
     geometry = _Lattice(pitch_px=pitch_mm / pixel_mm, pixel_mm=pixel_mm, shape=spots.shape, threshold=threshold,
                         method=method)
     spots = _without_background(spots, geometry.pitch_px)
-    ref = _without_background(ref, geometry.pitch_px)
     centre_mm = _pupil_centre_mm(pupil_centre, ref_rc_all, geometry)
     ref_rc, x_l, y_l, ref_width, ref_sigma = _reference_lenslets(ref, ref_rc_all, layout, geometry, centre_mm,
                                                                  pupil_diameter_mm, electrons_per_count)
@@ -654,6 +647,20 @@ def slopes_from_spots(
              f"frame did not measure (the fit's condition number says how well the modes are told apart; "
              f"eye.with_pupil({2 * measurement.covered_radius_mm:.3g}) is the measured part)")
     return measurement
+
+
+#: The options of :func:`slopes_from_spots` that the command line and the config pass by name (None: the default).
+FRAME_OPTIONS = ("lenslet_pitch_mm", "lenslet_layout", "electrons_per_count", "reference_frames", "pupil_centre")
+
+
+def slopes_from_frame_files(spots, reference, *, dark=None, reference_dark=None, **measurement) -> SlopeMeasurement:
+    """:func:`slopes_from_spots` on frames in files (:func:`vrr_jax.io.read_sensor_image`: ``.npy``, 8/16-bit
+    PNG/TIFF, ``FILE.mat[:NAME]``), every file read and checked before any work; keyword options given as
+    None take :func:`slopes_from_spots`'s defaults (how the command line and the config pass what was not set)."""
+    files = {"spot_image": spots, "reference_image": reference, "dark_image": dark,
+             "reference_dark_image": reference_dark}
+    frames = {k: io.read_sensor_image(v) for k, v in files.items() if v is not None}
+    return slopes_from_spots(**frames, **{k: v for k, v in measurement.items() if v is not None})
 
 
 def _pupil_centre_mm(pupil_centre, ref_rc, g) -> np.ndarray:
@@ -699,15 +706,17 @@ def _check_measurement(spot_image, reference_image, dark_image, reference_dark_i
     ref = _check_image("reference_image", reference_image)
     if spots.shape != ref.shape:
         raise ValueError(f"spot_image {spots.shape} and reference_image {ref.shape} differ in shape")
-    if reference_dark_image is None:
-        reference_dark_image = dark_image
+    darks = {}
     for name, dark in (("dark_image", dark_image), ("reference_dark_image", reference_dark_image)):
-        if dark is not None and _check_image(name, dark).shape != spots.shape:
-            raise ValueError(f"{name} {np.shape(dark)} and the spot image {spots.shape} differ in shape")
-    if dark_image is not None:
-        spots = spots - _check_image("dark_image", dark_image)
-    if reference_dark_image is not None:
-        ref = ref - _check_image("reference_dark_image", reference_dark_image)
+        if dark is not None:
+            darks[name] = _check_image(name, dark)
+            if darks[name].shape != spots.shape:
+                raise ValueError(f"{name} {darks[name].shape} and the spot image {spots.shape} differ in shape")
+    darks.setdefault("reference_dark_image", darks.get("dark_image"))
+    if darks.get("dark_image") is not None:
+        spots = spots - darks["dark_image"]
+    if darks["reference_dark_image"] is not None:
+        ref = ref - darks["reference_dark_image"]
     numbers = {"pixel_size_um": pixel_size_um, "focal_length_mm": focal_length_mm,
                "pupil_diameter_mm": pupil_diameter_mm, "electrons_per_count": electrons_per_count}
     if not reference_frames >= 1:
@@ -748,7 +757,8 @@ def _without_background(image: np.ndarray, pitch_px: float) -> np.ndarray:
 
 
 def _read_layout(ref, pixel_mm, lenslet_pitch_mm, lenslet_layout, threshold, method):
-    """Step 1 — every spot of the reference, centroided, and the layout they form (mm, pupil frame)."""
+    """Step 1 — every spot of the reference, centroided, and the layout they form (mm, pupil frame); returns
+    the layout, the spots (row, col) and the reference less its smooth background (what later steps read)."""
     from skimage.feature import peak_local_max
 
     rows, cols = ref.shape
@@ -759,15 +769,14 @@ def _read_layout(ref, pixel_mm, lenslet_pitch_mm, lenslet_layout, threshold, met
         raise ValueError(f"reference_image shows {peaks.shape[0]} spots; need a flat-wavefront lattice image")
     patch = int(2 * math.ceil(guess_px))
     ref_patches, ref_tl = _patches(ref, peaks.astype(np.float64), patch)
-    ref_c, *_ = _centroid(ref_patches, peaks - ref_tl, 0.5 * guess_px, max(3.0, 0.25 * guess_px),
-                                       threshold, method)
+    ref_c, *_ = _centroid(ref_patches, peaks - ref_tl, 0.5 * guess_px, max(3.0, 0.25 * guess_px), threshold, method)
     ref_rc = ref_c + ref_tl
     xy = np.stack([(ref_rc[:, 1] - 0.5 * (cols - 1)) * pixel_mm, (0.5 * (rows - 1) - ref_rc[:, 0]) * pixel_mm], 1)
     layout = detect_layout(xy, layout=lenslet_layout, pitch_mm=lenslet_pitch_mm)
     if layout.pitch_mm / pixel_mm < 6:
         raise ValueError(f"the reference's lenslets are only {layout.pitch_mm / pixel_mm:.1f} pixels apart; "
                          f"need >= 6 to centroid")
-    return layout, ref_rc
+    return layout, ref_rc, ref
 
 
 def _spacing_px(image: np.ndarray) -> float:
@@ -777,14 +786,12 @@ def _spacing_px(image: np.ndarray) -> float:
     peaks = peak_local_max(image, min_distance=3, threshold_rel=0.2, exclude_border=False).astype(np.float64)
     if peaks.shape[0] < 3:
         raise ValueError(f"reference_image shows {peaks.shape[0]} spots; need a flat-wavefront lattice image")
-    d = np.hypot(*(peaks[None, :, :] - peaks[:, None, :]).transpose(2, 0, 1))
-    np.fill_diagonal(d, np.inf)
-    return float(np.median(d.min(axis=1)))
+    return median_spacing(peaks)
 
 
 def _reference_lenslets(ref, ref_rc, layout, g: _Lattice, centre_mm, pupil_diameter_mm, electrons_per_count):
-    """Step 2 — the reference lenslets whose cell lies wholly inside the pupil, centroided again on the
-    background-free reference: spot positions [N, 2] (row, col), centres x, y (mm from the pupil centre),
+    """Step 2 — the reference lenslets whose cell lies wholly inside the pupil, centroided again (with the
+    lattice's own windows) on the background-free reference: spot positions [N, 2] (row, col), centres x, y (mm from the pupil centre),
     widths, centroid noise."""
     rows, cols = g.shape
     x_l = (ref_rc[:, 1] - 0.5 * (cols - 1)) * g.pixel_mm - centre_mm[0]
