@@ -118,7 +118,9 @@ class LensletLayout:
     ``kind``: ``"square"``, ``"hex"`` or ``"irregular"``; ``pitch_mm`` and ``angle_deg`` as in the module
     docstring (for ``"irregular"``: the median nearest-neighbour distance, angle 0); ``indices`` ``[N, 2]``
     lattice indices of the spots (None when irregular); ``missing_mm`` ``[M, 2]`` lattice sites inside the lit
-    area without a spot; ``max_offset_pitch`` the largest distance of a spot from its lattice site, in pitches.
+    area without a spot (in the frame of the points given: :func:`vrr_jax.shack_hartmann.slopes_from_spots`
+    passes mm from the image centre); ``max_offset_pitch`` the largest distance of a spot from its lattice
+    site, in pitches.
     """
 
     kind: str

@@ -390,7 +390,9 @@ class SlopeMeasurement:
         if self.layout is not None:
             lines.append(self.layout.describe())
             if len(self.layout.missing_mm):
-                lines += [f"  lattice site without a spot at ({x:+.2f}, {y:+.2f}) mm" for x, y in self.layout.missing_mm]
+                cx, cy = self.pupil_centre_mm  # the layout is read in the image's frame; report in the pupil's
+                lines += [f"  lattice site without a spot at ({x - cx:+.2f}, {y - cy:+.2f}) mm"
+                          for x, y in self.layout.missing_mm]
         lines.append(f"{self.n_lenslets} lenslets measured, {len(self.excluded)} excluded"
                      + (" (spots sorted: they had left their lenslets' areas)" if self.sorted_spots else ""))
         radius = 0.5 * self.pupil_diameter_mm
