@@ -31,8 +31,17 @@ DATA = HERE.parents[1] / "shared" / "data" / "camera-photos-v1"
 N_MAX = 4
 
 
+def inside(fit, truth: np.ndarray, level: float) -> float:
+    """Share of c_3 … c_{J-1} whose truth lies inside the fit's central ``level`` interval
+    (:meth:`ImageFit.interval`: Student-t or Gaussian, as the fit reports)."""
+    lo, hi = fit.interval(level).T
+    t = truth[3:fit.zernike_um.size]
+    return float(np.mean((t >= lo) & (t <= hi)))
+
+
 def score(fit, truth: np.ndarray) -> dict:
-    """Error of c_3 … c_14 against the truth, in µm and in units of the reported σ."""
+    """Error of c_3 … c_14 against the truth, in µm and in units of the reported σ; coverage of the
+    fit's own 68% / 95% intervals."""
     n = fit.zernike_um.size
     err = fit.zernike_um[3:] - truth[3:n]
     z = err / np.maximum(fit.standard_error_um, 1e-12)
@@ -43,8 +52,8 @@ def score(fit, truth: np.ndarray) -> dict:
            **{f"sigma_c{j}": float(v) for j, v in enumerate(fit.standard_error_um, start=3)},
            **{f"disc_c{j}": float(v) for j, v in enumerate(disc, start=3)}}
     return dict(rms_error_um=float(np.sqrt(np.mean(err**2))), worst_error_um=float(np.abs(err).max()),
-                max_abs_z=float(np.abs(z).max()), inside_68=float(np.mean(np.abs(z) <= 1.0)),
-                inside_95=float(np.mean(np.abs(z) <= 1.96)), within_3_sigma=bool(np.all(np.abs(z) <= 3)),
+                max_abs_z=float(np.abs(z).max()), inside_68=inside(fit, truth, 0.68), inside_95=inside(fit, truth, 0.95),
+                within_3_sigma=bool(np.all(np.abs(z) <= 3)),
                 misfit=bool(fit.misfit), ambiguous=bool(fit.ambiguous), reduced_chi2=float(fit.reduced_chi2),
                 best_alternative_rms_um=float(min((np.sqrt(np.mean(a**2)) for a in alts), default=np.nan)),
                 median_sigma_um=float(np.median(fit.standard_error_um)), **per)

@@ -27,8 +27,17 @@ as ``sharp``).
 
     .venv/bin/python experiments/inverse_independent.py [--eyes 30] [--ladder-eyes 4]
     .venv/bin/python experiments/inverse_independent.py --time-256
+    .venv/bin/python experiments/inverse_independent.py --calibration-ladder
 
 Output: experiments/results/inverse_independent.{csv,md,png} and inverse_independent_256.json.
+
+Every photo above comes from :mod:`vrr_jax.photos`, whose wave "truth" blurs each plane with the
+fitting model's own PSF code: these steps are self-consistency checks, not accuracy claims.
+``--calibration-ladder`` puts them beside the photos that share no code with the model — the
+independent camera generator's ladder (``inverse_camera.py`` at 96² and 128², 30 Indiana eyes per
+step, fitted at λ = 1 and scored here with the current defaults' λ and Student-t intervals) and
+``../shared/data/camera-photos-v1`` (``camera_photos_v1.py`` with the defaults) — as one table and one
+chart of the error in units of the reported σ per step: experiments/results/calibration_ladder.{csv,md,png}.
 """
 
 from __future__ import annotations
@@ -45,7 +54,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-from common import RESULTS, machine, write_csv  # noqa: E402
+from common import COMMITTED_RESULTS, RESULTS, machine, write_csv  # noqa: E402
 
 import vrr_jax as vrr  # noqa: E402
 from vrr_jax.inverse import ImageFitter  # noqa: E402
@@ -140,7 +149,12 @@ def main() -> None:
     p.add_argument("--ladder-eyes", type=int, default=4, help="eyes per scene for every step")
     p.add_argument("--summarize", action="store_true", help="only redo the table and chart from the saved CSV")
     p.add_argument("--time-256", action="store_true", help="only time a 256x256 fit of an independent photo")
+    p.add_argument("--calibration-ladder", action="store_true",
+                   help="only the table and chart of every study's steps in units of the reported σ (from saved CSVs)")
     args = p.parse_args()
+    if args.calibration_ladder:
+        calibration_ladder()
+        return
     if args.time_256:
         time_256()
         return
@@ -187,6 +201,97 @@ def main() -> None:
                     print(rows[-1], flush=True)
             write_csv(RESULTS / "inverse_independent.csv", rows)
     summarize(rows)
+
+
+def _per_coefficient(path: Path, lam: float) -> list[dict]:
+    """Rows of a per-coefficient study CSV (``err_c*``, ``sigma_c*``) with |error| / reported σ, the
+    reported σ being ``lam`` × the stored one (``lam`` = 1 for a study run with the defaults)."""
+    import csv
+
+    out = []
+    for r in csv.DictReader(path.open()):
+        js = sorted(int(k[5:]) for k in r if k.startswith("err_c"))
+        err = np.array([float(r[f"err_c{j}"]) for j in js])
+        sig = lam * np.array([float(r[f"sigma_c{j}"]) for j in js])
+        out.append(dict(step=r.get("step", "all photos"), z=np.abs(err) / sig, rms=float(np.sqrt(np.mean(err**2))),
+                        misfit=r["misfit"] == "True"))
+    return out
+
+
+def calibration_ladder() -> None:
+    """Every step of every study in units of the reported σ at the current defaults (the module docstring)."""
+    import csv
+
+    from vrr_jax.error_model import interval_factor
+    from vrr_jax.settings import FitSettings
+
+    s = FitSettings()
+    lam, nu = s.uncertainty_scale, s.uncertainty_tail_dof
+    h68, h95 = interval_factor(0.68, nu), interval_factor(0.95, nu)
+    groups = []  # (label, kind, rows with per-coefficient z or None, summary)
+    with (COMMITTED_RESULTS / "inverse_independent.csv").open() as fh:
+        old = [r for r in csv.DictReader(fh) if r["fit"] == "default"]
+    for step in dict.fromkeys(r["step"] for r in old):
+        sel = [r for r in old if r["step"] == step]
+        groups.append((f"{step} (vrr_jax.photos)", "self-consistency: shares the model's PSF code (issue-10 run, its defaults)", None,
+                       dict(fits=len(sel), rms=float(np.median([float(r["rms_error_um"]) for r in sel])),
+                            inside_68=np.mean([float(r["inside_68"]) for r in sel]),
+                            inside_95=np.mean([float(r["inside_95"]) for r in sel]),
+                            ok=np.mean([r["within_3_sigma"] == "True" or r["misfit"] == "True" for r in sel]))))
+    for size, name in ((96, "inverse_camera.csv"), (128, "inverse_camera_128.csv")):
+        rows = _per_coefficient(COMMITTED_RESULTS / name, lam)
+        for step in dict.fromkeys(r["step"] for r in rows):
+            groups.append((f"{size}²: {step}", "independent generator (calibration data)",
+                           [r for r in rows if r["step"] == step], None))
+    groups.append(("camera-photos-v1 (128²)", "benchmark: measured, never tuned to",
+                   _per_coefficient(COMMITTED_RESULTS / "camera_photos_v1.csv", 1.0), None))
+    table = []
+    for label, kind, rows, summary in groups:
+        if rows is not None:
+            z = np.array([r["z"] for r in rows])
+            summary = dict(fits=len(rows), rms=float(np.median([r["rms"] for r in rows])),
+                           inside_68=float(np.mean(z <= h68)), inside_95=float(np.mean(z <= h95)),
+                           ok=float(np.mean(np.all(z <= 3, axis=1) | np.array([r["misfit"] for r in rows]))),
+                           z_median=float(np.median(z)), z_q95=float(np.quantile(z, 0.95)))
+        table.append(dict(step=label, photos=kind, fits=summary["fits"], rms_error_um=summary["rms"],
+                          inside_68=summary["inside_68"], inside_95=summary["inside_95"],
+                          within_3_sigma_or_flagged=summary["ok"], z_median=summary.get("z_median", float("nan")),
+                          z_95th=summary.get("z_q95", float("nan"))))
+    write_csv(RESULTS / "calibration_ladder.csv", table)
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from common import save_chart_and_table
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.2), constrained_layout=True, gridspec_kw={"width_ratios": [3, 2]})
+    boxed = [(label, np.concatenate([r["z"] for r in rows])) for label, _, rows, _ in groups if rows is not None]
+    ax = axes[0]
+    ax.boxplot([z for _, z in boxed], orientation="horizontal", whis=(5, 95), showfliers=True, flierprops=dict(markersize=2))
+    ax.set_yticks(range(1, len(boxed) + 1), [label for label, _ in boxed], fontsize=7)
+    for x, style, name in ((h68, ":", "68% interval"), (h95, "--", "95% interval"), (3.0, "-", "3σ")):
+        ax.axvline(x, color="C3", ls=style, lw=1, label=name)
+    ax.set_xlim(0, 6)
+    ax.set_xlabel(f"|error| / reported σ (λ = {lam:g}, Student-t ν = {nu:g}); whiskers 5–95%")
+    ax.legend(fontsize=7)
+    ax.invert_yaxis()
+    ax = axes[1]
+    y = np.arange(len(table))
+    colours = ["0.6" if r["photos"].startswith("self") else "C0" if r["photos"].startswith("indep") else "C2" for r in table]
+    ax.barh(y - 0.2, [r["inside_68"] for r in table], 0.4, color=colours, alpha=0.6, label="inside 68%")
+    ax.barh(y + 0.2, [r["inside_95"] for r in table], 0.4, color=colours, label="inside 95%")
+    for lo, hi in ((0.61, 0.75), (0.91, 0.99)):
+        ax.axvspan(lo, hi, color="C3", alpha=0.12)
+    ax.set_yticks(y, [r["step"] for r in table], fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlim(0, 1)
+    ax.set_xlabel("inside 68% (light) / 95% (dark); targets shaded")
+    ax.set_title("grey: shares the model's code · blue: generator · green: benchmark", fontsize=7)
+    save_chart_and_table(fig, table, "calibration_ladder", {
+        "rms_error_um": ".4f", "inside_68": ".0%", "inside_95": ".0%", "within_3_sigma_or_flagged": ".0%",
+        "z_median": ".2f", "z_95th": ".2f"})
 
 
 def time_256() -> None:

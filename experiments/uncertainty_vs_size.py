@@ -1,8 +1,8 @@
 """Does the model error average down with the photo's pixel count? The independent camera generator's
 fits (``inverse_camera.py``, fitted at λ = ``uncertainty_scale`` = 1) at two photo sizes, the same eyes
 (Indiana right eyes 10–39), scenes and ladder: per size and step, the median RMS error, the median
-reported σ at λ = 1 (noise + model-discrepancy spread), the coverage of the default λ = 2.5 (calibrated at
-96²), and the λ that would make the pooled 68% and 95% intervals hold exactly (the 68th percentile of
+reported σ at λ = 1 (noise + model-discrepancy spread), the coverage of the defaults' intervals (λ and the
+Student-t's ν: ``discrepancy_calibration.py``), and the Gaussian λ that would make the pooled 68% and 95% intervals hold exactly (the 68th percentile of
 |error|/σ, and the 95th over 1.96). If the error did not shrink with N while σ ∝ 1/√N, the needed λ
 would grow as √N (×1.33 from 96² to 128²). A measurement on the generator, never on camera-photos-v1.
 
@@ -24,9 +24,11 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from common import COMMITTED_RESULTS, RESULTS, save_chart_and_table, write_csv  # noqa: E402
 
+from vrr_jax.error_model import interval_factor  # noqa: E402
 from vrr_jax.settings import FitSettings  # noqa: E402
 
-DEFAULT_LAMBDA = FitSettings().uncertainty_scale  # the fit's default λ (calibrated at 96²)
+DEFAULT_LAMBDA = FitSettings().uncertainty_scale  # the fit's default λ and ν (discrepancy_calibration.py)
+DEFAULT_DOF = FitSettings().uncertainty_tail_dof
 
 
 def rows_of(path: Path) -> list[dict]:
@@ -45,8 +47,8 @@ def summary(size: int, rows: list[dict]) -> list[dict]:
         out.append(dict(size_px=size, step=step, eyes=len(sel),
                         rms_error_um=float(np.median(np.sqrt(np.mean(err**2, axis=1)))),
                         sigma_at_lambda1_um=float(np.median(sig)),
-                        inside_68_at_default=float(np.mean(z / DEFAULT_LAMBDA <= 1.0)),
-                        inside_95_at_default=float(np.mean(z / DEFAULT_LAMBDA <= 1.96)),
+                        inside_68_at_default=float(np.mean(z / DEFAULT_LAMBDA <= interval_factor(0.68, DEFAULT_DOF))),
+                        inside_95_at_default=float(np.mean(z / DEFAULT_LAMBDA <= interval_factor(0.95, DEFAULT_DOF))),
                         within_3_sigma_or_flagged_at_default=float(np.mean(np.all(z / DEFAULT_LAMBDA <= 3, axis=1) | flagged)),
                         lambda_for_68=float(np.quantile(z, 0.68)), lambda_for_95=float(np.quantile(z, 0.95) / 1.96)))
     return out
@@ -89,8 +91,8 @@ def main() -> None:
     shown = [{"photo": f"{r['size_px']}²", "step": r["step"], "eyes": r["eyes"],
               "RMS error (µm, median)": f"{r['rms_error_um']:.4f}",
               "σ at λ = 1 (µm, median)": f"{r['sigma_at_lambda1_um']:.4f}",
-              f"inside 68% / 95% at λ = {DEFAULT_LAMBDA:g}": f"{r['inside_68_at_default']:.0%} / {r['inside_95_at_default']:.0%}",
-              f"within 3σ or flagged at λ = {DEFAULT_LAMBDA:g}": f"{r['within_3_sigma_or_flagged_at_default']:.0%}",
+              f"inside 68% / 95% at λ = {DEFAULT_LAMBDA:g}, ν = {DEFAULT_DOF:g}": f"{r['inside_68_at_default']:.0%} / {r['inside_95_at_default']:.0%}",
+              f"within 3σ or flagged at λ = {DEFAULT_LAMBDA:g}, ν = {DEFAULT_DOF:g}": f"{r['within_3_sigma_or_flagged_at_default']:.0%}",
               "λ for 68%": f"{r['lambda_for_68']:.2f}", "λ for 95%": f"{r['lambda_for_95']:.2f}"} for r in table]
     save_chart_and_table(fig, shown, "uncertainty_vs_size")
 

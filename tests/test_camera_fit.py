@@ -18,7 +18,7 @@ from vrr_jax.inverse import ImageFitter  # noqa: E402
 N, MARGIN, PUPIL, PIXEL_ARCMIN = 48, 12, 5.0, 3.75
 
 
-def test_a_small_supersampled_camera_photo_is_recovered_within_3_sigma():
+def test_a_small_supersampled_camera_photo_is_recovered_within_3_sigma(tmp_path):
     scene, focus = ic.make_scene("frame", N, MARGIN, seed=1)
     truth = np.zeros(15)
     truth[4], truth[5], truth[7], truth[12] = 0.12, -0.09, 0.05, 0.07
@@ -36,3 +36,19 @@ def test_a_small_supersampled_camera_photo_is_recovered_within_3_sigma():
     assert np.sqrt(np.mean(err**2)) < 0.04  # measured: 0.019–0.023 µm over three noise seeds
     # The camera's blur is found (the fit's pixel convention adds up to a pixel box, 1/12 px², to it).
     assert 0.2 < fit.camera_blur_px < 0.5 and "model discrepancy" in fit.uncertainty
+    # Heavy-tailed intervals (vrr_jax.error_model): the 95% one is inside the truth's reach, the 68% one
+    # narrower than ±1 σ; the fit file carries them and their family, and they read back.
+    lo, hi = fit.interval(0.95).T
+    assert fit.tail_dof == fitter.settings.uncertainty_tail_dof and "Student-t" in fit.uncertainty
+    assert np.all((hi - lo) / 2 < 2.5 * fit.standard_error_um) and np.all((hi - lo) / 2 > 1.9 * fit.standard_error_um)
+    assert np.all(np.diff(fit.interval(0.68), axis=1)[:, 0] < 2 * fit.standard_error_um)
+    import json
+
+    from vrr_jax.inverse import ImageFit
+
+    path = fit.save(tmp_path / "fit.json")
+    saved = json.loads(path.read_text())
+    assert saved["error_distribution"] == {"family": "student-t", "dof": fit.tail_dof}
+    np.testing.assert_allclose(saved["interval_95_um"], fit.interval(0.95))
+    back = ImageFit.load(path)
+    assert back.tail_dof == fit.tail_dof and np.allclose(back.interval(0.68), fit.interval(0.68))

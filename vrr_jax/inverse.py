@@ -108,9 +108,12 @@ solution — the other pixel convention and the other PSF method (geometric rays
 optics) — each difference taken as ``discrepancy_scale`` σ (:meth:`ImageFitter._with_discrepancy`).
 That linear spread is a first-order estimate and, measured on photos that share no code with the
 model, too small: the errors there are ~2× the reported σ with heavy tails. So the covariance is
-then scaled by ``uncertainty_scale`` (λ) — a factor calibrated on the independent camera generator's
-photos (``experiments/discrepancy_calibration.py``; BENCHMARKS), never on the benchmark photos it is
-measured on. The fit file's ``uncertainty`` says what the error bars include.
+then scaled by ``uncertainty_scale`` (λ), and the intervals (:meth:`ImageFit.interval`) are a Student-t's
+with ``uncertainty_tail_dof`` (ν) degrees of freedom whose standard deviation is the reported σ
+(:mod:`vrr_jax.error_model`): λ and ν are the maximum-likelihood fit of the errors of the independent
+camera generator's photos (``experiments/discrepancy_calibration.py``; BENCHMARKS), never of the
+benchmark photos they are measured on. The fit file's ``uncertainty`` says what the error bars include,
+``error_distribution`` their family, ``interval_68_um`` / ``interval_95_um`` the intervals.
 """
 
 from __future__ import annotations
@@ -138,6 +141,7 @@ from .camera import apply_camera, fourier_shift, measured_transfer
 from .messages import warn
 from .clinical import defocus_um_from_diopters
 from .compile_options import jit_fast_compile
+from .error_model import central_interval
 from .eye import Eye
 from .layers import vergence_D
 from .population import typical_eye_um
@@ -401,6 +405,7 @@ class ImageFit:
     log_evidence: float = float("nan")  # Laplace: −NLL + ½ log det(2π Σ_Fisher), comparable between minima
     discrepancy_covariance: np.ndarray | None = dataclasses.field(default=None, repr=False)  # in ``covariance``
     uncertainty: str = ""  # what ``covariance`` includes, in words (written to the fit file)
+    tail_dof: float | None = None  # ν of the Student-t intervals (:mod:`vrr_jax.error_model`); None: Gaussian
 
     @property
     def camera_blur_px(self) -> float:
@@ -421,6 +426,12 @@ class ImageFit:
         """1-σ errors of c_3 … c_{J-1} (µm) from ``covariance`` (Fisher, or Laplace with covariance="hessian")."""
         n = len(self.zernike_um) - 3
         return np.sqrt(np.clip(np.diag(self.covariance)[:n], 0.0, None))
+
+    def interval(self, level: float = 0.68) -> np.ndarray:
+        """Central intervals ``[J−3, 2]`` (µm) of c_3 … c_{J-1} holding probability ``level``: a
+        Student-t with :attr:`tail_dof` degrees of freedom and standard deviation
+        :attr:`standard_error_um` (Gaussian when ``tail_dof`` is None; :mod:`vrr_jax.error_model`)."""
+        return central_interval(self.zernike_um[3:], self.standard_error_um, level, self.tail_dof)
 
     # --- the model behind the fit ------------------------------------------------------------
     def model(self) -> "ImageFitter":
@@ -458,6 +469,9 @@ class ImageFit:
                 "camera": {"blur_var_px2": self.camera_blur_var_px2, "blur_var_error_px2": self.camera_blur_var_error_px2,
                            "blur_px": self.camera_blur_px},
                 "start": self.start, "log_evidence": self.log_evidence, "uncertainty": self.uncertainty,
+                "error_distribution": ({"family": "gaussian"} if self.tail_dof is None
+                                       else {"family": "student-t", "dof": self.tail_dof}),
+                "interval_68_um": self.interval(0.68).tolist(), "interval_95_um": self.interval(0.95).tolist(),
                 "discrepancy_covariance": None if self.discrepancy_covariance is None
                 else np.asarray(self.discrepancy_covariance).tolist()}
 
@@ -554,10 +568,21 @@ class ImageFit:
                        camera_blur_var_px2=float(s["camera"]["blur_var_px2"]), start=s["start"],
                        log_evidence=float(s["log_evidence"]), uncertainty=s["uncertainty"],
                        discrepancy_covariance=None if s["discrepancy_covariance"] is None
-                       else np.asarray(s["discrepancy_covariance"]))
+                       else np.asarray(s["discrepancy_covariance"]),
+                       tail_dof=_saved_tail_dof(path, s.get("error_distribution")))
 
         alternatives = tuple(build(a) for a in saved.get("alternatives", []))
         return build(saved, arrays["residual"] if arrays["residual"].size else None, alternatives)
+
+
+def _saved_tail_dof(path, dist: dict | None) -> float | None:
+    """A fit file's ``error_distribution`` as ν (None: Gaussian; files written before it had Gaussian
+    intervals)."""
+    if dist is None or dist.get("family") == "gaussian":
+        return None
+    if dist.get("family") != "student-t" or not isinstance(dist.get("dof"), (int, float)) or dist["dof"] <= 2:
+        raise ValueError(f"{path}: error_distribution {dist!r}: expected gaussian, or student-t with dof > 2")
+    return float(dist["dof"])
 
 
 def _or_empty(a) -> np.ndarray:
@@ -1182,6 +1207,9 @@ class ImageFitter:
             if s.uncertainty_scale != 1.0 or s.uncertainty_floor_um > 0:
                 parts.append(f"then scaled by {s.uncertainty_scale:g} with a floor of {s.uncertainty_floor_um:g} µm "
                              f"per coefficient (calibrated on independent photos)")
+            parts.append("intervals: " + ("Gaussian" if s.uncertainty_tail_dof is None else
+                                          f"Student-t with {s.uncertainty_tail_dof:g} degrees of freedom (heavy tails "
+                                          "measured on independent photos), its standard deviation the reported σ"))
         else:
             parts.append("no model-discrepancy term")
         return "; ".join(parts)
@@ -1206,7 +1234,7 @@ class ImageFitter:
         cov = s.uncertainty_scale**2 * (fit.covariance + disc)
         cov[:self.n_fit, :self.n_fit] += s.uncertainty_floor_um**2 * np.eye(self.n_fit)
         return dataclasses.replace(fit, covariance=cov, discrepancy_covariance=cov - fit.covariance,
-                                   uncertainty=self._uncertainty_words(names))
+                                   uncertainty=self._uncertainty_words(names), tail_dof=s.uncertainty_tail_dof)
 
     def _returns_to(self, first: ImageFit, theta, at_solution, obs) -> bool:
         """Whether the solve from the twin ended at ``first``'s minimum, no lower: then :meth:`fit`

@@ -433,7 +433,10 @@ class FitSettings(_Base):
     plausible forward models: :mod:`vrr_jax.inverse`, "Model discrepancy") or ``"off"``, each
     alternative's difference taken as ``discrepancy_scale`` σ; with ``"spread"`` the covariance is
     then multiplied by ``uncertainty_scale``² and ``uncertainty_floor_um``² added to each
-    coefficient's variance (calibrated on independent photos: BENCHMARKS);
+    coefficient's variance, and the intervals are those of a Student-t with ``uncertainty_tail_dof``
+    degrees of freedom (> 2; None: Gaussian) whose standard deviation is the reported σ
+    (:mod:`vrr_jax.error_model`; λ and ν are the maximum-likelihood fit on the independent camera
+    generator's photos at 96² and 128²: BENCHMARKS, "Model error");
     ``symmetry_starts``: also start from the point reflection and the x / y mirrors of the answer.
     """
 
@@ -457,8 +460,9 @@ class FitSettings(_Base):
     sharp_pixels: Literal["integrated", "point"] = "integrated"
     model_discrepancy: Literal["spread", "off"] = "spread"
     discrepancy_scale: float = 1.0
-    uncertainty_scale: float = 2.5  # calibrated on the independent camera generator (BENCHMARKS)
+    uncertainty_scale: float = 2.9  # σ multiplier λ = s·√(ν/(ν−2)), MLE on the camera generator (BENCHMARKS)
     uncertainty_floor_um: float = 0.0
+    uncertainty_tail_dof: float | None = 4.5  # ν of the same MLE (heavy tails); None: Gaussian intervals
     symmetry_starts: bool = True
 
     def __post_init__(self):
@@ -492,6 +496,9 @@ class FitSettings(_Base):
         self._number("discrepancy_scale")
         self._number("uncertainty_scale")
         self._number("uncertainty_floor_um", allow_zero=True)
+        self._number("uncertainty_tail_dof", optional=True)
+        if self.uncertainty_tail_dof is not None and self.uncertainty_tail_dof <= 2:
+            self._fail("uncertainty_tail_dof", "a number > 2 (a Student-t with finite variance) or None (Gaussian)")
         self._flag("symmetry_starts")
 
     @classmethod
