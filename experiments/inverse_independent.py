@@ -1,5 +1,6 @@
-"""Inverse fits on photos the fitting model did not make: error, error in units of the reported σ,
-and interval coverage, as each mismatch between model and photo is added in turn.
+"""Inverse fits as each mismatch between model and photo is added in turn (photos of
+:mod:`vrr_jax.photos`, which shares the model's PSF code: self-consistency), and the calibration
+ladder of every study: error, error in units of the reported σ, and interval coverage.
 
 Setup (the inverse-robustness issue's case): 128×128 photos at 3.75′ pixels, scenes of three
 textured planes at 0.4 / 1 / 2.5 m, eye focused at 1 m, 5 mm pupil, n_max = 4 (j = 3…14). Eyes are
