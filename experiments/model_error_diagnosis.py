@@ -12,6 +12,11 @@ time, on photos that share no code with the model (``independent_camera.py``):
    — then pixel-integrated, 1% Gaussian noise; fitted with the defaults (λ = 1, Gaussian: the raw
    error in units of the fit's own σ). The best of the fit and its alternatives is scored (one depth:
    the twin is reported as an alternative).
+3. **The step to sensor pixels.** The model's prediction at the true eye (shift 0, gain 1, offset 0,
+   no camera blur) against the noise-free exact-wave single-plane photo, RMS over the trusted pixels,
+   for the scene as it is and band-limited (textures blurred by σ = 2 sensor px before anything:
+   little power above the sensor's Nyquist frequency, so the sharp image at sensor resolution is
+   hardly aliased), with either pixel convention.
 
     .venv/bin/python experiments/model_error_diagnosis.py [--eyes 6]
 
@@ -110,6 +115,33 @@ def fit_rows(eyes) -> list[dict]:
     return rows
 
 
+def residual_rows(eyes) -> list[dict]:
+    rows = []
+    for i in (0, 3):
+        c = eyes[i]
+        name = ("shelf", "frame")[i % 2]
+        for smooth in (0.0, 2.0):
+            full, focus = ic.make_scene(name, N, MARGIN, seed=0, smooth_px=smooth)
+            scene = dataclasses.replace(full, textures=full.textures[:1], outlines=[lambda x, y: np.ones_like(x, bool)],
+                                        depths_m=full.depths_m[:1])
+            sharp, depth = ic.sharp_and_depth(scene)
+            psf = fft_psf(c, 1 / focus - 1 / scene.depths_m[0], pixel_arcmin=PIXEL_ARCMIN / ic.FINE, q=7, m=73)
+            t = (scene.pad_px + 8) * ic.FINE
+            wave = np.stack([fftconvolve(scene.textures[0][..., k], psf, mode="same") for k in range(3)], -1)[t:-t, t:-t]
+            photo = ic.take_photo(wave, scene, N, seed=i, diffraction=False, noise_sigma=0.0).observed
+            for pixels in ("integrated", "point"):
+                fitter = ImageFitter(sharp, depth, fov_deg=scene.wide_px * PIXEL_ARCMIN / 60, focus_m=focus,
+                                     pupil_diameter_mm=PUPIL, n_max=4, key=jax.random.key(0), observed_shape=(N, N),
+                                     camera_blur="off", sharp_pixels=pixels)
+                pred = np.asarray(fitter.predict(np.concatenate([c[3:], [0.0, 0.0, 1.0, 0.0]])))
+                used = np.asarray(fitter.weights) > 0
+                resid = (pred - photo)[used]
+                rows.append(dict(eye=10 + i, scene=name, band_limited=smooth > 0, sharp_pixels=pixels,
+                                 residual_rms=float(np.sqrt(np.mean(resid**2))), photo_std=float(np.std(photo[used]))))
+                print(rows[-1], flush=True)
+    return rows
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--eyes", type=int, default=6)
@@ -117,6 +149,7 @@ def main() -> None:
     eyes = np.asarray(json.loads(EYES.read_text())["OD_right_eyes"], np.float64)[10:10 + args.eyes, :15]
     eyes[:, :3] = 0.0
     psf = psf_rows(eyes)
+    residuals = residual_rows(eyes)
     fits = fit_rows(eyes)
     write_csv(RESULTS / "model_error_diagnosis.csv", fits)
     summary = []
@@ -129,7 +162,9 @@ def main() -> None:
     text = (f"Machine: {machine()}\n\nPSF: ours (wave, subject frame) against an independent FFT PSF\n\n"
             + markdown_table(psf, {"l1": ".4f", "max_abs": ".5f", "peak": ".4f"})
             + "\n\nSingle-plane fits (defaults, λ = 1, Gaussian; medians over eyes)\n\n"
-            + markdown_table(summary, {"rms_error_um": ".4f", "rms_z": ".2f", "sigma_um": ".4f"}) + "\n")
+            + markdown_table(summary, {"rms_error_um": ".4f", "rms_z": ".2f", "sigma_um": ".4f"})
+            + "\n\nThe model at the true eye against the noise-free exact-wave photo (one plane; noise in the studies: 0.01)\n\n"
+            + markdown_table(residuals, {"residual_rms": ".5f", "photo_std": ".4f"}) + "\n")
     (RESULTS / "model_error_diagnosis.md").write_text(text)
     print(text)
 
