@@ -41,7 +41,7 @@ def interval_factor(level: float, tail_dof: float | None) -> float:
     """Half-width of the central interval holding probability ``level``, in units of the reported σ
     (the distribution's standard deviation): t_ν⁻¹((1+level)/2)·√((ν−2)/ν), or Φ⁻¹((1+level)/2) for
     ``tail_dof=None``."""
-    from scipy import stats
+    from scipy import stats  # here, not at the top: importing scipy.stats adds 0.4 s to `import vrr_jax`
 
     if not 0.0 < level < 1.0:
         raise ValueError(f"level: expected a probability in (0, 1), got {level!r}")
@@ -66,7 +66,7 @@ def calibrate_student_t(z) -> tuple[float, float]:
     """Maximum-likelihood ``(scale, tail_dof)`` of a zero-centred Student-t for normalised errors
     ``z = e / σ₁`` (any shape; non-finite values refused). The reported-σ multiplier is then
     ``scale · √(ν / (ν − 2))`` (:func:`sigma_multiplier`)."""
-    from scipy import optimize, stats
+    from scipy import optimize, stats  # (as in interval_factor)
 
     z = np.asarray(z, np.float64).ravel()
     if z.size < 10 or not np.all(np.isfinite(z)):
