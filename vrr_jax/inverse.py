@@ -141,7 +141,7 @@ from .camera import apply_camera, fourier_shift, measured_transfer
 from .messages import warn
 from .clinical import defocus_um_from_diopters
 from .compile_options import jit_fast_compile
-from .error_model import central_interval
+from .error_model import MIN_TAIL_DOF, central_interval
 from .eye import Eye
 from .layers import vergence_D
 from .population import typical_eye_um
@@ -580,8 +580,10 @@ def _saved_tail_dof(path, dist: dict | None) -> float | None:
     intervals)."""
     if dist is None or dist.get("family") == "gaussian":
         return None
-    if dist.get("family") != "student-t" or not isinstance(dist.get("dof"), (int, float)) or dist["dof"] <= 2:
-        raise ValueError(f"{path}: error_distribution {dist!r}: expected gaussian, or student-t with dof > 2")
+    if (dist.get("family") != "student-t" or not isinstance(dist.get("dof"), (int, float))
+            or dist["dof"] <= MIN_TAIL_DOF):
+        raise ValueError(f"{path}: error_distribution {dist!r}: expected gaussian, or student-t with dof > "
+                         f"{MIN_TAIL_DOF:g}")
     return float(dist["dof"])
 
 

@@ -35,6 +35,8 @@ import numbers
 import typing
 from typing import Literal
 
+from .error_model import MIN_TAIL_DOF
+
 __all__ = ["AUTO", "Auto", "is_auto", "SettingsError", "PSFSettings", "RenderSettings", "FitSettings",
            "DEFAULT_RAYS", "FIT_RAYS", "MAX_LAYERS", "PSF_FLAT_NAMES", "POSTERIOR_MOVES", "LIMITS", "MAX_CHAIN_STEPS",
            "MAX_WALKERS", "MAX_POPULATION"]
@@ -497,8 +499,9 @@ class FitSettings(_Base):
         self._number("uncertainty_scale")
         self._number("uncertainty_floor_um", allow_zero=True)
         self._number("uncertainty_tail_dof", optional=True)
-        if self.uncertainty_tail_dof is not None and self.uncertainty_tail_dof <= 2:
-            self._fail("uncertainty_tail_dof", "a number > 2 (a Student-t with finite variance) or None (Gaussian)")
+        if self.uncertainty_tail_dof is not None and self.uncertainty_tail_dof <= MIN_TAIL_DOF:
+            self._fail("uncertainty_tail_dof", f"a number > {MIN_TAIL_DOF:g} (a Student-t with finite variance) "
+                                               "or None (Gaussian)")
         self._flag("symmetry_starts")
 
     @classmethod
