@@ -204,24 +204,11 @@ def main() -> None:
     summarize(rows)
 
 
-def _per_coefficient(path: Path, lam: float) -> list[dict]:
-    """Rows of a per-coefficient study CSV (``err_c*``, ``sigma_c*``) with |error| / reported σ, the
-    reported σ being ``lam`` × the stored one (``lam`` = 1 for a study run with the defaults)."""
-    import csv
-
-    out = []
-    for r in csv.DictReader(path.open()):
-        js = sorted(int(k[5:]) for k in r if k.startswith("err_c"))
-        err = np.array([float(r[f"err_c{j}"]) for j in js])
-        sig = lam * np.array([float(r[f"sigma_c{j}"]) for j in js])
-        out.append(dict(step=r.get("step", "all photos"), z=np.abs(err) / sig, rms=float(np.sqrt(np.mean(err**2))),
-                        misfit=r["misfit"] == "True"))
-    return out
-
-
 def calibration_ladder() -> None:
     """Every step of every study in units of the reported σ at the current defaults (the module docstring)."""
     import csv
+
+    from discrepancy_calibration import load, scored
 
     from vrr_jax.error_model import interval_factor
     from vrr_jax.settings import FitSettings
@@ -229,35 +216,34 @@ def calibration_ladder() -> None:
     s = FitSettings()
     lam, nu = s.uncertainty_scale, s.uncertainty_tail_dof
     h68, h95 = interval_factor(0.68, nu), interval_factor(0.95, nu)
-    groups = []  # (label, kind, rows with per-coefficient z or None, summary)
+    table, boxed = [], []  # boxed: (label, |error| / reported σ of every coefficient) of the per-coefficient studies
     with (COMMITTED_RESULTS / "inverse_independent.csv").open() as fh:
         old = [r for r in csv.DictReader(fh) if r["fit"] == "default"]
     for step in dict.fromkeys(r["step"] for r in old):
         sel = [r for r in old if r["step"] == step]
-        groups.append((f"{step} (vrr_jax.photos)", "self-consistency: shares the model's PSF code (issue-10 run, its defaults)", None,
-                       dict(fits=len(sel), rms=float(np.median([float(r["rms_error_um"]) for r in sel])),
-                            inside_68=np.mean([float(r["inside_68"]) for r in sel]),
-                            inside_95=np.mean([float(r["inside_95"]) for r in sel]),
-                            ok=np.mean([r["within_3_sigma"] == "True" or r["misfit"] == "True" for r in sel]))))
-    for size, name in ((96, "inverse_camera.csv"), (128, "inverse_camera_128.csv")):
-        rows = _per_coefficient(COMMITTED_RESULTS / name, lam)
-        for step in dict.fromkeys(r["step"] for r in rows):
-            groups.append((f"{size}²: {step}", "independent generator (calibration data)",
-                           [r for r in rows if r["step"] == step], None))
-    groups.append(("camera-photos-v1 (128²)", "benchmark: measured, never tuned to",
-                   _per_coefficient(COMMITTED_RESULTS / "camera_photos_v1.csv", 1.0), None))
-    table = []
-    for label, kind, rows, summary in groups:
-        if rows is not None:
-            z = np.array([r["z"] for r in rows])
-            summary = dict(fits=len(rows), rms=float(np.median([r["rms"] for r in rows])),
-                           inside_68=float(np.mean(z <= h68)), inside_95=float(np.mean(z <= h95)),
-                           ok=float(np.mean(np.all(z <= 3, axis=1) | np.array([r["misfit"] for r in rows]))),
-                           z_median=float(np.median(z)), z_q95=float(np.quantile(z, 0.95)))
-        table.append(dict(step=label, photos=kind, fits=summary["fits"], rms_error_um=summary["rms"],
-                          inside_68=summary["inside_68"], inside_95=summary["inside_95"],
-                          within_3_sigma_or_flagged=summary["ok"], z_median=summary.get("z_median", float("nan")),
-                          z_95th=summary.get("z_q95", float("nan"))))
+        table.append(dict(step=f"{step} (vrr_jax.photos)",
+                          photos="self-consistency: shares the model's PSF code (issue-10 run, its defaults)",
+                          fits=len(sel), rms_error_um=float(np.median([float(r["rms_error_um"]) for r in sel])),
+                          inside_68=np.mean([float(r["inside_68"]) for r in sel]),
+                          inside_95=np.mean([float(r["inside_95"]) for r in sel]),
+                          within_3_sigma_or_flagged=np.mean([r["within_3_sigma"] == "True" or r["misfit"] == "True"
+                                                             for r in sel]),
+                          z_median=float("nan"), z_95th=float("nan")))
+    studies = [(f"{size}²: ", "independent generator (calibration data)", load(COMMITTED_RESULTS / name), lam)  # fitted at λ = 1
+               for size, name in ((96, "inverse_camera.csv"), (128, "inverse_camera_128.csv"))]
+    benchmark = load(COMMITTED_RESULTS / "camera_photos_v1.csv")  # fitted with the defaults: σ as reported
+    benchmark["steps"] = ["camera-photos-v1 (128²)"] * len(benchmark["steps"])
+    studies.append(("", "benchmark: measured, never tuned to", benchmark, 1.0))
+    for prefix, kind, data, scale in studies:
+        for r in scored(data, scale, nu)[:-1]:  # scale: the stored σ's multiplier; [:-1]: not the pooled row
+            m = np.array([st == r["step"] for st in data["steps"]])
+            z = np.abs(data["err"][m] / data["sig"][m]) / scale
+            boxed.append((prefix + r["step"], z.ravel()))
+            table.append(dict(step=prefix + r["step"], photos=kind, fits=r["fits"],
+                              rms_error_um=float(np.median(np.sqrt(np.mean(data["err"][m] ** 2, axis=1)))),
+                              inside_68=r["inside_68"], inside_95=r["inside_95"],
+                              within_3_sigma_or_flagged=r["within_3_sigma_or_flagged"],
+                              z_median=float(np.median(z)), z_95th=float(np.quantile(z, 0.95))))
     write_csv(RESULTS / "calibration_ladder.csv", table)
 
     import matplotlib
@@ -268,7 +254,6 @@ def calibration_ladder() -> None:
     from common import save_chart_and_table
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 5.2), constrained_layout=True, gridspec_kw={"width_ratios": [3, 2]})
-    boxed = [(label, np.concatenate([r["z"] for r in rows])) for label, _, rows, _ in groups if rows is not None]
     ax = axes[0]
     ax.boxplot([z for _, z in boxed], orientation="horizontal", whis=(5, 95), showfliers=True, flierprops=dict(markersize=2))
     ax.set_yticks(range(1, len(boxed) + 1), [label for label, _ in boxed], fontsize=7)

@@ -83,13 +83,27 @@ def psf_rows(eyes) -> list[dict]:
     return rows
 
 
+def far_plane(name: str, smooth_px: float = 0.0):
+    """The far plane of scene ``name`` alone (no occlusion anywhere) and the focus of the full scene."""
+    full, focus = ic.make_scene(name, N, MARGIN, seed=0, smooth_px=smooth_px)
+    scene = dataclasses.replace(full, textures=full.textures[:1], outlines=[lambda x, y: np.ones_like(x, bool)],
+                                depths_m=full.depths_m[:1])
+    return scene, focus
+
+
+def exact_wave_image(scene, c_um, focus_m: float) -> np.ndarray:
+    """The eye's fine-grid image of a one-plane ``scene`` by exact wave optics: its texture convolved
+    with :func:`fft_psf`, cropped to the region :func:`independent_camera.render_eye_image` renders."""
+    psf = fft_psf(c_um, 1 / focus_m - 1 / scene.depths_m[0], pixel_arcmin=PIXEL_ARCMIN / ic.FINE, q=7, m=73)
+    t = (scene.pad_px + 8) * ic.FINE
+    return np.stack([fftconvolve(scene.textures[0][..., k], psf, mode="same") for k in range(3)], -1)[t:-t, t:-t]
+
+
 def fit_rows(eyes) -> list[dict]:
     rows, fitters = [], {}
     for i, c in enumerate(eyes):
         name = ("shelf", "frame")[i % 2]
-        full, focus = ic.make_scene(name, N, MARGIN, seed=0)
-        scene = dataclasses.replace(full, textures=full.textures[:1], outlines=[lambda x, y: np.ones_like(x, bool)],
-                                    depths_m=full.depths_m[:1])
+        scene, focus = far_plane(name)
         sharp, depth = ic.sharp_and_depth(scene)
         if name not in fitters:
             fitters[name] = ImageFitter(sharp, depth, fov_deg=scene.wide_px * PIXEL_ARCMIN / 60, focus_m=focus,
@@ -97,9 +111,7 @@ def fit_rows(eyes) -> list[dict]:
                                         uncertainty_scale=1.0, uncertainty_tail_dof=None)
         rays = ic.render_eye_image(scene, c, focus_m=focus, pupil_diameter_mm=PUPIL, pixel_arcmin=PIXEL_ARCMIN,
                                    n_rays=1024, seed=i)
-        psf = fft_psf(c, 1 / focus - 1 / scene.depths_m[0], pixel_arcmin=PIXEL_ARCMIN / ic.FINE, q=7, m=73)
-        t = (scene.pad_px + 8) * ic.FINE
-        wave = np.stack([fftconvolve(scene.textures[0][..., k], psf, mode="same") for k in range(3)], -1)[t:-t, t:-t]
+        wave = exact_wave_image(scene, c, focus)
         for optics, image, airy in (("rays + Airy core", rays, True), ("exact wave optics (FFT)", wave, False)):
             photo = ic.take_photo(image, scene, N, seed=i, diffraction=airy)
             with warnings.catch_warnings():
@@ -121,14 +133,9 @@ def residual_rows(eyes) -> list[dict]:
         c = eyes[i]
         name = ("shelf", "frame")[i % 2]
         for smooth in (0.0, 2.0):
-            full, focus = ic.make_scene(name, N, MARGIN, seed=0, smooth_px=smooth)
-            scene = dataclasses.replace(full, textures=full.textures[:1], outlines=[lambda x, y: np.ones_like(x, bool)],
-                                        depths_m=full.depths_m[:1])
+            scene, focus = far_plane(name, smooth)
             sharp, depth = ic.sharp_and_depth(scene)
-            psf = fft_psf(c, 1 / focus - 1 / scene.depths_m[0], pixel_arcmin=PIXEL_ARCMIN / ic.FINE, q=7, m=73)
-            t = (scene.pad_px + 8) * ic.FINE
-            wave = np.stack([fftconvolve(scene.textures[0][..., k], psf, mode="same") for k in range(3)], -1)[t:-t, t:-t]
-            photo = ic.take_photo(wave, scene, N, seed=i, diffraction=False, noise_sigma=0.0).observed
+            photo = ic.take_photo(exact_wave_image(scene, c, focus), scene, N, seed=i, diffraction=False, noise_sigma=0.0).observed
             for pixels in ("integrated", "point"):
                 fitter = ImageFitter(sharp, depth, fov_deg=scene.wide_px * PIXEL_ARCMIN / 60, focus_m=focus,
                                      pupil_diameter_mm=PUPIL, n_max=4, key=jax.random.key(0), observed_shape=(N, N),

@@ -14,7 +14,6 @@ Output: experiments/results/uncertainty_vs_size.{csv,md,png}.
 
 from __future__ import annotations
 
-import csv
 import sys
 from pathlib import Path
 
@@ -23,33 +22,27 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from common import COMMITTED_RESULTS, RESULTS, save_chart_and_table, write_csv  # noqa: E402
+from discrepancy_calibration import load, scored  # noqa: E402
 
-from vrr_jax.error_model import interval_factor  # noqa: E402
 from vrr_jax.settings import FitSettings  # noqa: E402
 
 DEFAULT_LAMBDA = FitSettings().uncertainty_scale  # the fit's default λ and ν (discrepancy_calibration.py)
 DEFAULT_DOF = FitSettings().uncertainty_tail_dof
 
 
-def rows_of(path: Path) -> list[dict]:
-    return list(csv.DictReader(path.open()))
-
-
-def summary(size: int, rows: list[dict]) -> list[dict]:
+def summary(size: int, data: dict) -> list[dict]:
+    """Per step of one size's fits (:func:`discrepancy_calibration.load`): error, σ, the defaults' coverage
+    (:func:`discrepancy_calibration.scored`) and the Gaussian λ each interval would need."""
     out = []
-    for step in dict.fromkeys(r["step"] for r in rows):
-        sel = [r for r in rows if r["step"] == step]
-        js = sorted(int(k[5:]) for k in sel[0] if k.startswith("err_c"))
-        err = np.array([[float(r[f"err_c{j}"]) for j in js] for r in sel])
-        sig = np.array([[float(r[f"sigma_c{j}"]) for j in js] for r in sel])
+    for r in scored(data, DEFAULT_LAMBDA, DEFAULT_DOF)[:-1]:  # [:-1]: not the pooled row
+        m = np.array([st == r["step"] for st in data["steps"]])
+        err, sig = data["err"][m], data["sig"][m]
         z = np.abs(err / sig)
-        flagged = np.array([r["misfit"] == "True" for r in sel])
-        out.append(dict(size_px=size, step=step, eyes=len(sel),
+        out.append(dict(size_px=size, step=r["step"], eyes=r["fits"],
                         rms_error_um=float(np.median(np.sqrt(np.mean(err**2, axis=1)))),
                         sigma_at_lambda1_um=float(np.median(sig)),
-                        inside_68_at_default=float(np.mean(z / DEFAULT_LAMBDA <= interval_factor(0.68, DEFAULT_DOF))),
-                        inside_95_at_default=float(np.mean(z / DEFAULT_LAMBDA <= interval_factor(0.95, DEFAULT_DOF))),
-                        within_3_sigma_or_flagged_at_default=float(np.mean(np.all(z / DEFAULT_LAMBDA <= 3, axis=1) | flagged)),
+                        inside_68_at_default=r["inside_68"], inside_95_at_default=r["inside_95"],
+                        within_3_sigma_or_flagged_at_default=r["within_3_sigma_or_flagged"],
                         lambda_for_68=float(np.quantile(z, 0.68)), lambda_for_95=float(np.quantile(z, 0.95) / 1.96)))
     return out
 
@@ -60,7 +53,7 @@ def main() -> None:
     table = []
     for arg in args:
         size, path = arg.split("=", 1)
-        table += summary(int(size), rows_of(Path(path)))
+        table += summary(int(size), load(path))
     write_csv(RESULTS / "uncertainty_vs_size.csv", table)
 
     import matplotlib
