@@ -1,6 +1,7 @@
 """emcee posterior around an image fit: agrees with the Laplace covariance; priors; diagnostics."""
 
 import json
+import types
 
 import jax
 import jax.numpy as jnp
@@ -194,6 +195,27 @@ def test_the_sandwich_adjustment_maps_the_white_noise_spread_to_the_robust_one()
 def test_too_few_walkers_is_refused(fit):
     with pytest.raises(ValueError, match="walkers"):
         sample_posterior(fit, n_walkers=4, n_steps=10, key=KEY, progress=False)
+
+
+def test_the_default_ensemble_has_two_walkers_per_parameter_where_32_are_too_few(tmp_path):
+    """A camera-blur fit of n_max = 4 has 17 parameters: 32 walkers (emcee's minimum is 34) would be
+    refused, so n_walkers=None takes 2 per parameter there, and 32 for fewer parameters."""
+    import h5py
+    import jax.numpy as jnp
+
+    from vrr_jax.settings import default_walkers
+
+    assert default_walkers(7) == 32 and default_walkers(16) == 32 and default_walkers(17) == 34
+    n_par = 17
+    stand_in = types.SimpleNamespace(zernike_um=np.zeros(n_par - 2), theta=np.zeros(n_par),
+                                     covariance=np.eye(n_par) * 0.01,
+                                     parameter_names=tuple(f"p{i}" for i in range(n_par)),
+                                     neg_log_likelihood_at=lambda t: 0.5 * jnp.sum(t * t) / 0.01)
+    with pytest.warns(UserWarning):  # a 5-step chain is too short for τ
+        sample_posterior(stand_in, n_steps=5, key=KEY, moves="stretch", progress=False,
+                         backend_path=tmp_path / "chain.h5")
+    with h5py.File(tmp_path / "chain.h5") as f:
+        assert f["mcmc"]["chain"].shape == (5, 34, n_par)
 
 
 def test_a_saved_fit_round_trips_and_samples_without_refitting(fit, tmp_path, monkeypatch):

@@ -319,7 +319,7 @@ def _numbers(text: str) -> tuple[float, ...]:
 FIT_FLAGS = {"n_max": "n_max", "psf_method": "psf_method", "n_rays": "n_rays", "noise_sigma": "noise_sigma",
              "border": "border", "depth_edges": "depth_edges", "psf_size": "psf_size",
              "aberration_mrad": "aberration_mrad", "camera_blur": "camera_blur", "sharp_pixels": "sharp_pixels",
-             "model_discrepancy": "model_discrepancy"}
+             "sharp_supersample": "sharp_supersample", "model_discrepancy": "model_discrepancy"}
 
 
 def _cmd_render(args) -> int:
@@ -704,6 +704,9 @@ def _parser() -> argparse.ArgumentParser:
     fi.add_argument("--sharp-pixels", choices=["integrated", "point"],
                     help="integrated (default): --sharp is a camera image whose pixels integrate light; point: "
                     "point samples of the scene at pixel centres")
+    fi.add_argument("--sharp-supersample", type=int, metavar="K",
+                    help="--sharp and --depth hold KxK pixels per photo pixel (a target known finer than the camera "
+                    "samples it): the model renders at that pitch and integrates over each photo pixel (default: 1)")
     fi.add_argument("--model-discrepancy", choices=["spread", "off"],
                     help="spread (default): the error bars include the answer's spread across plausible forward "
                     "models; off: noise only")
@@ -712,7 +715,8 @@ def _parser() -> argparse.ArgumentParser:
 
     sp = _command(sub, "sample", help="emcee posterior of a saved fit (HDF5 chain + corner plot)")
     sp.add_argument("fit", help="fit.json from 'vrr fit-image' or a 'vrr run' folder (sampled without refitting)")
-    sp.add_argument("--walkers", type=_count(2), default=32, help="emcee walkers (default: 32)")
+    sp.add_argument("--walkers", type=_count(2), default=None,
+                    help="emcee walkers (default: 32, or 2 per parameter where that is more)")
     sp.add_argument("--steps", type=_count(1), default=2000, help="step budget: sampling stops earlier once the chain "
                     "is 50 autocorrelation times long (default: 2000)")
     sp.add_argument("--moves", choices=POSTERIOR_MOVES, default=POSTERIOR_MOVES[0],

@@ -28,7 +28,8 @@ sub-folder and collects one ``sweep.csv`` table.
                                        # channel_wavelengths_nm: [610, 550, 465] — each channel its own PSFs;
                                        # channel_tca_arcmin: [x1, y1, x2, y2, x3, y3] — transverse chromatic offsets
     fitting: {enabled: false, n_max: 2, noise_level: 0.01}   # fit the eye back from a simulated photo
-    sampling: {n_steps: 0, n_walkers: 32, prior: null, moves: laplace}  # emcee posterior of that fit
+    sampling: {n_steps: 0, n_walkers: null, prior: null, moves: laplace}  # emcee posterior of that fit;
+                                       # n_walkers null: 32, or 2 per parameter where that is more
     sweep: {rendering.focus_m: [0.5, 1.5, 4.0]}
 
 Running a config (``vrr run``, :func:`vrr_jax.runner.run_config`) is :mod:`vrr_jax.runner`'s job.
@@ -165,7 +166,7 @@ def fit_settings(config: "RunConfig") -> FitSettings:
 @dataclasses.dataclass
 class SamplingConfig:
     n_steps: int = 0  # step budget (0: no sampling); stops earlier once the chain is 50 τ long
-    n_walkers: int = 32
+    n_walkers: int | None = None  # None: settings.default_walkers (32, or 2 per parameter where more)
     prior: str | None = None  # population statistics file for a population prior; None: flat
     moves: str = POSTERIOR_MOVES[0]  # "laplace", "de" or "stretch" (vrr_jax.posterior)
 
@@ -479,7 +480,8 @@ def validate_config(config: RunConfig) -> RunConfig:
     _require(f.camera_psf is None or f.camera_mtf is None, "fitting.camera_psf",
              "no fitting.camera_mtf beside it (one measured camera)", f.camera_psf)
     _require(sa.n_steps >= 0, "sampling.n_steps", "an integer >= 0", sa.n_steps)
-    _require(sa.n_walkers >= 2, "sampling.n_walkers", "an integer >= 2", sa.n_walkers)
+    _require(sa.n_walkers is None or sa.n_walkers >= 2, "sampling.n_walkers", "an integer >= 2 or null",
+             sa.n_walkers)
     _require(sa.moves in POSTERIOR_MOVES, "sampling.moves", ", ".join(POSTERIOR_MOVES[:-1]) + " or " + POSTERIOR_MOVES[-1],
              sa.moves)
     _existing_file("sampling.prior", sa.prior, builtin_ok=True)
@@ -494,7 +496,7 @@ def validate_config(config: RunConfig) -> RunConfig:
     _require(sc.downsample <= 64, "scene.downsample", "an integer in [1, 64]", sc.downsample)
     _require(0 <= config.seed < 2**63, "seed", "an integer in [0, 2^63)", config.seed)
     _require(sa.n_steps <= MAX_CHAIN_STEPS, "sampling.n_steps", f"an integer in [0, {MAX_CHAIN_STEPS:,}]", sa.n_steps)
-    _require(sa.n_walkers <= MAX_WALKERS, "sampling.n_walkers", f"an integer in [2, {MAX_WALKERS:,}]", sa.n_walkers)
+    _require(sa.n_walkers is None or sa.n_walkers <= MAX_WALKERS, "sampling.n_walkers", f"an integer in [2, {MAX_WALKERS:,}]", sa.n_walkers)
     _require(sa.n_steps == 0 or f.enabled, "sampling.n_steps", "0 unless fitting.enabled: true (the posterior is "
              "around a fit)", sa.n_steps)
     return config

@@ -64,7 +64,7 @@ import numpy as np
 from .messages import warn
 from .inverse import ImageFit
 from .io import read_population_statistics
-from .settings import MAX_CHAIN_STEPS, MAX_WALKERS, POSTERIOR_MOVES
+from .settings import MAX_CHAIN_STEPS, MAX_WALKERS, POSTERIOR_MOVES, default_walkers
 
 TARGET_TAU = 50.0  # a chain this many τ_max long is converged (the stopping rule and the result's flag)
 LAPLACE_DF = 5.0  # Student-t degrees of freedom of the Laplace proposal (module docstring)
@@ -305,7 +305,7 @@ def _named_moves(name: str, fit, prior: GaussianPrior | None, log_prob):
 def sample_posterior(
     fit: ImageFit,
     *,
-    n_walkers: int = 32,
+    n_walkers: int | None = None,
     n_steps: int = 2000,
     prior: GaussianPrior | None = None,
     key: jax.Array,
@@ -325,7 +325,8 @@ def sample_posterior(
     the convergence rule of the result; ``None`` runs the whole budget). Stopping early changes
     nothing else: the chain is the first part of the one the full budget would give.
 
-    Reproducible from ``key``: the walkers' start and emcee's own generator are both seeded from
+    ``n_walkers=None`` takes ``settings.default_walkers`` (32, or 2 per parameter where that is
+    more). Reproducible from ``key``: the walkers' start and emcee's own generator are both seeded from
     it. ``backend_path`` (HDF5) keeps the chain: an existing file is continued with
     ``resume=True``, replaced with ``overwrite=True`` (the old chain stays until the new one is
     complete), and otherwise refused — a chain is never silently reset.
@@ -333,6 +334,8 @@ def sample_posterior(
     import emcee
 
     n_par = fit.theta.size
+    if n_walkers is None:
+        n_walkers = default_walkers(n_par)
     if n_walkers < 2 * n_par:
         raise ValueError(f"emcee needs at least 2 x {n_par} walkers for {n_par} parameters, got {n_walkers}")
     if int(n_steps) != n_steps or not 1 <= n_steps <= MAX_CHAIN_STEPS:
