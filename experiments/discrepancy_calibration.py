@@ -15,10 +15,11 @@ Student-t fits of z = error / σ_total, pooled over both sizes (the defaults ``u
 ``uncertainty_tail_dof``) and cross-validated (calibrated on one size, scored on the other), with
 the per-step coverage of each calibration's own intervals.
 
-    .venv/bin/python experiments/discrepancy_calibration.py [SIZE=CSV ...]
+    .venv/bin/python experiments/discrepancy_calibration.py [SIZE=CSV ...] [--sharp-supersample 2]
 
-Default: 96=results/inverse_camera.csv 128=results/inverse_camera_128.csv.
-Output: experiments/results/discrepancy_calibration.{md,csv}.
+Default: 96=results/inverse_camera.csv 128=results/inverse_camera_128.csv (with
+``--sharp-supersample 2``: the ``_k2`` CSVs, fits given a sharp image 2× finer than the photo).
+Output: experiments/results/discrepancy_calibration{,_k2}.{md,csv}.
 """
 
 from __future__ import annotations
@@ -84,9 +85,21 @@ def scored(data: dict, lam: float, nu: float | None) -> list[dict]:
     return out
 
 
+DEFAULT_SETS = {  # sharp_supersample -> the fits its λ and ν are calibrated on
+    1: [f"96={COMMITTED_RESULTS / 'inverse_camera.csv'}", f"128={COMMITTED_RESULTS / 'inverse_camera_128.csv'}"],
+    2: [f"96={COMMITTED_RESULTS / 'inverse_camera_k2.csv'}", f"128={COMMITTED_RESULTS / 'inverse_camera_128_k2.csv'}"]}
+
+
 def main() -> None:
-    args = sys.argv[1:] or [f"96={COMMITTED_RESULTS / 'inverse_camera.csv'}",
-                            f"128={COMMITTED_RESULTS / 'inverse_camera_128.csv'}"]
+    import argparse
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("sets", nargs="*", metavar="SIZE=CSV")
+    p.add_argument("--sharp-supersample", type=int, choices=sorted(DEFAULT_SETS), default=1,
+                   help="calibrate on the fits made with this sharp_supersample (default: 1); output tagged _k2 for 2")
+    a = p.parse_args()
+    args = a.sets or DEFAULT_SETS[a.sharp_supersample]
+    tag = "" if a.sharp_supersample == 1 else f"_k{a.sharp_supersample}"
     sets = {}
     for arg in args:
         size, path = arg.split("=", 1)
@@ -122,8 +135,8 @@ def main() -> None:
                     lines.append(f"| {train} | {family} | {lam:.2f} | {'∞' if nu is None else f'{nu:.2f}'} | {loglik:.0f} | "
                                  f"{test_name} | {r['step']} | {r['fits']} | {r['inside_68']:.0%} | {r['inside_95']:.0%} | "
                                  f"{r['within_3_sigma_or_flagged']:.0%} |")
-    write_csv(RESULTS / "discrepancy_calibration.csv", rows)
-    (RESULTS / "discrepancy_calibration.md").write_text("\n".join(lines) + "\n")
+    write_csv(RESULTS / f"discrepancy_calibration{tag}.csv", rows)
+    (RESULTS / f"discrepancy_calibration{tag}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -252,9 +252,12 @@ class Photo:
     noise_sigma: float  # Gaussian σ (or the Poisson/read-noise level at mean intensity), linear
 
 
-def sharp_and_depth(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+def sharp_and_depth(scene: Scene, per_px: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """The camera's pinhole image of the wide scene (fine, composited, box-averaged) and the depth of
-    the front-most plane at each sensor pixel's centre."""
+    the front-most plane at each pixel's centre; ``per_px`` (a divisor of ``FINE``) pixels per sensor
+    pixel and axis (a target known finer than the sensor samples it)."""
+    if FINE % per_px:
+        raise ValueError(f"per_px must divide FINE = {FINE}, got {per_px}")
     alpha = scene.alpha_fine()
     p = scene.pad_px * FINE
     n = scene.wide_px * FINE
@@ -262,10 +265,11 @@ def sharp_and_depth(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     for k in range(len(scene.depths_m)):  # far to near: "over"
         a = alpha[k, p:p + n, p:p + n, None]
         out = a * scene.textures[k, p:p + n, p:p + n] + (1 - a) * out
-    sharp = out.reshape(scene.wide_px, FINE, scene.wide_px, FINE, 3).mean(axis=(1, 3))
-    centres = np.arange(scene.wide_px) + 0.5
+    m, step = scene.wide_px * per_px, FINE // per_px
+    sharp = out.reshape(m, step, m, step, 3).mean(axis=(1, 3))
+    centres = (np.arange(m) + 0.5) / per_px
     col, row = np.meshgrid(centres, centres)
-    depth = np.full((scene.wide_px, scene.wide_px), scene.depths_m[0])
+    depth = np.full((m, m), scene.depths_m[0])
     for k in range(1, len(scene.depths_m)):
         depth = np.where(scene.outlines[k](col, row), scene.depths_m[k], depth)
     return sharp, depth

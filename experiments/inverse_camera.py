@@ -16,8 +16,12 @@ Ladder:
 3. ``+ orders 5–6`` — step 2 with the eye's measured 5th and 6th orders in the truth (the fit
    models n ≤ 4).
 
-    .venv/bin/python experiments/inverse_camera.py [--eyes 30] [--size 64]
-    .venv/bin/python experiments/inverse_camera.py --time 128 256
+    .venv/bin/python experiments/inverse_camera.py [--eyes 30] [--size 64] [--sharp-supersample 2 --tag _k2]
+    .venv/bin/python experiments/inverse_camera.py --time 128 256 [--sharp-supersample 2]
+
+``--sharp-supersample 2`` gives each fit a sharp image (and depth map) 2× finer than the photo, as a
+researcher with a target known at a higher resolution than the camera samples it would
+(``FitSettings.sharp_supersample``); the fits are then at λ = 1 of that calibration.
 
 Output: experiments/results/inverse_camera.{csv,md,png}; with ``--time``, the wall time of two fits
 (eyes 60 and 61, ``+ camera`` photos with a 0.3 px blur) per size on one compiled fitter, the first
@@ -54,10 +58,13 @@ def main() -> None:
     p.add_argument("--eyes", type=int, default=30)
     p.add_argument("--size", type=int, default=64)
     p.add_argument("--tag", default="")
+    p.add_argument("--sharp-supersample", type=int, default=1, metavar="K",
+                   help="give the fit a sharp image K× finer than the photo (FitSettings.sharp_supersample)")
+    p.add_argument("--steps", type=int, nargs="+", choices=(1, 2, 3), default=(1, 2, 3), help="ladder steps to fit")
     p.add_argument("--time", type=int, nargs="+", metavar="SIZE", help="only time fits at these photo sizes")
     args = p.parse_args()
     if args.time:
-        time_fits(args.time)
+        time_fits(args.time, args.sharp_supersample)
         return
     eyes = np.asarray(json.loads(EYES.read_text())["OD_right_eyes"], np.float64)[10:10 + args.eyes, :28]
     eyes[:, :3] = 0.0
@@ -68,10 +75,11 @@ def main() -> None:
         name = ("shelf", "frame")[i % 2]
         scene, focus = ic.make_scene(name, n, MARGIN, seed=0)
         if name not in fitters:
-            sharp, depth = ic.sharp_and_depth(scene)
+            sharp, depth = ic.sharp_and_depth(scene, args.sharp_supersample)
             fitters[name] = ImageFitter(sharp, depth, fov_deg=scene.wide_px * PIXEL_ARCMIN / 60, focus_m=focus,
                                         pupil_diameter_mm=PUPIL, n_max=N_MAX, key=jax.random.key(0),
-                                        observed_shape=(n, n), uncertainty_scale=1.0)
+                                        observed_shape=(n, n), uncertainty_scale=1.0,
+                                        sharp_supersample=args.sharp_supersample)
         rng = np.random.default_rng(1000 + i)
         low = eye.copy()
         low[15:] = 0.0
@@ -85,6 +93,8 @@ def main() -> None:
                   STEPS[1]: ic.take_photo(images["low"], scene, n, seed=i, **camera),
                   STEPS[2]: ic.take_photo(images["high"], scene, n, seed=i, **camera)}
         for step, photo in photos.items():
+            if STEPS.index(step) + 1 not in args.steps:
+                continue
             t0 = time.perf_counter()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
@@ -97,19 +107,20 @@ def main() -> None:
     summarize(rows, args.tag)
 
 
-def time_fits(sizes) -> None:
+def time_fits(sizes, supersample: int = 1) -> None:
     eyes = np.asarray(json.loads(EYES.read_text())["OD_right_eyes"], np.float64)[:, :15]
     eyes[:, :3] = 0.0
-    out = {"machine": machine(), "fits": []}
+    out = {"machine": machine(), "sharp_supersample": supersample, "fits": []}
     for n in sizes:
         scene, focus = ic.make_scene("shelf", n, MARGIN)
-        sharp, depth = ic.sharp_and_depth(scene)
+        sharp, depth = ic.sharp_and_depth(scene, supersample)
         photos = [ic.take_photo(ic.render_eye_image(scene, eyes[k], focus_m=focus, pupil_diameter_mm=PUPIL,
                                                     pixel_arcmin=PIXEL_ARCMIN, n_rays=1024, seed=k),
                                 scene, n, seed=k, camera_sigma_px=0.3) for k in (60, 61)]
         t0 = time.perf_counter()  # the photos are made first: what is timed is the user's part
         fitter = ImageFitter(sharp, depth, fov_deg=scene.wide_px * PIXEL_ARCMIN / 60, focus_m=focus,
-                             pupil_diameter_mm=PUPIL, n_max=N_MAX, key=jax.random.key(0), observed_shape=(n, n))
+                             pupil_diameter_mm=PUPIL, n_max=N_MAX, key=jax.random.key(0), observed_shape=(n, n),
+                             sharp_supersample=supersample)
         for k, photo in zip((60, 61), photos):
             t1 = time.perf_counter()
             with warnings.catch_warnings():
@@ -119,7 +130,8 @@ def time_fits(sizes) -> None:
             out["fits"].append(dict(size=n, eye=k, seconds=t2 - t1, seconds_with_setup_and_compilation=t2 - t0,
                                     **{k_: v for k_, v in score(fit, eyes[k]).items() if k_ in ("rms_error_um", "max_abs_z")}))
             print(out["fits"][-1], flush=True)
-    (RESULTS / "inverse_camera_timing.json").write_text(json.dumps(out, indent=1) + "\n")
+    tag = "" if supersample == 1 else f"_k{supersample}"
+    (RESULTS / f"inverse_camera_timing{tag}.json").write_text(json.dumps(out, indent=1) + "\n")
 
 
 def summarize(rows, tag="") -> None:

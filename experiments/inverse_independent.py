@@ -214,7 +214,7 @@ def calibration_ladder() -> None:
     from vrr_jax.settings import FitSettings
 
     s = FitSettings()
-    lam, nu = s.uncertainty_scale, s.uncertainty_tail_dof
+    lam, nu = s.error_model()
     h68, h95 = interval_factor(0.68, nu), interval_factor(0.95, nu)
     table, boxed = [], []  # boxed: (label, |error| / reported σ of every coefficient) of the per-coefficient studies
     with (COMMITTED_RESULTS / "inverse_independent.csv").open() as fh:
@@ -229,12 +229,14 @@ def calibration_ladder() -> None:
                           within_3_sigma_or_flagged=np.mean([r["within_3_sigma"] == "True" or r["misfit"] == "True"
                                                              for r in sel]),
                           z_median=float("nan"), z_95th=float("nan")))
-    studies = [(f"{size}²: ", "independent generator (calibration data)", load(COMMITTED_RESULTS / name), lam)  # fitted at λ = 1
-               for size, name in ((96, "inverse_camera.csv"), (128, "inverse_camera_128.csv"))]
+    lam2, nu2 = FitSettings(sharp_supersample=2).error_model()
+    studies = [(f"{size}²{label}: ", "independent generator (calibration data)", load(COMMITTED_RESULTS / name), *ln)
+               for label, tag, ln in (("", "", (lam, nu)), (", sharp 2× finer", "_k2", (lam2, nu2)))
+               for size, name in ((96, f"inverse_camera{tag}.csv"), (128, f"inverse_camera_128{tag}.csv"))]  # at λ = 1
     benchmark = load(COMMITTED_RESULTS / "camera_photos_v1.csv")  # fitted with the defaults: σ as reported
     benchmark["steps"] = ["camera-photos-v1 (128²)"] * len(benchmark["steps"])
-    studies.append(("", "benchmark: measured, never tuned to", benchmark, 1.0))
-    for prefix, kind, data, scale in studies:
+    studies.append(("", "benchmark: measured, never tuned to", benchmark, 1.0, nu))
+    for prefix, kind, data, scale, nu in studies:
         for r in scored(data, scale, nu)[:-1]:  # scale: the stored σ's multiplier; [:-1]: not the pooled row
             m = np.array([st == r["step"] for st in data["steps"]])
             z = np.abs(data["err"][m] / data["sig"][m]) / scale
@@ -260,7 +262,8 @@ def calibration_ladder() -> None:
     for x, style, name in ((h68, ":", "68% interval"), (h95, "--", "95% interval"), (3.0, "-", "3σ")):
         ax.axvline(x, color="C3", ls=style, lw=1, label=name)
     ax.set_xlim(0, 6)
-    ax.set_xlabel(f"|error| / reported σ (λ = {lam:g}, Student-t ν = {nu:g}); whiskers 5–95%")
+    ax.set_xlabel(f"|error| / reported σ (defaults: λ = {lam:g}, ν = {nu:g}; sharp 2× finer: λ = {lam2:g}, "
+                  f"ν = {nu2:g}); whiskers 5–95%; lines: ν = {nu:g}")
     ax.legend(fontsize=7)
     ax.invert_yaxis()
     ax = axes[1]

@@ -26,8 +26,7 @@ from discrepancy_calibration import load, scored  # noqa: E402
 
 from vrr_jax.settings import FitSettings  # noqa: E402
 
-DEFAULT_LAMBDA = FitSettings().uncertainty_scale  # the fit's default λ and ν (discrepancy_calibration.py)
-DEFAULT_DOF = FitSettings().uncertainty_tail_dof
+DEFAULT_LAMBDA, DEFAULT_DOF = FitSettings().error_model()  # the fit's default λ and ν (sharp image at the photo's pitch)
 
 
 def summary(size: int, data: dict) -> list[dict]:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from vrr_jax.camera import apply_camera, gaussian_transfer, measured_transfer, padded_shape
+from vrr_jax.camera import apply_camera, gaussian_transfer, integrate_pixels, measured_transfer, padded_shape
 from vrr_jax.inverse import mirror_coefficients, point_reflection_coefficients
 from vrr_jax.zernike import wavefront_um
 
@@ -59,6 +59,51 @@ def test_where_the_psf_is_narrower_than_a_pixel_aliasing_favours_the_integrated_
     between the conventions is a pixel box, variance 1/12 px², which the fitted variance spans."""
     integrated, corrected = _photo_and_models(2.0, 0.4)
     assert integrated < 0.5 * corrected
+
+
+def _aliased_photo_and_models(sigma_px, seed=0):
+    """A scene with detail above the sensor's Nyquist frequency (a fine random field smoothed by
+    1.5 fine pixels), a Gaussian PSF of ``sigma_px``, the photo integrated over sensor pixels; models
+    from a sharp image at the sensor's pitch (k = 1) and 2× finer (k = 2: the PSF sampled there, the
+    fine pixel's sinc divided out, then each sensor pixel integrating its 2 × 2 block,
+    sharp_supersample). Errors relative to the photo's contrast."""
+    rng = np.random.default_rng(seed)
+    fine = ndimage.gaussian_filter(rng.random((64 * FINE, 64 * FINE)), 1.5, mode="wrap")
+    photo = _box(ndimage.gaussian_filter(fine, sigma_px * FINE, mode="wrap"))
+    err = {}
+    for k in (1, 2):
+        sharp = _box(fine, FINE // k)  # the sharp image's pixels integrate light
+        n = 15 * k + 1 - k % 2  # odd: the kernel centred on a pixel
+        t = (np.arange(n * FINE // k) + 0.5) / (FINE // k) - n / 2
+        g = np.exp(-0.5 * (t * 1.0 / k / sigma_px) ** 2)
+        kernel = _box(np.outer(g, g), FINE // k)  # the PSF integrated over the model's pixels
+        kernel /= kernel.sum()
+        model = ndimage.convolve(sharp, kernel, mode="wrap")
+        model = apply_camera(jnp.asarray(model), jnp.zeros(2), sharp_pixels="integrated", pad_px=0)
+        model = np.asarray(integrate_pixels(model, k))
+        err[k] = float(np.sqrt(np.mean((model - photo) ** 2)) / photo.std())
+    return err
+
+
+def test_a_sharp_image_finer_than_the_photo_removes_the_aliasing_the_model_misses():
+    """At the photo's pitch the model has only the sharp image's samples: the scene's detail above
+    Nyquist aliases into the photo through the PSF, which no kernel on that grid reproduces. Rendered
+    from a sharp image 2× finer and integrated over each photo pixel, the model makes that aliasing
+    too (measured: 20× closer at σ = 0.5 px, 14× at 0.8 px)."""
+    for sigma in (0.5, 0.8):
+        err = _aliased_photo_and_models(sigma)
+        assert err[2] < 0.15 * err[1], (sigma, err)
+
+
+def test_pixel_integration_is_the_block_mean():
+    rng = np.random.default_rng(2)
+    img = rng.random((6, 9, 2))
+    brute = np.array([[img[3 * r:3 * r + 3, 3 * c:3 * c + 3].mean(axis=(0, 1)) for c in range(3)] for r in range(2)])
+    np.testing.assert_allclose(integrate_pixels(img, 3), brute)
+    np.testing.assert_allclose(np.asarray(integrate_pixels(jnp.asarray(img), 3)), brute, atol=1e-6)
+    assert integrate_pixels(img, 1) is img
+    with pytest.raises(ValueError, match="whole 2x2"):
+        integrate_pixels(img, 2)
 
 
 def test_gaussian_camera_blur_matches_scipy():

@@ -52,3 +52,46 @@ def test_a_small_supersampled_camera_photo_is_recovered_within_3_sigma(tmp_path)
     np.testing.assert_allclose(saved["interval_95_um"], fit.interval(0.95))
     back = ImageFit.load(path)
     assert back.tail_dof == fit.tail_dof and np.allclose(back.interval(0.68), fit.interval(0.68))
+
+
+def test_a_sharp_image_twice_as_fine_cuts_the_model_error_on_an_independent_photo():
+    """sharp_supersample: the model at the true eye against a noise-free photo made by exact wave
+    optics (an FFT of the pupil, not our PSF code) of one textured plane, 4× finer than the sensor
+    and pixel-integrated. From a sharp image at the photo's pitch the model misses by the scene's
+    aliasing; from one 2× finer, rendered there and integrated over each photo pixel, by several
+    times less (measured: 0.00073 → 0.00014 here; 0.0034 → 0.0006 and 0.0051 → 0.0011 at 96²,
+    model_error_diagnosis.py). The trust mask is the same photo-pixel mask."""
+    import dataclasses
+
+    import model_error_diagnosis as md
+
+    n, margin = 32, 12
+    full, focus = ic.make_scene("frame", n, margin, seed=0)
+    scene = dataclasses.replace(full, textures=full.textures[:1], outlines=[lambda x, y: np.ones_like(x, bool)],
+                                depths_m=full.depths_m[:1])
+    truth = np.zeros(15)
+    truth[4], truth[5], truth[7], truth[12] = 0.10, -0.08, 0.05, 0.04
+    photo = ic.take_photo(md.exact_wave_image(scene, truth, focus), scene, n, diffraction=False, noise_sigma=0.0)
+    theta = np.concatenate([truth[3:], [0.0, 0.0, 1.0, 0.0]])
+    miss, masks = {}, {}
+    for k in (1, 2):
+        sharp, depth = ic.sharp_and_depth(scene, k)
+        fitter = ImageFitter(sharp, depth, fov_deg=scene.wide_px * PIXEL_ARCMIN / 60, focus_m=focus,
+                             pupil_diameter_mm=6.0, n_max=4, key=jax.random.key(0), observed_shape=(n, n),
+                             camera_blur="off", sharp_supersample=k)
+        used = np.asarray(fitter.weights) > 0
+        masks[k] = used
+        pred = np.asarray(fitter.predict(theta))
+        assert pred.shape == photo.observed.shape
+        miss[k] = float(np.sqrt(np.mean((pred - photo.observed)[used] ** 2)))
+    np.testing.assert_array_equal(masks[1], masks[2])
+    assert miss[2] < 0.35 * miss[1], miss
+    # With occlusion, the depth-edge bands are found on the fine depth map and kept in photo pixels.
+    masks = [np.asarray(ImageFitter(*ic.sharp_and_depth(full, k), fov_deg=full.wide_px * PIXEL_ARCMIN / 60,
+                                    focus_m=focus, pupil_diameter_mm=6.0, n_max=4, key=jax.random.key(0),
+                                    observed_shape=(n, n), sharp_supersample=k).weights) > 0 for k in (1, 2)]
+    assert masks[0].shape == masks[1].shape == (n, n) and 0.1 < masks[1].mean() < 0.9
+    assert np.mean(masks[0] == masks[1]) > 0.93, np.mean(masks[0] == masks[1])
+    with np.testing.assert_raises_regex(ValueError, "multiples of 3"):
+        ImageFitter(sharp, depth, fov_deg=1.0, focus_m=focus, pupil_diameter_mm=6.0, key=jax.random.key(0),
+                    observed_shape=(n, n), sharp_supersample=3)

@@ -268,6 +268,10 @@ def test_fit_image_flags_reach_the_fit_settings():
     assert _settings_from_flags(FitSettings, _parser().parse_args(base), FIT_FLAGS) == FitSettings()
     with pytest.raises(UsageError, match="--psf-size"):
         _settings_from_flags(FitSettings, _parser().parse_args(base + ["--psf-size", "60"]), FIT_FLAGS)
+    args = _parser().parse_args(base + ["--sharp-supersample", "2"])
+    assert _settings_from_flags(FitSettings, args, FIT_FLAGS).sharp_supersample == 2
+    with pytest.raises(UsageError, match="--sharp-supersample"):
+        _settings_from_flags(FitSettings, _parser().parse_args(base + ["--sharp-supersample", "0"]), FIT_FLAGS)
 
 
 def test_fit_image_takes_one_measured_camera_and_checks_it(tmp_path, capsys):

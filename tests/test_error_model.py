@@ -69,17 +69,21 @@ def test_bad_input_is_refused_by_name():
     assert FitSettings(uncertainty_tail_dof=None).uncertainty_tail_dof is None
 
 
-def test_the_fits_defaults_are_the_calibration_of_the_generator_photos():
-    """λ and ν of FitSettings are the maximum-likelihood Student-t of the committed independent-camera
-    fits (experiments/inverse_camera.py at λ = 1, 96² and 128², 30 eyes × 3 steps each): a re-run
-    of the study that moves them makes this fail until the defaults follow."""
+@pytest.mark.parametrize("k, tag, measured", [(1, "", (2.90, 4.50)), (2, "_k2", None)])
+def test_the_fits_defaults_are_the_calibration_of_the_generator_photos(k, tag, measured):
+    """λ and ν of FitSettings (AUTO: CALIBRATED_ERROR_MODEL for its sharp_supersample k) are the
+    maximum-likelihood Student-t of the committed independent-camera fits (experiments/inverse_camera.py
+    at λ = 1, 96² and 128², 30 eyes × 3 steps each, given a sharp image at the photo's pitch or 2×
+    finer): a re-run of the study that moves them makes this fail until the defaults follow."""
     z = []
-    for name in ("inverse_camera.csv", "inverse_camera_128.csv"):
+    for name in (f"inverse_camera{tag}.csv", f"inverse_camera_128{tag}.csv"):
         for row in csv.DictReader((RESULTS / name).open()):
-            js = sorted(int(k[5:]) for k in row if k.startswith("err_c"))
+            js = sorted(int(k_[5:]) for k_ in row if k_.startswith("err_c"))
             z += [float(row[f"err_c{j}"]) / float(row[f"sigma_c{j}"]) for j in js]
     assert len(z) == 2 * 90 * 12
     scale, nu = calibrate_student_t(z)
-    s = FitSettings()
-    assert s.uncertainty_tail_dof == pytest.approx(nu, abs=0.25)  # measured 4.50
-    assert s.uncertainty_scale == pytest.approx(sigma_multiplier(scale, nu), abs=0.05)  # measured 2.90
+    lam, dof = FitSettings(sharp_supersample=k).error_model()
+    assert dof == pytest.approx(nu, abs=0.25)
+    assert lam == pytest.approx(sigma_multiplier(scale, nu), abs=0.05)
+    assert FitSettings(sharp_supersample=k + 2).error_model() == FitSettings(sharp_supersample=2).error_model()
+    assert FitSettings(uncertainty_scale=1.0, uncertainty_tail_dof=None).error_model() == (1.0, None)

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["SHIFT_PAD_PX", "SHARP_PIXELS", "fourier_shift", "apply_camera", "padded_shape", "measured_transfer",
-           "pixel_transfer", "gaussian_transfer"]
+           "pixel_transfer", "gaussian_transfer", "integrate_pixels"]
 
 SHIFT_PAD_PX = 16  # mirrored padding of the Fourier filter (its ringing then falls as 1/d², not 1/d)
 SHARP_PIXELS = ("integrated", "point")
@@ -96,6 +96,17 @@ def fourier_shift(image, shift_px, pad_px: int = SHIFT_PAD_PX):
     """Shift ``image`` [H, W, C] by ``shift_px = (cols, rows)`` pixels (sub-pixel, differentiable;
     mirrored padding, see :func:`apply_camera`)."""
     return apply_camera(image, shift_px, pad_px=pad_px)
+
+
+def integrate_pixels(image, k: int):
+    """The photo of a frame ``image`` [kH, kW, …] sampled k× finer than the sensor: each sensor pixel
+    integrates (averages) its k × k block → [H, W, …] (NumPy or JAX arrays; k = 1: unchanged)."""
+    if k == 1:
+        return image
+    h, w = image.shape[0] // k, image.shape[1] // k
+    if h * k != image.shape[0] or w * k != image.shape[1]:
+        raise ValueError(f"a {image.shape[0]}x{image.shape[1]} frame does not hold whole {k}x{k} pixel blocks")
+    return image.reshape((h, k, w, k) + image.shape[2:]).mean(axis=(1, 3))
 
 
 def measured_transfer(frame_shape, *, psf=None, mtf=None, pad_px: int = SHIFT_PAD_PX) -> np.ndarray:

@@ -79,6 +79,14 @@ left); user ``weights`` ([H, W], ≥ 0) multiply in:
 
 * ``sharp`` may be *larger* than ``observed`` (a margin of known scene around the photo, e.g. a
   displayed or printed target): the model renders the larger scene and compares the centre crop;
+* ``sharp`` may be *finer* than ``observed`` (``sharp_supersample`` k: k × k sharp and depth pixels
+  per photo pixel, e.g. a target known at a higher resolution than the camera samples it): the
+  model renders at the fine pitch and each photo pixel integrates its k × k block
+  (:func:`vrr_jax.camera.integrate_pixels`). At k = 1 the model has only the sharp image's samples:
+  a scene with detail above the photo's Nyquist frequency aliases into the photo in a way that no
+  PSF on that grid reproduces (the model misses a noise-free independent photo at the true eye by
+  0.003–0.005 RMS, a third to a half of 1% noise); k = 2 cuts that miss about 5× at ≈ k² the work
+  (``experiments/model_error_diagnosis.py``; BENCHMARKS);
 * ``border="auto"``: pixels closer to the frame than the blur reach (the largest defocus blur
   radius of the scene plus ``aberration_mrad``, less the margin) are left out — light from beyond
   the frame reaches them;
@@ -112,7 +120,9 @@ then scaled by ``uncertainty_scale`` (λ), and the intervals (:meth:`ImageFit.in
 with ``uncertainty_tail_dof`` (ν) degrees of freedom whose standard deviation is the reported σ
 (:mod:`vrr_jax.error_model`): λ and ν are the maximum-likelihood fit of the errors of the independent
 camera generator's photos (``experiments/discrepancy_calibration.py``; BENCHMARKS), never of the
-benchmark photos they are measured on. The fit file's ``uncertainty`` says what the error bars include,
+benchmark photos they are measured on — one calibration per ``sharp_supersample``
+(:data:`~vrr_jax.settings.CALIBRATED_ERROR_MODEL`: a sharp image finer than the photo leaves less
+model error to cover). The fit file's ``uncertainty`` says what the error bars include,
 ``error_distribution`` their family, ``interval_68_um`` / ``interval_95_um`` the intervals.
 """
 
@@ -137,7 +147,7 @@ try:  # optimistix 0.1.0's Gauss–Newton internals, for _LevenbergMarquardt's p
 except ImportError:  # another layout: optimistix's own step (the same iterates, a slower compilation)
     _GaussNewtonState = None
 
-from .camera import apply_camera, fourier_shift, measured_transfer
+from .camera import apply_camera, fourier_shift, integrate_pixels, measured_transfer
 from .messages import warn
 from .clinical import defocus_um_from_diopters
 from .compile_options import jit_fast_compile
@@ -757,11 +767,18 @@ class ImageFitter:
                  camera_psf=None, camera_mtf=None, **changes):
         s = FitSettings.of(settings, **changes)
         sharp = _as_image(sharp)
+        k = self.supersample = s.sharp_supersample
+        if sharp.shape[0] % k or sharp.shape[1] % k:
+            raise ValueError(f"sharp_supersample={k}: the sharp image's sides {sharp.shape[:2]} must be multiples of "
+                             f"{k} (whole {k}x{k} blocks per photo pixel)")
+        photo_frame = (sharp.shape[0] // k, sharp.shape[1] // k) + sharp.shape[2:]  # the rendered frame, photo pixels
         measured = camera_psf is not None or camera_mtf is not None
         s = s.replace(camera_blur=("off" if measured else "fit") if s.camera_blur == "auto" else s.camera_blur)
+        lam, nu = s.error_model()  # resolved: what the fit file records
+        s = s.replace(uncertainty_scale=lam, uncertainty_tail_dof=nu)
         self.camera_psf = None if camera_psf is None else np.asarray(camera_psf, np.float64)
         self.camera_mtf = None if camera_mtf is None else np.asarray(camera_mtf, np.float64)
-        self.transfer = (measured_transfer(sharp.shape, psf=self.camera_psf, mtf=self.camera_mtf)
+        self.transfer = (measured_transfer(photo_frame, psf=self.camera_psf, mtf=self.camera_mtf)
                          if measured else None)
         self.n_camera = 4 + (s.camera_blur == "fit")
         depth_np = np.asarray(depth_m, dtype=np.float64)
@@ -769,11 +786,12 @@ class ImageFitter:
             raise ValueError(f"depth_m {depth_np.shape} does not match the images {sharp.shape[:2]}")
         self.vergence = vergence_D(depth_np)
         self.single_depth = bool(np.ptp(self.vergence) < 1e-9)
-        self.margin, self.shape = self._frame(sharp.shape, observed_shape)
+        self.margin, self.shape = self._frame(photo_frame, observed_shape)
         self.n_coef = n_modes(s.n_max)
         self.n_fit = self.n_coef - 3
         self.fov_deg, self.focus_m, self.pupil_diameter_mm, self.key = float(fov_deg), focus_m, pupil_diameter_mm, key
-        self.pixel_arcmin = pixel_arcmin(fov_deg, sharp.shape[1])
+        self.pixel_arcmin = pixel_arcmin(fov_deg, sharp.shape[1])  # the model's render pitch
+        self.photo_pixel_arcmin = k * self.pixel_arcmin
         self.dtype = jnp.result_type(float)
         self.base = Eye(jnp.zeros(self.n_coef, self.dtype), float(pupil_diameter_mm), float(s.wavelength_nm))
         self.setup = plan_render(depth_np, fov_deg=fov_deg, width_px=sharp.shape[1],
@@ -834,11 +852,22 @@ class ImageFitter:
         fit_blur = s.camera_blur == "fit"
         transfer = None if self.transfer is None else jnp.asarray(self.transfer)
 
+        k = self.supersample
+
         def camera_filter(img, cam, sharp_pixels=s.sharp_pixels):
             """The camera's linear optics on a rendered frame (:mod:`vrr_jax.camera`: sub-pixel shift,
-            the pixel convention, its blur) and the photo's crop."""
-            out = apply_camera(img, cam[:2], blur_var_px2=cam[4] if fit_blur else 0.0, sharp_pixels=sharp_pixels,
-                               transfer=transfer)
+            the pixel convention, its blur) and the photo's crop. With ``sharp_supersample`` k > 1 the
+            frame is k× finer than the photo: shift and blur act there (in photo pixels: ×k, ×k²),
+            then each photo pixel integrates its k × k block, then a measured camera transfer (given
+            in photo pixels) acts on the photo's grid."""
+            if k == 1:
+                out = apply_camera(img, cam[:2], blur_var_px2=cam[4] if fit_blur else 0.0, sharp_pixels=sharp_pixels,
+                                   transfer=transfer)
+            else:
+                out = integrate_pixels(apply_camera(img, k * cam[:2], blur_var_px2=k * k * cam[4] if fit_blur else 0.0,
+                                                    sharp_pixels=sharp_pixels), k)
+                if transfer is not None:
+                    out = apply_camera(out, jnp.zeros(2, out.dtype), transfer=transfer)
             return out[m_r:m_r + h_o, m_c:m_c + w_o]
 
         def camera(img, cam, sharp_pixels=s.sharp_pixels):
@@ -1040,7 +1069,8 @@ class ImageFitter:
                 raise ValueError(f"weights must be a finite, non-negative {h_o}x{w_o} map (the photo's size), got "
                                  f"shape {user.shape}")
             w = w * user
-        pixel_mrad = self.pixel_arcmin * ARCMIN_IN_MRAD
+        pixel_mrad = self.photo_pixel_arcmin * ARCMIN_IN_MRAD
+        k = self.supersample
 
         def reach_px(vergence):  # geometric blur radius (defocus + the aberration allowance), pixels
             return self._reach_mrad(vergence, s) / pixel_mrad + 1.0
@@ -1067,7 +1097,8 @@ class ImageFitter:
                 from scipy.ndimage import distance_transform_edt
 
                 radius = float(reach_px(v[edge]).max())
-                band = distance_transform_edt(~edge) <= radius
+                band = distance_transform_edt(~edge) <= k * radius  # on the sharp image's grid
+                band = band.reshape(band.shape[0] // k, k, band.shape[1] // k, k).any(axis=(1, 3))  # photo pixels
                 m_r, m_c = self.margin
                 w = w * ~band[m_r:m_r + h_o, m_c:m_c + w_o]
         if w.sum() <= 0 or (w > 0).sum() < 4 * (self.n_fit + self.n_camera):
@@ -1275,7 +1306,7 @@ class ImageFitter:
         # (a blur moves light, it does not make or lose it; no render, on the host: nothing to compile).
         (m_r, m_c), (h_o, w_o) = self.margin, self.shape[:2]
         used = (np.asarray(self._w) > 0)[..., None]
-        sharp = np.asarray(self._scene[0], np.float64)[m_r:m_r + h_o, m_c:m_c + w_o]
+        sharp = integrate_pixels(np.asarray(self._scene[0], np.float64), self.supersample)[m_r:m_r + h_o, m_c:m_c + w_o]
         gain0 = float(np.sum(np.where(used, np.asarray(obs, np.float64), 0.0)) / max(np.sum(np.where(used, sharp, 0.0)), 1e-12))
         camera0 = [0.0, 0.0, gain0, 0.0] + [0.0] * (self.n_camera - 4)
         theta0 = jnp.asarray(np.concatenate([start[3:], camera0]).astype(self.dtype))

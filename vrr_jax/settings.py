@@ -39,7 +39,7 @@ from .error_model import MIN_TAIL_DOF
 
 __all__ = ["AUTO", "Auto", "is_auto", "SettingsError", "PSFSettings", "RenderSettings", "FitSettings",
            "DEFAULT_RAYS", "FIT_RAYS", "MAX_LAYERS", "PSF_FLAT_NAMES", "POSTERIOR_MOVES", "LIMITS", "MAX_CHAIN_STEPS",
-           "MAX_WALKERS", "MAX_POPULATION"]
+           "MAX_WALKERS", "MAX_POPULATION", "CALIBRATED_ERROR_MODEL", "default_walkers"]
 
 
 class Auto:
@@ -90,9 +90,23 @@ PSF_FLAT_NAMES = {"method": "psf_method", "size": "psf_size"}  # PSFSettings fie
 # 128 MiB complex field, 10⁴ solver steps hours.
 LIMITS = {"n_rays": 100_000_000, "psf_size": 2047, "pupil_samples": 4096, "oversample": 16, "splat_supersample": 16,
           "max_layers": 512, "fill_downsample": 64, "size_classes": 64, "layer_chunk": 1024, "n_max": 10,
-          "max_steps": 10_000, "tile_px": 4096, "refine_supersample": 16}
+          "max_steps": 10_000, "tile_px": 4096, "refine_supersample": 16,
+          "sharp_supersample": 8}
 MAX_CHAIN_STEPS = 1_000_000  # a posterior's step budget (sampling.n_steps, vrr sample --steps)
 MAX_WALKERS = 4096  # emcee walkers (sampling.n_walkers, vrr sample --walkers)
+# λ (σ multiplier) and ν (Student-t degrees of freedom) that uncertainty_scale / uncertainty_tail_dof
+# = AUTO take, per sharp_supersample: each the maximum-likelihood Student-t of the errors of the
+# independent camera generator's fits at 96² and 128² given a sharp image of that pitch
+# (experiments/discrepancy_calibration.py [--sharp-supersample 2]; tests/test_error_model.py holds the
+# table to the committed fits). k ≥ 3 takes k = 2's: the model error only shrinks with k.
+CALIBRATED_ERROR_MODEL = {1: (2.9, 4.5), 2: (2.9, 4.5)}
+MIN_DEFAULT_WALKERS = 32  # the walkers of n_walkers=None, unless the fit has more than 16 parameters
+
+
+def default_walkers(n_parameters: int) -> int:
+    """The ensemble of ``n_walkers=None``: 32 walkers, or 2 per parameter where that is more (emcee's
+    minimum is 2 × the parameters; a camera-blur fit of ``n_max=4`` has 17)."""
+    return max(MIN_DEFAULT_WALKERS, 2 * int(n_parameters))
 MAX_POPULATION = 10_000  # eyes of one population run (eye.population_size)
 
 
@@ -431,14 +445,18 @@ class FitSettings(_Base):
     nuisance parameter), ``"off"``, or ``"auto"`` (fitted unless a measured camera PSF/MTF is given);
     ``sharp_pixels`` ``"integrated"`` (the sharp image's pixels integrate light, as a photo's do: one
     pixel sinc is divided out of the pixel-integrated PSFs) or ``"point"`` (point samples);
+    ``sharp_supersample`` k: the sharp image and depth map hold k × k pixels per photo pixel (a
+    target known finer than the camera samples it); the model renders at that pitch and integrates
+    over each photo pixel, so it makes the photo's aliasing too (≈ k² the work; :mod:`vrr_jax.inverse`);
     ``model_discrepancy`` ``"spread"`` (the intervals include the spread of the answer across the
     plausible forward models: :mod:`vrr_jax.inverse`, "Model discrepancy") or ``"off"``, each
     alternative's difference taken as ``discrepancy_scale`` σ; with ``"spread"`` the covariance is
     then multiplied by ``uncertainty_scale``² and ``uncertainty_floor_um``² added to each
     coefficient's variance, and the intervals are those of a Student-t with ``uncertainty_tail_dof``
     degrees of freedom (> 2; None: Gaussian) whose standard deviation is the reported σ
-    (:mod:`vrr_jax.error_model`; λ and ν are the maximum-likelihood fit on the independent camera
-    generator's photos at 96² and 128²: BENCHMARKS, "Model error");
+    (:mod:`vrr_jax.error_model`); ``AUTO`` (both defaults): :data:`CALIBRATED_ERROR_MODEL` for the
+    ``sharp_supersample`` — the maximum-likelihood fit on the independent camera generator's photos
+    at 96² and 128² (BENCHMARKS, "Model error"; :meth:`error_model`);
     ``symmetry_starts``: also start from the point reflection and the x / y mirrors of the answer.
     """
 
@@ -460,11 +478,12 @@ class FitSettings(_Base):
     restart_on_misfit: bool = True
     camera_blur: Literal["auto", "fit", "off"] = "auto"
     sharp_pixels: Literal["integrated", "point"] = "integrated"
+    sharp_supersample: int = 1
     model_discrepancy: Literal["spread", "off"] = "spread"
     discrepancy_scale: float = 1.0
-    uncertainty_scale: float = 2.9  # σ multiplier λ = s·√(ν/(ν−2)), MLE on the camera generator (BENCHMARKS)
+    uncertainty_scale: float | Auto = AUTO  # σ multiplier λ = s·√(ν/(ν−2)); AUTO: CALIBRATED_ERROR_MODEL
     uncertainty_floor_um: float = 0.0
-    uncertainty_tail_dof: float | None = 4.5  # ν of the same MLE (heavy tails); None: Gaussian intervals
+    uncertainty_tail_dof: float | Auto | None = AUTO  # ν (heavy tails); None: Gaussian; AUTO: as λ
     symmetry_starts: bool = True
 
     def __post_init__(self):
@@ -494,15 +513,25 @@ class FitSettings(_Base):
         self._number("wavelength_nm")
         self._choice("camera_blur", ("auto", "fit", "off"))
         self._choice("sharp_pixels", ("integrated", "point"))
+        self._int("sharp_supersample", 1, optional=False)
         self._choice("model_discrepancy", ("spread", "off"))
         self._number("discrepancy_scale")
-        self._number("uncertainty_scale")
+        if not self._auto("uncertainty_scale", True):
+            self._number("uncertainty_scale")
         self._number("uncertainty_floor_um", allow_zero=True)
-        self._number("uncertainty_tail_dof", optional=True)
-        if self.uncertainty_tail_dof is not None and self.uncertainty_tail_dof <= MIN_TAIL_DOF:
+        if not self._auto("uncertainty_tail_dof", True):
+            self._number("uncertainty_tail_dof", optional=True)
+        if self.uncertainty_tail_dof not in (None, AUTO) and self.uncertainty_tail_dof <= MIN_TAIL_DOF:
             self._fail("uncertainty_tail_dof", f"a number > {MIN_TAIL_DOF:g} (a Student-t with finite variance) "
                                                "or None (Gaussian)")
         self._flag("symmetry_starts")
+
+    def error_model(self) -> tuple[float, float | None]:
+        """``(uncertainty_scale, uncertainty_tail_dof)`` with ``AUTO`` resolved: the calibration of
+        :data:`CALIBRATED_ERROR_MODEL` for this ``sharp_supersample`` (k ≥ 3: k = 2's)."""
+        lam, nu = CALIBRATED_ERROR_MODEL[min(self.sharp_supersample, max(CALIBRATED_ERROR_MODEL))]
+        return (lam if self.uncertainty_scale is AUTO else self.uncertainty_scale,
+                nu if self.uncertainty_tail_dof is AUTO else self.uncertainty_tail_dof)
 
     @classmethod
     def flat_names(cls) -> tuple[str, ...]:
