@@ -16,7 +16,8 @@ time, on photos that share no code with the model (``independent_camera.py``):
    no camera blur) against the noise-free exact-wave single-plane photo, RMS over the trusted pixels,
    for the scene as it is and band-limited (textures blurred by σ = 2 sensor px before anything:
    little power above the sensor's Nyquist frequency, so the sharp image at sensor resolution is
-   hardly aliased), with either pixel convention.
+   hardly aliased), with either pixel convention, and from a sharp image 2× and 4× finer than the
+   photo (``sharp_supersample``: the model renders there and integrates over each photo pixel).
 
     .venv/bin/python experiments/model_error_diagnosis.py [--eyes 6]
 
@@ -134,17 +135,20 @@ def residual_rows(eyes) -> list[dict]:
         name = ("shelf", "frame")[i % 2]
         for smooth in (0.0, 2.0):
             scene, focus = far_plane(name, smooth)
-            sharp, depth = ic.sharp_and_depth(scene)
             photo = ic.take_photo(exact_wave_image(scene, c, focus), scene, N, seed=i, diffraction=False, noise_sigma=0.0).observed
-            for pixels in ("integrated", "point"):
+            for pixels, per_px in (("integrated", 1), ("point", 1), ("integrated", 2), ("integrated", 4)):
+                if smooth > 0 and per_px > 1:
+                    continue
+                sharp, depth = ic.sharp_and_depth(scene, per_px)
                 fitter = ImageFitter(sharp, depth, fov_deg=scene.wide_px * PIXEL_ARCMIN / 60, focus_m=focus,
                                      pupil_diameter_mm=PUPIL, n_max=4, key=jax.random.key(0), observed_shape=(N, N),
-                                     camera_blur="off", sharp_pixels=pixels)
+                                     camera_blur="off", sharp_pixels=pixels, sharp_supersample=per_px)
                 pred = np.asarray(fitter.predict(np.concatenate([c[3:], [0.0, 0.0, 1.0, 0.0]])))
                 used = np.asarray(fitter.weights) > 0
                 resid = (pred - photo)[used]
                 rows.append(dict(eye=10 + i, scene=name, band_limited=smooth > 0, sharp_pixels=pixels,
-                                 residual_rms=float(np.sqrt(np.mean(resid**2))), photo_std=float(np.std(photo[used]))))
+                                 sharp_supersample=per_px, residual_rms=float(np.sqrt(np.mean(resid**2))),
+                                 photo_std=float(np.std(photo[used]))))
                 print(rows[-1], flush=True)
     return rows
 
