@@ -28,6 +28,9 @@ def test_unknown_keys_and_bad_types_are_named():
         load_config({"colour": "red"})
     with pytest.raises(ConfigError, match="in sweep"):
         load_config({"sweep": {"rendering.zoom": [1, 2]}})
+    with pytest.raises(ConfigError, match="fitting.sharp_supersample: expected 1 in a run"):
+        load_config({"fitting": {"sharp_supersample": 2}})
+    assert load_config({"sampling": {"n_walkers": None}}).sampling.n_walkers is None
 
 
 def test_overrides_and_infinity():
