@@ -69,8 +69,8 @@ def test_bad_input_is_refused_by_name():
     assert FitSettings(uncertainty_tail_dof=None).uncertainty_tail_dof is None
 
 
-@pytest.mark.parametrize("k, tag, measured", [(1, "", (2.90, 4.50)), (2, "_k2", None)])
-def test_the_fits_defaults_are_the_calibration_of_the_generator_photos(k, tag, measured):
+@pytest.mark.parametrize("k, tag", [(1, ""), (2, "_k2")])  # measured: (2.90, 4.50) and (2.19, 3.49)
+def test_the_fits_defaults_are_the_calibration_of_the_generator_photos(k, tag):
     """λ and ν of FitSettings (AUTO: CALIBRATED_ERROR_MODEL for its sharp_supersample k) are the
     maximum-likelihood Student-t of the committed independent-camera fits (experiments/inverse_camera.py
     at λ = 1, 96² and 128², 30 eyes × 3 steps each, given a sharp image at the photo's pitch or 2×

@@ -99,7 +99,7 @@ MAX_WALKERS = 4096  # emcee walkers (sampling.n_walkers, vrr sample --walkers)
 # independent camera generator's fits at 96² and 128² given a sharp image of that pitch
 # (experiments/discrepancy_calibration.py [--sharp-supersample 2]; tests/test_error_model.py holds the
 # table to the committed fits). k ≥ 3 takes k = 2's: the model error only shrinks with k.
-CALIBRATED_ERROR_MODEL = {1: (2.9, 4.5), 2: (2.9, 4.5)}
+CALIBRATED_ERROR_MODEL = {1: (2.9, 4.5), 2: (2.19, 3.49)}
 MIN_DEFAULT_WALKERS = 32  # the walkers of n_walkers=None, unless the fit has more than 16 parameters
 
 
