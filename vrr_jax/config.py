@@ -473,7 +473,6 @@ def validate_config(config: RunConfig) -> RunConfig:
              "an integer >= 1", r.cohort_batch_size)
     _existing_file("fitting.observed", f.observed)
     _positive("fitting.noise_level", f.noise_level, allow_zero=True)
-    fit_settings(config)
     _require(fit_settings(config).sharp_supersample == 1, "fitting.sharp_supersample",
              "1 in a run (its photo has the scene's pixels; vrr fit-image --sharp-supersample or the API take a sharp "
              "image finer than the photo)", f.sharp_supersample)

@@ -1098,7 +1098,7 @@ class ImageFitter:
 
                 radius = float(reach_px(v[edge]).max())
                 band = distance_transform_edt(~edge) <= k * radius  # on the sharp image's grid
-                band = band.reshape(band.shape[0] // k, k, band.shape[1] // k, k).any(axis=(1, 3))  # photo pixels
+                band = integrate_pixels(band.astype(np.float64), k) > 0  # any of its block: photo pixels
                 m_r, m_c = self.margin
                 w = w * ~band[m_r:m_r + h_o, m_c:m_c + w_o]
         if w.sum() <= 0 or (w > 0).sum() < 4 * (self.n_fit + self.n_camera):

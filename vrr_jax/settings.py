@@ -101,13 +101,13 @@ MAX_WALKERS = 4096  # emcee walkers (sampling.n_walkers, vrr sample --walkers)
 # table to the committed fits). k ≥ 3 takes k = 2's: the model error only shrinks with k.
 CALIBRATED_ERROR_MODEL = {1: (2.9, 4.5), 2: (2.19, 3.49)}
 MIN_DEFAULT_WALKERS = 32  # the walkers of n_walkers=None, unless the fit has more than 16 parameters
+MAX_POPULATION = 10_000  # eyes of one population run (eye.population_size)
 
 
 def default_walkers(n_parameters: int) -> int:
     """The ensemble of ``n_walkers=None``: 32 walkers, or 2 per parameter where that is more (emcee's
     minimum is 2 × the parameters; a camera-blur fit of ``n_max=4`` has 17)."""
     return max(MIN_DEFAULT_WALKERS, 2 * int(n_parameters))
-MAX_POPULATION = 10_000  # eyes of one population run (eye.population_size)
 
 
 def _unknown(owner: str, names, allowed) -> None:
