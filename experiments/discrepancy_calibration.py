@@ -15,11 +15,12 @@ Student-t fits of z = error / σ_total, pooled over both sizes (the defaults ``u
 ``uncertainty_tail_dof``) and cross-validated (calibrated on one size, scored on the other), with
 the per-step coverage of each calibration's own intervals.
 
-    .venv/bin/python experiments/discrepancy_calibration.py [SIZE=CSV ...] [--sharp-supersample 2]
+    .venv/bin/python experiments/discrepancy_calibration.py [SIZE=CSV ...] [--sharp-supersample 2 [--unmodelled-orders 0]]
 
-Default: 96=results/inverse_camera.csv 128=results/inverse_camera_128.csv (with
-``--sharp-supersample 2``: the ``_k2`` CSVs, fits given a sharp image 2× finer than the photo).
-Output: experiments/results/discrepancy_calibration{,_k2}.{md,csv}.
+Default: 96=results/inverse_camera.csv 128=results/inverse_camera_128.csv; with
+``--sharp-supersample 2`` (fits given a sharp image 2× finer than the photo, ``unmodelled_orders``
+its AUTO 2) the ``_k2_orders2`` CSVs, and with ``--unmodelled-orders 0`` too the ``_k2`` ones.
+Output: experiments/results/discrepancy_calibration{,_k2,_k2_orders2}.{md,csv}.
 """
 
 from __future__ import annotations
@@ -85,21 +86,28 @@ def scored(data: dict, lam: float, nu: float | None) -> list[dict]:
     return out
 
 
-DEFAULT_SETS = {  # sharp_supersample -> the fits its λ and ν are calibrated on
-    1: [f"96={COMMITTED_RESULTS / 'inverse_camera.csv'}", f"128={COMMITTED_RESULTS / 'inverse_camera_128.csv'}"],
-    2: [f"96={COMMITTED_RESULTS / 'inverse_camera_k2.csv'}", f"128={COMMITTED_RESULTS / 'inverse_camera_128_k2.csv'}"]}
+TAGS = {(1, 0): "", (2, 0): "_k2", (2, 2): "_k2_orders2"}  # (sharp_supersample, unmodelled_orders) -> files
 
 
 def main() -> None:
     import argparse
 
+    from vrr_jax.settings import FitSettings
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("sets", nargs="*", metavar="SIZE=CSV")
-    p.add_argument("--sharp-supersample", type=int, choices=sorted(DEFAULT_SETS), default=1,
-                   help="calibrate on the fits made with this sharp_supersample (default: 1); output tagged _k2 for 2")
+    p.add_argument("--sharp-supersample", type=int, choices=sorted({k for k, _ in TAGS}), default=1,
+                   help="calibrate on the fits made with this sharp_supersample (default: 1)")
+    p.add_argument("--unmodelled-orders", type=int, metavar="K",
+                   help="... and this FitSettings.unmodelled_orders (default: its AUTO for the sharp_supersample)")
     a = p.parse_args()
-    args = a.sets or DEFAULT_SETS[a.sharp_supersample]
-    tag = "" if a.sharp_supersample == 1 else f"_k{a.sharp_supersample}"
+    orders = (FitSettings(sharp_supersample=a.sharp_supersample).resolved_unmodelled_orders()
+              if a.unmodelled_orders is None else a.unmodelled_orders)
+    if (a.sharp_supersample, orders) not in TAGS:
+        p.error(f"no committed fits for sharp_supersample={a.sharp_supersample} with unmodelled_orders={orders}")
+    tag = TAGS[a.sharp_supersample, orders]
+    args = a.sets or [f"96={COMMITTED_RESULTS / f'inverse_camera{tag}.csv'}",
+                      f"128={COMMITTED_RESULTS / f'inverse_camera_128{tag}.csv'}"]
     sets = {}
     for arg in args:
         size, path = arg.split("=", 1)

@@ -16,7 +16,8 @@ Ladder:
 3. ``+ orders 5–6`` — step 2 with the eye's measured 5th and 6th orders in the truth (the fit
    models n ≤ 4).
 
-    .venv/bin/python experiments/inverse_camera.py [--eyes 30] [--size 64] [--sharp-supersample 2 --tag _k2]
+    .venv/bin/python experiments/inverse_camera.py [--eyes 30] [--size 64] [--sharp-supersample 2 --tag _k2_orders2]
+    (the ``_k2`` files: ``--sharp-supersample 2 --unmodelled-orders 0 --tag _k2``)
     .venv/bin/python experiments/inverse_camera.py --time 128 256 [--sharp-supersample 2]
 
 ``--sharp-supersample 2`` gives each fit a sharp image (and depth map) 2× finer than the photo, as a
@@ -60,6 +61,8 @@ def main() -> None:
     p.add_argument("--tag", default="")
     p.add_argument("--sharp-supersample", type=int, default=1, metavar="K",
                    help="give the fit a sharp image K× finer than the photo (FitSettings.sharp_supersample)")
+    p.add_argument("--unmodelled-orders", type=int, metavar="K",
+                   help="FitSettings.unmodelled_orders (default: its AUTO, 2 with --sharp-supersample 2, else 0)")
     p.add_argument("--steps", type=int, nargs="+", choices=(1, 2, 3), default=(1, 2, 3), help="ladder steps to fit")
     p.add_argument("--time", type=int, nargs="+", metavar="SIZE", help="only time fits at these photo sizes")
     args = p.parse_args()
@@ -79,7 +82,9 @@ def main() -> None:
             fitters[name] = ImageFitter(sharp, depth, fov_deg=scene.wide_px * PIXEL_ARCMIN / 60, focus_m=focus,
                                         pupil_diameter_mm=PUPIL, n_max=N_MAX, key=jax.random.key(0),
                                         observed_shape=(n, n), uncertainty_scale=1.0,
-                                        sharp_supersample=args.sharp_supersample)
+                                        sharp_supersample=args.sharp_supersample,
+                                        **({} if args.unmodelled_orders is None
+                                           else {"unmodelled_orders": args.unmodelled_orders}))
         rng = np.random.default_rng(1000 + i)
         low = eye.copy()
         low[15:] = 0.0

@@ -229,9 +229,11 @@ def calibration_ladder() -> None:
                           within_3_sigma_or_flagged=np.mean([r["within_3_sigma"] == "True" or r["misfit"] == "True"
                                                              for r in sel]),
                           z_median=float("nan"), z_95th=float("nan")))
-    lam2, nu2 = FitSettings(sharp_supersample=2).error_model()
+    lam2, nu2 = FitSettings(sharp_supersample=2).error_model()  # with its default unmodelled_orders (2)
+    lam20, nu20 = FitSettings(sharp_supersample=2, unmodelled_orders=0).error_model()
     studies = [(f"{size}²{label}: ", "independent generator (calibration data)", load(COMMITTED_RESULTS / name), *ln)
-               for label, tag, ln in (("", "", (lam, nu)), (", sharp 2× finer", "_k2", (lam2, nu2)))
+               for label, tag, ln in (("", "", (lam, nu)), (", sharp 2× finer, unmodelled_orders=0", "_k2", (lam20, nu20)),
+                                      (", sharp 2× finer", "_k2_orders2", (lam2, nu2)))
                for size, name in ((96, f"inverse_camera{tag}.csv"), (128, f"inverse_camera_128{tag}.csv"))]  # at λ = 1
     benchmark = load(COMMITTED_RESULTS / "camera_photos_v1.csv")  # fitted with the defaults: σ as reported
     benchmark["steps"] = ["camera-photos-v1 (128²)"] * len(benchmark["steps"])

@@ -95,3 +95,58 @@ def test_a_sharp_image_twice_as_fine_cuts_the_model_error_on_an_independent_phot
     with np.testing.assert_raises_regex(ValueError, "multiples of 3"):
         ImageFitter(sharp, depth, fov_deg=1.0, focus_m=focus, pupil_diameter_mm=6.0, key=jax.random.key(0),
                     observed_shape=(n, n), sharp_supersample=3)
+
+
+def test_the_unmodelled_orders_step_is_the_joint_linear_fit_of_them_under_the_population_prior(tmp_path):
+    """unmodelled_orders: at the answer θ̂ of an n_max = 4 fit, the answer's move is the linearised
+    joint least-squares fit of θ and the 5th–6th-order coefficients h = L u under their population
+    prior u ~ N(0, I) (L the Cholesky factor of unmodelled_orders_covariance), less the plain
+    Gauss–Newton step of θ alone; the covariance it adds is the joint posterior's θ block less the
+    plain one. Brute force: the whitened Jacobian of an n_max = 6 fitter's public predict (jacfwd, the
+    same render settings), the augmented system [[J, D L], [0, I]] solved by lstsq. A photo of an eye
+    with 5th–6th orders from the independent generator."""
+    import jax.numpy as jnp
+
+    from vrr_jax.inverse import ImageFit
+    from vrr_jax.population import unmodelled_orders_covariance
+
+    n, margin, pupil = 32, 12, 5.0
+    scene, focus = ic.make_scene("frame", n, margin, seed=2)
+    truth = np.zeros(28)
+    truth[4], truth[5], truth[7], truth[12], truth[17], truth[24] = 0.12, -0.09, 0.05, 0.07, 0.03, 0.02
+    fine = ic.render_eye_image(scene, truth, focus_m=focus, pupil_diameter_mm=pupil, pixel_arcmin=PIXEL_ARCMIN,
+                               n_rays=400)
+    photo = ic.take_photo(fine, scene, n, pupil_diameter_mm=pupil, seed=0)
+    common = dict(fov_deg=scene.wide_px * PIXEL_ARCMIN / 60, focus_m=focus, pupil_diameter_mm=pupil,
+                  key=jax.random.key(0), observed_shape=(n, n), camera_blur="off", symmetry_starts=False)
+    fitter = ImageFitter(photo.sharp_wide, photo.depth_wide_m, n_max=4, unmodelled_orders=2, uncertainty_scale=1.0,
+                         uncertainty_tail_dof=None, **common)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fit = fitter.fit(photo.observed)
+    assert fit.unmodelled_orders_correction_um is not None and "unmodelled radial orders 5–6" in fit.uncertainty
+    np.testing.assert_allclose(fit.zernike_um[3:], fit.theta[:12] + fit.unmodelled_orders_correction_um)
+    big = ImageFitter(photo.sharp_wide, photo.depth_wide_m, n_max=6, model_discrepancy="off", **common)
+    assert big.settings.render == fitter.settings.render
+    theta6 = np.concatenate([fit.theta[:12], np.zeros(13), fit.theta[12:]])
+    pred = np.asarray(big.predict(theta6), np.float64)
+    jac = np.asarray(jax.jacfwd(big.predict)(jnp.asarray(theta6, jnp.float32)), np.float64)
+    root = (np.sqrt(np.asarray(fitter.weights))[..., None] / fit.noise_sigma)
+    r = ((pred - photo.observed) * root).ravel()
+    jac = (jac * root[..., None]).reshape(r.size, -1)
+    low = np.r_[0:12, 25:jac.shape[1]]
+    j, d = jac[:, low], jac[:, 12:25] @ np.linalg.cholesky(unmodelled_orders_covariance(4, 2, pupil))
+    x = np.block([[j, d], [np.zeros((13, low.size)), np.eye(13)]])
+    joint = np.linalg.lstsq(x, -np.concatenate([r, np.zeros(13)]), rcond=None)[0][:low.size]
+    plain = np.linalg.lstsq(j, -r, rcond=None)[0]
+    expected = (joint - plain)[:12]
+    assert np.abs(expected).max() > 1e-3  # the photo says something about its 5th–6th orders
+    # measured: agree to 1e-5 of the largest
+    np.testing.assert_allclose(fit.unmodelled_orders_correction_um, expected, atol=0.01 * np.abs(expected).max())
+    added = (np.linalg.inv(x.T @ x) - np.pad(np.linalg.inv(j.T @ j), ((0, 13), (0, 13))))[:12, :12]
+    assert np.all(np.diag(added) > 0)
+    # The fit's discrepancy covariance holds this term and the alternative models' (positive) spread.
+    assert np.linalg.eigvalsh(fit.discrepancy_covariance[:12, :12] - added).min() > -0.03 * np.diag(added).max()
+    back = ImageFit.load(fit.save(tmp_path / "fit.json"))
+    np.testing.assert_allclose(back.unmodelled_orders_correction_um, fit.unmodelled_orders_correction_um)
+    np.testing.assert_allclose(back.zernike_um, fit.zernike_um)

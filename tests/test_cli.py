@@ -272,6 +272,12 @@ def test_fit_image_flags_reach_the_fit_settings():
     assert _settings_from_flags(FitSettings, args, FIT_FLAGS).sharp_supersample == 2
     with pytest.raises(UsageError, match="--sharp-supersample"):
         _settings_from_flags(FitSettings, _parser().parse_args(base + ["--sharp-supersample", "0"]), FIT_FLAGS)
+    args = _parser().parse_args(base + ["--unmodelled-orders", "1"])
+    assert _settings_from_flags(FitSettings, args, FIT_FLAGS).unmodelled_orders == 1
+    args = _parser().parse_args(base + ["--unmodelled-orders", "auto"])
+    assert _settings_from_flags(FitSettings, args, FIT_FLAGS).resolved_unmodelled_orders() == 0
+    with pytest.raises(UsageError, match="--unmodelled-orders: expected an integer in \\[0, 4\\]"):
+        _settings_from_flags(FitSettings, _parser().parse_args(base + ["--unmodelled-orders", "5"]), FIT_FLAGS)
 
 
 def test_fit_image_takes_one_measured_camera_and_checks_it(tmp_path, capsys):
@@ -292,6 +298,9 @@ def test_fit_image_takes_one_measured_camera_and_checks_it(tmp_path, capsys):
     with pytest.raises(SystemExit) as exited:
         main(base + ["--camera-blur", "sometimes"])
     assert exited.value.code == 2 and "--camera-blur" in capsys.readouterr().err
+    assert main(base + ["--unmodelled-orders", "2"]) == 2  # no calibrated error bars at the photo's pitch
+    assert "--unmodelled-orders 2 with --sharp-supersample 1: 'auto' has no calibration" in capsys.readouterr().err
+    assert not (tmp_path / "fit.json").exists()
     np.testing.assert_allclose(io.read_array(mtf, "--camera-mtf", ndim=2), [[0, 1], [0.5, 0.4]])
     bad = tmp_path / "bad.csv"
     bad.write_text("0, x\n")

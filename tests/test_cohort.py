@@ -109,3 +109,29 @@ def test_builtin_population_is_the_published_summary():
     assert cfg.eye.population == BUILTIN_POPULATION
     with pytest.raises(ValueError, match="eye.population: unknown built-in"):
         load_config({"eye": {"population": "builtin:indiana-7mm"}})
+
+
+def test_the_unmodelled_orders_are_the_studys_fifth_and_sixth_orders_at_any_smaller_pupil():
+    """unmodelled_orders_covariance: at 6 mm the second moment (mean² + SD²) of the study's j = 15…27
+    (its own file where at hand); over a smaller pupil (scale s = R′/R) a mode of order n keeps only
+    its own order (nothing above order 6 is in the table to leak down), scaled by sⁿ: the block is
+    S M S with S = diag(sⁿ) (Schwiegerling 2002). Empty where the table has no orders left."""
+    from vrr_jax.population import unmodelled_orders_covariance
+    from vrr_jax.zernike import nm_from_osa
+
+    m6 = unmodelled_orders_covariance(4, 2, 6.0)
+    assert m6.shape == (13, 13) and np.allclose(m6, m6.T)
+    study = HERE.parent.parent / "shared" / "data" / "thibos2002" / "thibos2002_pupil6mm.json"
+    if study.is_file():
+        data = json.loads(study.read_text())
+        mean, sd = np.asarray(data["mean"])[15:28], np.asarray(data["sd"])[15:28]
+        np.testing.assert_allclose(np.sqrt(np.diag(m6)), np.sqrt(sd**2 + mean**2), atol=1e-3)  # rounded to 0.001
+        off = ~np.eye(13, dtype=bool)
+        np.testing.assert_allclose(m6[off], np.outer(mean, mean)[off], atol=1e-5)
+    s = 4.0 / 6.0
+    scale = np.array([s ** nm_from_osa(j)[0] for j in range(15, 28)])
+    np.testing.assert_allclose(unmodelled_orders_covariance(4, 2, 4.0), m6 * np.outer(scale, scale), rtol=1e-9,
+                               atol=1e-15)
+    np.testing.assert_allclose(unmodelled_orders_covariance(5, 2, 6.0), m6[6:, 6:])  # order 6 only
+    assert unmodelled_orders_covariance(6, 2, 6.0).shape == (0, 0)
+    np.testing.assert_array_equal(unmodelled_orders_covariance(4, 2, 7.0), m6)  # larger: the 6 mm table

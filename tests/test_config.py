@@ -30,6 +30,11 @@ def test_unknown_keys_and_bad_types_are_named():
         load_config({"sweep": {"rendering.zoom": [1, 2]}})
     with pytest.raises(ConfigError, match="fitting.sharp_supersample: expected 1 in a run"):
         load_config({"fitting": {"sharp_supersample": 2}})
+    with pytest.raises(ConfigError, match="fitting.uncertainty_scale: 'auto' has no calibration for sharp_supersample=1 "
+                                          "with unmodelled_orders=2"):
+        load_config({"fitting": {"unmodelled_orders": 2}})
+    assert load_config({"fitting": {"unmodelled_orders": 2, "uncertainty_scale": 2.0,
+                                    "uncertainty_tail_dof": None}}).fitting.unmodelled_orders == 2
     assert load_config({"sampling": {"n_walkers": None}}).sampling.n_walkers is None
 
 

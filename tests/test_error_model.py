@@ -69,12 +69,13 @@ def test_bad_input_is_refused_by_name():
     assert FitSettings(uncertainty_tail_dof=None).uncertainty_tail_dof is None
 
 
-@pytest.mark.parametrize("k, tag", [(1, ""), (2, "_k2")])  # measured: (2.90, 4.50) and (2.19, 3.49)
-def test_the_fits_defaults_are_the_calibration_of_the_generator_photos(k, tag):
-    """λ and ν of FitSettings (AUTO: CALIBRATED_ERROR_MODEL for its sharp_supersample k) are the
-    maximum-likelihood Student-t of the committed independent-camera fits (experiments/inverse_camera.py
-    at λ = 1, 96² and 128², 30 eyes × 3 steps each, given a sharp image at the photo's pitch or 2×
-    finer): a re-run of the study that moves them makes this fail until the defaults follow."""
+@pytest.mark.parametrize("k, orders, tag", [(1, 0, ""), (2, 0, "_k2"), (2, 2, "_k2_orders2")])
+def test_the_fits_defaults_are_the_calibration_of_the_generator_photos(k, orders, tag):
+    """λ and ν of FitSettings (AUTO: CALIBRATED_ERROR_MODEL for its sharp_supersample k and
+    unmodelled_orders) are the maximum-likelihood Student-t of the committed independent-camera fits
+    (experiments/inverse_camera.py at λ = 1, 96² and 128², 30 eyes × 3 steps each, given a sharp image
+    at the photo's pitch or 2× finer): a re-run of the study that moves them makes this fail until the
+    defaults follow. measured: (2.90, 4.50), (2.19, 3.49) and the k = 2 default's (CALIBRATED_ERROR_MODEL)."""
     z = []
     for name in (f"inverse_camera{tag}.csv", f"inverse_camera_128{tag}.csv"):
         for row in csv.DictReader((RESULTS / name).open()):
@@ -82,8 +83,26 @@ def test_the_fits_defaults_are_the_calibration_of_the_generator_photos(k, tag):
             z += [float(row[f"err_c{j}"]) / float(row[f"sigma_c{j}"]) for j in js]
     assert len(z) == 2 * 90 * 12
     scale, nu = calibrate_student_t(z)
-    lam, dof = FitSettings(sharp_supersample=k).error_model()
+    settings = FitSettings(sharp_supersample=k, unmodelled_orders=orders)
+    lam, dof = settings.error_model()
     assert dof == pytest.approx(nu, abs=0.25)
     assert lam == pytest.approx(sigma_multiplier(scale, nu), abs=0.05)
-    assert FitSettings(sharp_supersample=k + 2).error_model() == FitSettings(sharp_supersample=2).error_model()
+    assert settings.replace(sharp_supersample=k + 2).error_model() == settings.replace(sharp_supersample=2).error_model()
     assert FitSettings(uncertainty_scale=1.0, uncertainty_tail_dof=None).error_model() == (1.0, None)
+
+
+def test_the_unmodelled_orders_default_follows_the_sharp_image_and_needs_a_calibration():
+    """unmodelled_orders AUTO: 2 given a finer sharp image (where it is calibrated), 0 at the photo's
+    pitch; a pair without a calibration has no AUTO error model (refused by name), unless the error
+    bars are noise-only or given."""
+    assert FitSettings().resolved_unmodelled_orders() == 0
+    assert FitSettings(sharp_supersample=2).resolved_unmodelled_orders() == 2
+    assert FitSettings(sharp_supersample=4).resolved_unmodelled_orders() == 2
+    assert FitSettings(sharp_supersample=2).error_model() == FitSettings(sharp_supersample=2,
+                                                                         unmodelled_orders=2).error_model()
+    with pytest.raises(SettingsError, match="no calibration for sharp_supersample=1 with unmodelled_orders=2"):
+        FitSettings(unmodelled_orders=2).error_model()
+    assert FitSettings(unmodelled_orders=2, model_discrepancy="off").error_model() == FitSettings().error_model()
+    assert FitSettings(unmodelled_orders=2, uncertainty_scale=1.5, uncertainty_tail_dof=None).error_model() == (1.5, None)
+    with pytest.raises(SettingsError, match="unmodelled_orders: expected an integer in \\[0, 4\\]"):
+        FitSettings(unmodelled_orders=5)

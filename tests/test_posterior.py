@@ -190,6 +190,11 @@ def test_the_sandwich_adjustment_maps_the_white_noise_spread_to_the_robust_one()
         np.testing.assert_allclose(adjusted.samples.mean(axis=0), mode, atol=0.02)
     same = types.SimpleNamespace(**{**vars(fit), "covariance": fisher_cov})
     np.testing.assert_allclose(sandwich_adjusted(result, same, prior).samples, draws, atol=1e-9)
+    # A fit whose answer was moved for its unmodelled orders (coefficients = θ's + the correction):
+    # the samples move with it, the nuisance parameters do not.
+    moved = types.SimpleNamespace(**{**vars(same), "unmodelled_orders_correction_um": np.array([0.01, -0.02, 0.03])})
+    np.testing.assert_allclose(sandwich_adjusted(result, moved, prior).samples - draws,
+                               np.broadcast_to([0.01, -0.02, 0.03, 0, 0], draws.shape), atol=1e-9)
 
 
 def test_too_few_walkers_is_refused(fit):

@@ -305,6 +305,16 @@ RENDER_FLAGS = {"psf_method": "psf_method", "n_rays": "n_rays", "max_layers": "m
                 "stiles_crawford": "stiles_crawford"}
 
 
+def _int_or_auto(text: str) -> int | str:
+    """An argparse type: an integer, or ``auto`` (the settings' AUTO; they check the range)."""
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer or auto, got {text!r}") from None
+
+
 def _numbers(text: str) -> tuple[float, ...]:
     """An argparse type: comma-separated numbers (``610,550,465``)."""
     try:
@@ -319,7 +329,8 @@ def _numbers(text: str) -> tuple[float, ...]:
 FIT_FLAGS = {"n_max": "n_max", "psf_method": "psf_method", "n_rays": "n_rays", "noise_sigma": "noise_sigma",
              "border": "border", "depth_edges": "depth_edges", "psf_size": "psf_size",
              "aberration_mrad": "aberration_mrad", "camera_blur": "camera_blur", "sharp_pixels": "sharp_pixels",
-             "sharp_supersample": "sharp_supersample", "model_discrepancy": "model_discrepancy"}
+             "sharp_supersample": "sharp_supersample", "model_discrepancy": "model_discrepancy",
+             "unmodelled_orders": "unmodelled_orders"}
 
 
 def _cmd_render(args) -> int:
@@ -376,7 +387,7 @@ def _cmd_fit_image(args) -> int:
 
     from . import io
     from .inverse import fit_image
-    from .settings import FitSettings
+    from .settings import FitSettings, SettingsError
 
     output = _check_output(args.output, (".json",))
     residual_png = output.with_name(output.stem + "_residual.png")
@@ -390,6 +401,11 @@ def _cmd_fit_image(args) -> int:
     _check_outputs({"-o": output, "-o (its data)": output.with_name(output.stem + ".data.npz"),
                     "-o (its residual chart)": residual_png}, given)
     settings = _settings_from_flags(FitSettings, args, FIT_FLAGS)
+    try:
+        settings.error_model()  # the error bars' calibration exists for these flags
+    except SettingsError as err:
+        raise UsageError(f"--unmodelled-orders {settings.unmodelled_orders} with --sharp-supersample "
+                         f"{settings.sharp_supersample}: {str(err).split(': ', 1)[-1]}") from None
     sharp, depth = io.read_rgbd(args.sharp, args.depth)
     observed = io.read_image(args.observed)
     weights = None if args.weights is None else io.read_weights(args.weights)
@@ -710,6 +726,10 @@ def _parser() -> argparse.ArgumentParser:
     fi.add_argument("--model-discrepancy", choices=["spread", "off"],
                     help="spread (default): the error bars include the answer's spread across plausible forward "
                     "models; off: noise only")
+    fi.add_argument("--unmodelled-orders", type=_int_or_auto, metavar="K",
+                    help="the K radial orders above --n-max that the fit leaves out enter the error bars at their "
+                    "population size, and move the answer by what the photo says of them (default auto: 2 with "
+                    "--sharp-supersample 2 or more, else 0)")
     fi.add_argument("-o", "--output", required=True, help="fit.json")
     fi.set_defaults(func=_cmd_fit_image)
 

@@ -473,9 +473,14 @@ def validate_config(config: RunConfig) -> RunConfig:
              "an integer >= 1", r.cohort_batch_size)
     _existing_file("fitting.observed", f.observed)
     _positive("fitting.noise_level", f.noise_level, allow_zero=True)
-    _require(fit_settings(config).sharp_supersample == 1, "fitting.sharp_supersample",
+    fit = fit_settings(config)
+    _require(fit.sharp_supersample == 1, "fitting.sharp_supersample",
              "1 in a run (its photo has the scene's pixels; vrr fit-image --sharp-supersample or the API take a sharp "
              "image finer than the photo)", f.sharp_supersample)
+    try:
+        fit.error_model()  # an AUTO error model must have its calibration (e.g. unmodelled_orders at k = 1)
+    except SettingsError as err:
+        raise ConfigError(f"fitting.{err}") from None
     _existing_file("fitting.weights", f.weights)
     _existing_file("fitting.camera_psf", f.camera_psf)
     _existing_file("fitting.camera_mtf", f.camera_mtf)

@@ -113,7 +113,11 @@ photo can still differ from every member of the model family; with ``model_discr
 (default) the covariance adds ``Σ_k Δθ_k Δθ_kᵀ``, Δθ_k the linear response of the answer to the
 difference between this model's prediction and a plausible alternative forward model's at the
 solution — the other pixel convention and the other PSF method (geometric rays against wave
-optics) — each difference taken as ``discrepancy_scale`` σ (:meth:`ImageFitter._with_discrepancy`).
+optics) — and an eye with the orders the fit leaves out: with ``unmodelled_orders`` = K, the radial
+orders n_max + 1 … n_max + K at their size in the built-in population (second moment M of those
+modes, :func:`vrr_jax.population.unmodelled_orders_covariance`), whose response is
+``A M Aᵀ``, ``A = (J_rᵀ J_r)⁻¹ J_rᵀ ∂r/∂h`` at h = 0 (forward tangents along the columns of M's
+Cholesky factor) — each difference taken as ``discrepancy_scale`` σ (:meth:`ImageFitter._with_discrepancy`).
 That linear spread is a first-order estimate and, measured on photos that share no code with the
 model, too small: the errors there are ~2× the reported σ with heavy tails. So the covariance is
 then scaled by ``uncertainty_scale`` (λ), and the intervals (:meth:`ImageFit.interval`) are a Student-t's
@@ -154,7 +158,7 @@ from .compile_options import jit_fast_compile
 from .error_model import MIN_TAIL_DOF, central_interval
 from .eye import Eye
 from .layers import vergence_D
-from .population import typical_eye_um
+from .population import BUILTIN_MAX_ORDER, BUILTIN_PUPIL_DIAMETER_MM, typical_eye_um, unmodelled_orders_covariance
 from .psf import (PSFStack, default_pupil_samples, grid_size_for_angle, max_ray_angle_mrad, psf_grid_size, psf_stack,
                   splat_supersample_for, wave_samples_needed)
 from .render import plan_render, render_planned
@@ -416,6 +420,9 @@ class ImageFit:
     discrepancy_covariance: np.ndarray | None = dataclasses.field(default=None, repr=False)  # in ``covariance``
     uncertainty: str = ""  # what ``covariance`` includes, in words (written to the fit file)
     tail_dof: float | None = None  # ν of the Student-t intervals (:mod:`vrr_jax.error_model`); None: Gaussian
+    # c_3 … added to the solve's minimum (theta) for the unmodelled orders (FitSettings.unmodelled_orders):
+    # zernike_um = theta's coefficients + this; None where no such step was applied
+    unmodelled_orders_correction_um: np.ndarray | None = None
 
     @property
     def camera_blur_px(self) -> float:
@@ -483,7 +490,9 @@ class ImageFit:
                                        else {"family": "student-t", "dof": self.tail_dof}),
                 "interval_68_um": self.interval(0.68).tolist(), "interval_95_um": self.interval(0.95).tolist(),
                 "discrepancy_covariance": None if self.discrepancy_covariance is None
-                else np.asarray(self.discrepancy_covariance).tolist()}
+                else np.asarray(self.discrepancy_covariance).tolist(),
+                "unmodelled_orders_correction_um": None if self.unmodelled_orders_correction_um is None
+                else np.asarray(self.unmodelled_orders_correction_um).tolist()}
 
     def to_dict(self) -> dict:
         """The JSON form (without the arrays of :attr:`data`, which :meth:`save` writes beside it)."""
@@ -579,7 +588,9 @@ class ImageFit:
                        log_evidence=float(s["log_evidence"]), uncertainty=s["uncertainty"],
                        discrepancy_covariance=None if s["discrepancy_covariance"] is None
                        else np.asarray(s["discrepancy_covariance"]),
-                       tail_dof=_saved_tail_dof(path, s.get("error_distribution")))
+                       tail_dof=_saved_tail_dof(path, s.get("error_distribution")),
+                       unmodelled_orders_correction_um=None if s.get("unmodelled_orders_correction_um") is None
+                       else np.asarray(s["unmodelled_orders_correction_um"], np.float64))
 
         alternatives = tuple(build(a) for a in saved.get("alternatives", []))
         return build(saved, arrays["residual"] if arrays["residual"].size else None, alternatives)
@@ -775,7 +786,7 @@ class ImageFitter:
         measured = camera_psf is not None or camera_mtf is not None
         s = s.replace(camera_blur=("off" if measured else "fit") if s.camera_blur == "auto" else s.camera_blur)
         lam, nu = s.error_model()  # resolved: what the fit file records
-        s = s.replace(uncertainty_scale=lam, uncertainty_tail_dof=nu)
+        s = s.replace(uncertainty_scale=lam, uncertainty_tail_dof=nu, unmodelled_orders=s.resolved_unmodelled_orders())
         self.camera_psf = None if camera_psf is None else np.asarray(camera_psf, np.float64)
         self.camera_mtf = None if camera_mtf is None else np.asarray(camera_mtf, np.float64)
         self.transfer = (measured_transfer(photo_frame, psf=self.camera_psf, mtf=self.camera_mtf)
@@ -902,8 +913,8 @@ class ImageFitter:
         refine_sub = splat_supersample_for(psf.size) if s.refine_supersample is None else s.refine_supersample
         refine = psf.method == "splat" and refine_sub > 1
         splat = psf.method == "splat"
-        predict, jacobian = make_predict(s.render.replace(psf=psf.replace(splat_supersample=refine_sub)) if splat
-                                         else s.render)
+        fit_render = s.render.replace(psf=psf.replace(splat_supersample=refine_sub)) if splat else s.render
+        predict, jacobian = make_predict(fit_render)
         coarse = make_predict(s.render.replace(psf=psf.replace(splat_supersample=1))) if refine else (predict, jacobian)
 
         def nll_of_prediction(pred, obs, sigma_value, w):
@@ -1014,6 +1025,26 @@ class ImageFitter:
             return rss, 0.5 * rss, s2 * (jac_r.T @ jac_r), tile_meat(scores), resid
 
         alternatives = self._alternative_models(make_predict, refine_sub)
+        # The unmodelled orders' tangents: the columns of the Cholesky factor of their second moment.
+        orders_root = None
+        if alternatives and s.unmodelled_orders > 0:
+            moment = unmodelled_orders_covariance(s.n_max, s.unmodelled_orders, float(self.pupil_diameter_mm))
+            if moment.size:
+                orders_root = jnp.asarray(np.linalg.cholesky(moment + 1e-12 * np.eye(len(moment))).T, self.dtype)
+
+        def orders_response(theta, scene):
+            """∂predict/∂h · (M's Cholesky columns) at h = 0 [h, w, C, n_h]: how the photo would change
+            had the eye the unmodelled orders at their population size (the fit's own render settings)."""
+            c_fit, cam = theta[:n_fit], theta[n_fit:]
+            zero = jnp.zeros(orders_root.shape[1], theta.dtype)
+
+            def eye_image(h):
+                c = jnp.concatenate([jnp.zeros(3, theta.dtype), c_fit, h])
+                return render_planned(scene[0], scene[1], base.with_zernike(c), setup, settings=fit_render, key=key,
+                                      check_inputs=False)[0]
+
+            _, d_img = jax.vmap(lambda v: jax.jvp(eye_image, (zero,), (v,)), out_axes=(None, -1))(orders_root)
+            return cam[2] * jax.vmap(lambda d: camera_filter(d, cam), in_axes=-1, out_axes=-1)(d_img)
 
         @jit_fast_compile
         def discrepancy_shifts(theta, obs, scene, w, residual, jac_r):
@@ -1023,11 +1054,25 @@ class ImageFitter:
             (so ``√w μ = σ_s r + √w obs``: no render of μ) and Jacobian ``J_r``. [K, P]."""
             root_w = jnp.sqrt(w)[..., None]
             weighted_pred = sigma * residual + (root_w * obs).ravel()
-            scores = jnp.stack([jac_r.T @ ((alt(theta, scene) * root_w).ravel() - weighted_pred) / sigma
-                                for alt in alternatives.values()])
-            return jnp.linalg.solve(jac_r.T @ jac_r, scores.T).T
+            scores = [jac_r.T @ ((alt(theta, scene) * root_w).ravel() - weighted_pred) / sigma
+                      for alt in alternatives.values()]
+            info = jac_r.T @ jac_r
+            if orders_root is None:
+                return jnp.linalg.solve(info, jnp.stack(scores).T).T, None
+            # The unmodelled orders, whitened (u ~ N(0, I), h = Lu): their response D = ∂r/∂u, its part
+            # the fitted parameters cannot absorb P⊥D (P⊥ = 1 − J_r (J_rᵀJ_r)⁻¹ J_rᵀ), G = DᵀP⊥D and
+            # b = DᵀP⊥r — what the photo says about them (_with_discrepancy).
+            d_r = (orders_response(theta, scene) * root_w[..., None]).reshape(-1, orders_root.shape[1]) / sigma
+            scores += list((jac_r.T @ d_r).T)
+            shifts = jnp.linalg.solve(info, jnp.stack(scores).T).T
+            a = shifts[len(alternatives):].T  # [P, n_h]: (J_rᵀJ_r)⁻¹ J_rᵀ D
+            perp_d = d_r - jac_r @ a
+            perp_r = residual - jac_r @ jnp.linalg.solve(info, jac_r.T @ residual)
+            return shifts, (perp_d.T @ perp_d, perp_d.T @ perp_r)
 
+        self._solve_sigma = sigma
         self.alternative_names = tuple(alternatives)
+        self.unmodelled_modes = 0 if orders_root is None else int(orders_root.shape[1])
         self._discrepancy_shifts = discrepancy_shifts if alternatives else None
         self._solve, self._summary, self._losses = solve, summary, losses
         self._summary_at_solution = summary_at_solution
@@ -1255,19 +1300,49 @@ class ImageFitter:
             return fit
         theta = jnp.asarray(fit.theta, self.dtype)
         obs = jnp.asarray(fit.data.observed, self.dtype)
-        shifts = np.asarray(self._discrepancy_shifts(theta, obs, self._scene, self._w, *at_solution), np.float64)
-        used = [np.all(np.isfinite(row)) for row in shifts]
+        shifts, seen = self._discrepancy_shifts(theta, obs, self._scene, self._w, *at_solution)
+        shifts = np.asarray(shifts, np.float64)
+        used = [bool(np.all(np.isfinite(row))) for row in shifts]
         if self._alternative_wave_samples is not None:  # the wave alternative's pupil grid must hold the answer
             needed = self._pupil_samples_needed(fit.zernike_um)[1]
             used[self.alternative_names.index("psf wave")] &= needed <= self._alternative_wave_samples
+        n_alt = len(self.alternative_names)
+        if self.unmodelled_modes:  # one group: all of its modes or none
+            used[n_alt:] = [all(used[n_alt:])] * self.unmodelled_modes
+        correction = np.zeros(fit.theta.size)
+        if self.unmodelled_modes and used[-1]:
+            # Linearised joint fit of θ and the unmodelled orders u under their population prior
+            # u ~ N(0, I) (module docstring): posterior E[u] = −(I + G′)⁻¹ b′, the answer moves by
+            # −A E[u], and A (I + G′)⁻¹ Aᵀ (≤ the prior's A Aᵀ where the photo sees the orders) enters
+            # the covariance; G′, b′ = G, b in units of the fitted noise σ (c = σ_solve/σ).
+            c2 = (self._solve_sigma / fit.noise_sigma) ** 2
+            gram, proj = (np.asarray(v, np.float64) for v in seen)
+            post = np.linalg.inv(np.eye(self.unmodelled_modes) + c2 * gram)
+            post = 0.5 * (post + post.T)
+            a = shifts[n_alt:].T
+            correction = a @ (post @ (c2 * proj))
+            shifts[n_alt:] = (a @ np.linalg.cholesky(post)).T
         shifts = shifts[np.asarray(used, bool)] * self.settings.discrepancy_scale
         disc = shifts.T @ shifts
         names = [n for n, u in zip(self.alternative_names, used) if u]
+        if self.unmodelled_modes and used[-1]:
+            s_ = self.settings
+            lo, top = s_.n_max + 1, min(s_.n_max + s_.unmodelled_orders, BUILTIN_MAX_ORDER)
+            orders = f"radial order {lo}" if top == lo else f"radial orders {lo}–{top}"
+            larger = self.pupil_diameter_mm > BUILTIN_PUPIL_DIAMETER_MM
+            names.append(f"an eye with the unmodelled {orders} at the built-in population's size "
+                         f"({self.unmodelled_modes} modes" + (f", its {BUILTIN_PUPIL_DIAMETER_MM:g} mm table kept "
+                                                               "over this larger pupil)" if larger else ")"))
         s = self.settings
         cov = s.uncertainty_scale**2 * (fit.covariance + disc)
         cov[:self.n_fit, :self.n_fit] += s.uncertainty_floor_um**2 * np.eye(self.n_fit)
+        z = fit.zernike_um.copy()
+        z[3:] += correction[:self.n_fit]
         return dataclasses.replace(fit, covariance=cov, discrepancy_covariance=cov - fit.covariance,
-                                   uncertainty=self._uncertainty_words(names), tail_dof=s.uncertainty_tail_dof)
+                                   uncertainty=self._uncertainty_words(names), tail_dof=s.uncertainty_tail_dof,
+                                   zernike_um=z, eye=fit.eye.with_zernike(jnp.asarray(z, fit.eye.zernike_um.dtype)),
+                                   unmodelled_orders_correction_um=correction[:self.n_fit] if used[-1] and
+                                   self.unmodelled_modes else None)
 
     def _returns_to(self, first: ImageFit, theta, at_solution, obs) -> bool:
         """Whether the solve from the twin ended at ``first``'s minimum, no lower: then :meth:`fit`

@@ -517,13 +517,19 @@ def sandwich_adjusted(result: PosteriorResult, fit, prior: GaussianPrior | None 
     of the chain's Laplace covariance ``Σ_c = (F + P)⁻¹`` and the target ``Σ_t = (S⁻¹ + P)⁻¹`` (``F``
     the fit's Fisher information, ``S`` its robust sandwich covariance, ``P`` the prior's precision
     on c_3 … c_{J−1}). The adjusted samples have the robust spread where the white-noise likelihood
-    is wrong (a fit flagged misfit) and are unchanged where ``S = F⁻¹``. A local, one-mode map:
-    a multi-modal chain (the single-depth twins) is mapped about the fit's mode only."""
+    is wrong (a fit flagged misfit) and are unchanged where ``S = F⁻¹``. Where the fit moved its
+    answer for the orders it leaves out (``unmodelled_orders_correction_um``: its coefficients are
+    θ's plus that), the samples move with it. A local, one-mode map: a multi-modal chain (the
+    single-depth twins) is mapped about the fit's mode only."""
     prec, pull = _prior_precision(prior, len(fit.zernike_um) - 3, fit.theta.size)
     mode, current, _ = _laplace_mode(fit.theta, fit.fisher_covariance, prec, pull)
     _, target, _ = _laplace_mode(fit.theta, fit.covariance, prec, pull)
     omega = np.linalg.cholesky(target) @ np.linalg.inv(np.linalg.cholesky(current))
-    samples = mode + (np.asarray(result.samples, np.float64) - mode) @ omega.T
+    moved = np.zeros(fit.theta.size)
+    correction = getattr(fit, "unmodelled_orders_correction_um", None)
+    if correction is not None:
+        moved[:len(correction)] = correction
+    samples = mode + moved + (np.asarray(result.samples, np.float64) - mode) @ omega.T
     return dataclasses.replace(result, samples=samples, adjusted="sandwich")
 
 

@@ -39,7 +39,8 @@ from .error_model import MIN_TAIL_DOF
 
 __all__ = ["AUTO", "Auto", "is_auto", "SettingsError", "PSFSettings", "RenderSettings", "FitSettings",
            "DEFAULT_RAYS", "FIT_RAYS", "MAX_LAYERS", "PSF_FLAT_NAMES", "POSTERIOR_MOVES", "LIMITS", "MAX_CHAIN_STEPS",
-           "MAX_WALKERS", "MAX_POPULATION", "CALIBRATED_ERROR_MODEL", "default_walkers"]
+           "MAX_WALKERS", "MAX_POPULATION", "CALIBRATED_ERROR_MODEL", "DEFAULT_UNMODELLED_ORDERS",
+           "default_walkers"]
 
 
 class Auto:
@@ -91,15 +92,19 @@ PSF_FLAT_NAMES = {"method": "psf_method", "size": "psf_size"}  # PSFSettings fie
 LIMITS = {"n_rays": 100_000_000, "psf_size": 2047, "pupil_samples": 4096, "oversample": 16, "splat_supersample": 16,
           "max_layers": 512, "fill_downsample": 64, "size_classes": 64, "layer_chunk": 1024, "n_max": 10,
           "max_steps": 10_000, "tile_px": 4096, "refine_supersample": 16,
-          "sharp_supersample": 8}
+          "sharp_supersample": 8, "unmodelled_orders": 4}
 MAX_CHAIN_STEPS = 1_000_000  # a posterior's step budget (sampling.n_steps, vrr sample --steps)
 MAX_WALKERS = 4096  # emcee walkers (sampling.n_walkers, vrr sample --walkers)
 # λ (σ multiplier) and ν (Student-t degrees of freedom) that uncertainty_scale / uncertainty_tail_dof
-# = AUTO take, per sharp_supersample: each the maximum-likelihood Student-t of the errors of the
-# independent camera generator's fits at 96² and 128² given a sharp image of that pitch
-# (experiments/discrepancy_calibration.py [--sharp-supersample 2]; tests/test_error_model.py holds the
-# table to the committed fits). k ≥ 3 takes k = 2's: the model error only shrinks with k.
-CALIBRATED_ERROR_MODEL = {1: (2.9, 4.5), 2: (2.19, 3.49)}
+# = AUTO take, per (sharp_supersample, unmodelled_orders): each the maximum-likelihood Student-t of the
+# errors of the independent camera generator's fits at 96² and 128² given a sharp image of that pitch
+# and that model-discrepancy term (experiments/discrepancy_calibration.py [--sharp-supersample 2]
+# [--unmodelled-orders K]; tests/test_error_model.py holds the table to the committed fits). k ≥ 3
+# takes k = 2's: the model error only shrinks with k. A pair not in the table has no AUTO.
+CALIBRATED_ERROR_MODEL = {(1, 0): (2.9, 4.5), (2, 0): (2.19, 3.49), (2, 2): (1.49, 6.94)}
+# unmodelled_orders = AUTO, per sharp_supersample: the orders above n_max whose population size enters
+# the error bars. 0 at k = 1, where the pixel model's own error dominates (not measured with them).
+DEFAULT_UNMODELLED_ORDERS = {1: 0, 2: 2}
 MIN_DEFAULT_WALKERS = 32  # the walkers of n_walkers=None, unless the fit has more than 16 parameters
 MAX_POPULATION = 10_000  # eyes of one population run (eye.population_size)
 
@@ -450,7 +455,11 @@ class FitSettings(_Base):
     over each photo pixel, so it makes the photo's aliasing too (≈ k² the work; :mod:`vrr_jax.inverse`);
     ``model_discrepancy`` ``"spread"`` (the intervals include the spread of the answer across the
     plausible forward models: :mod:`vrr_jax.inverse`, "Model discrepancy") or ``"off"``, each
-    alternative's difference taken as ``discrepancy_scale`` σ; with ``"spread"`` the covariance is
+    alternative's difference taken as ``discrepancy_scale`` σ — among them ``unmodelled_orders``: the
+    radial orders n_max + 1 … n_max + that many, which the fit leaves out, at their size in the
+    built-in population (:func:`vrr_jax.population.unmodelled_orders_covariance`, the table ends at
+    order 6; 0: none; ``AUTO``: :data:`DEFAULT_UNMODELLED_ORDERS`, 2 with a finer sharp image, else 0),
+    which also moves the answer by what the photo says about them; with ``"spread"`` the covariance is
     then multiplied by ``uncertainty_scale``² and ``uncertainty_floor_um``² added to each
     coefficient's variance, and the intervals are those of a Student-t with ``uncertainty_tail_dof``
     degrees of freedom (> 2; None: Gaussian) whose standard deviation is the reported σ
@@ -481,6 +490,7 @@ class FitSettings(_Base):
     sharp_supersample: int = 1
     model_discrepancy: Literal["spread", "off"] = "spread"
     discrepancy_scale: float = 1.0
+    unmodelled_orders: int | Auto = AUTO  # AUTO: DEFAULT_UNMODELLED_ORDERS of the sharp_supersample
     uncertainty_scale: float | Auto = AUTO  # σ multiplier λ = s·√(ν/(ν−2)); AUTO: CALIBRATED_ERROR_MODEL
     uncertainty_floor_um: float = 0.0
     uncertainty_tail_dof: float | Auto | None = AUTO  # ν (heavy tails); None: Gaussian; AUTO: as λ
@@ -516,6 +526,8 @@ class FitSettings(_Base):
         self._int("sharp_supersample", 1, optional=False)
         self._choice("model_discrepancy", ("spread", "off"))
         self._number("discrepancy_scale")
+        if not self._auto("unmodelled_orders", True):
+            self._int("unmodelled_orders", 0, optional=False)
         if not self._auto("uncertainty_scale", True):
             self._number("uncertainty_scale")
         self._number("uncertainty_floor_um", allow_zero=True)
@@ -526,10 +538,27 @@ class FitSettings(_Base):
                                                "or None (Gaussian)")
         self._flag("symmetry_starts")
 
+    def resolved_unmodelled_orders(self) -> int:
+        """``unmodelled_orders`` with ``AUTO`` resolved: :data:`DEFAULT_UNMODELLED_ORDERS` of this
+        ``sharp_supersample`` (k ≥ 3: k = 2's)."""
+        if self.unmodelled_orders is not AUTO:
+            return self.unmodelled_orders
+        return DEFAULT_UNMODELLED_ORDERS[min(self.sharp_supersample, max(DEFAULT_UNMODELLED_ORDERS))]
+
     def error_model(self) -> tuple[float, float | None]:
         """``(uncertainty_scale, uncertainty_tail_dof)`` with ``AUTO`` resolved: the calibration of
-        :data:`CALIBRATED_ERROR_MODEL` for this ``sharp_supersample`` (k ≥ 3: k = 2's)."""
-        lam, nu = CALIBRATED_ERROR_MODEL[min(self.sharp_supersample, max(CALIBRATED_ERROR_MODEL))]
+        :data:`CALIBRATED_ERROR_MODEL` for this ``sharp_supersample`` (k ≥ 3: k = 2's) and
+        ``unmodelled_orders``; a pair without one is refused by name (give both values)."""
+        if self.uncertainty_scale is not AUTO and self.uncertainty_tail_dof is not AUTO:
+            return self.uncertainty_scale, self.uncertainty_tail_dof
+        k = min(self.sharp_supersample, max(k for k, _ in CALIBRATED_ERROR_MODEL))
+        orders = self.resolved_unmodelled_orders() if self.model_discrepancy == "spread" else 0  # else unused
+        if (k, orders) not in CALIBRATED_ERROR_MODEL:
+            known = ", ".join(f"sharp_supersample={a} with unmodelled_orders={b}" for a, b in CALIBRATED_ERROR_MODEL)
+            raise SettingsError(f"uncertainty_scale: 'auto' has no calibration for sharp_supersample={k} with "
+                                f"unmodelled_orders={orders} (calibrated: {known}); give uncertainty_scale and "
+                                "uncertainty_tail_dof", "uncertainty_scale")
+        lam, nu = CALIBRATED_ERROR_MODEL[k, orders]
         return (lam if self.uncertainty_scale is AUTO else self.uncertainty_scale,
                 nu if self.uncertainty_tail_dof is AUTO else self.uncertainty_tail_dof)
 
