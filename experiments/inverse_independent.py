@@ -36,7 +36,9 @@ Every photo above comes from :mod:`vrr_jax.photos`, whose wave "truth" blurs eac
 fitting model's own PSF code: these steps are self-consistency checks, not accuracy claims.
 ``--calibration-ladder`` puts them beside the photos that share no code with the model — the
 independent camera generator's ladder (``inverse_camera.py`` at 96² and 128², 30 Indiana eyes per
-step, fitted at λ = 1 and scored here with the current defaults' λ and Student-t intervals) and
+step, fitted at λ = 1 and scored here with the current defaults' λ and Student-t intervals; given a
+sharp image at the photo's pitch, 2× finer without the unmodelled orders (``_k2``), and 2× finer with
+its defaults, ``unmodelled_orders=2`` (``_k2_orders2``), each at its own calibration) and
 ``../shared/data/camera-photos-v1`` (``camera_photos_v1.py`` with the defaults) — as one table and one
 chart of the error in units of the reported σ per step: experiments/results/calibration_ladder.{csv,md,png}.
 """

@@ -380,7 +380,7 @@ def test_the_discrepancy_term_is_the_refit_shift_under_the_alternative_model(sce
     theta0 = jnp.asarray([0.1, 0.3, -0.15, 0.0, 0.0, 1.0, 0.0], jnp.float32)
     own = fitter.predict(theta0)
     _, _, _, at = fitter._solve(theta0, own, fitter._scene, fitter._w)
-    shift = np.asarray(fitter._discrepancy_shifts(theta0, own, fitter._scene, fitter._w, *at))[0]
+    shift = np.asarray(fitter._discrepancy_shifts(theta0, own, fitter._scene, fitter._w, *at)[0])[0]
     eps = 0.25  # a quarter of the way to the other model: inside the linear regime
     refit, _, _, _ = fitter._solve(theta0, own + eps * (other.predict(theta0) - own), fitter._scene, fitter._w)
     actual = (np.asarray(refit) - np.asarray(theta0)) / eps
