@@ -113,20 +113,24 @@ photo can still differ from every member of the model family; with ``model_discr
 (default) the covariance adds ``Σ_k Δθ_k Δθ_kᵀ``, Δθ_k the linear response of the answer to the
 difference between this model's prediction and a plausible alternative forward model's at the
 solution — the other pixel convention and the other PSF method (geometric rays against wave
-optics) — and an eye with the orders the fit leaves out: with ``unmodelled_orders`` = K, the radial
-orders n_max + 1 … n_max + K at their size in the built-in population (second moment M of those
-modes, :func:`vrr_jax.population.unmodelled_orders_covariance`), whose response is
-``A M Aᵀ``, ``A = (J_rᵀ J_r)⁻¹ J_rᵀ ∂r/∂h`` at h = 0 (forward tangents along the columns of M's
-Cholesky factor) — each difference taken as ``discrepancy_scale`` σ (:meth:`ImageFitter._with_discrepancy`).
+optics) — each difference taken as ``discrepancy_scale`` σ (:meth:`ImageFitter._with_discrepancy`).
+The orders the fit leaves out (``unmodelled_orders`` = K: radial orders n_max + 1 … n_max + K) enter
+as a linearised joint fit at the answer: h = L u with L the Cholesky factor of their second moment in
+the built-in population (:func:`vrr_jax.population.unmodelled_orders_covariance`) and the prior
+u ~ N(0, I); D = ∂r/∂u at h = 0 (forward tangents through the render), A = (J_rᵀ J_r)⁻¹ J_rᵀ D,
+G = Dᵀ P⊥ D and b = Dᵀ P⊥ r (P⊥ = 1 − J_r (J_rᵀ J_r)⁻¹ J_rᵀ, residuals and Jacobians in units of the
+fitted noise σ). The answer moves by A (I + G)⁻¹ b (``ImageFit.unmodelled_orders_correction_um``;
+``theta`` stays the solve's minimum) and the covariance gains A (I + G)⁻¹ Aᵀ — the population's
+A Aᵀ, shrunk where the photo sees the orders.
 That linear spread is a first-order estimate and, measured on photos that share no code with the
 model, too small: the errors there are ~2× the reported σ with heavy tails. So the covariance is
 then scaled by ``uncertainty_scale`` (λ), and the intervals (:meth:`ImageFit.interval`) are a Student-t's
 with ``uncertainty_tail_dof`` (ν) degrees of freedom whose standard deviation is the reported σ
 (:mod:`vrr_jax.error_model`): λ and ν are the maximum-likelihood fit of the errors of the independent
 camera generator's photos (``experiments/discrepancy_calibration.py``; BENCHMARKS), never of the
-benchmark photos they are measured on — one calibration per ``sharp_supersample``
-(:data:`~vrr_jax.settings.CALIBRATED_ERROR_MODEL`: a sharp image finer than the photo leaves less
-model error to cover). The fit file's ``uncertainty`` says what the error bars include,
+benchmark photos they are measured on — one calibration per ``sharp_supersample`` and
+``unmodelled_orders`` (:data:`~vrr_jax.settings.CALIBRATED_ERROR_MODEL`: a sharp image finer than
+the photo leaves less model error to cover). The fit file's ``uncertainty`` says what the error bars include,
 ``error_distribution`` their family, ``interval_68_um`` / ``interval_95_um`` the intervals.
 """
 
@@ -885,11 +889,22 @@ class ImageFitter:
             """The photo of a rendered frame: the camera's optics, then gain and offset."""
             return cam[2] * camera_filter(img, cam, sharp_pixels) + cam[3]
 
-        def make_predict(render_settings, sharp_pixels=s.sharp_pixels):
+        def make_render_eye(render_settings):
             def render_eye(c_fit, scene):
+                """The rendered frame of the eye c_3, c_4, … (any length: the fitted ones, or more)."""
                 c = jnp.concatenate([jnp.zeros(3, c_fit.dtype), c_fit])
                 return render_planned(scene[0], scene[1], base.with_zernike(c), setup, settings=render_settings,
                                       key=key, check_inputs=False)[0]  # checked once in __init__ / fit
+
+            return render_eye
+
+        def photo_tangents(d_img, cam, sharp_pixels=s.sharp_pixels):
+            """Tangents of a rendered frame [..., T] as tangents of the photo: the camera is linear in
+            the frame, so its optics and gain act on each."""
+            return cam[2] * jax.vmap(lambda d: camera_filter(d, cam, sharp_pixels), in_axes=-1, out_axes=-1)(d_img)
+
+        def make_predict(render_settings, sharp_pixels=s.sharp_pixels):
+            render_eye = make_render_eye(render_settings)
 
             def predict(theta, scene):
                 return camera(render_eye(theta[:n_fit], scene), theta[n_fit:], sharp_pixels)
@@ -901,8 +916,8 @@ class ImageFitter:
                 c_fit, cam = theta[:n_fit], theta[n_fit:]
                 img, d_img = jax.vmap(lambda t: jax.jvp(lambda c: render_eye(c, scene), (c_fit,), (t,)),
                                       out_axes=(None, -1))(jnp.eye(n_fit, dtype=theta.dtype))
-                d_c = cam[2] * jax.vmap(lambda d: camera_filter(d, cam, sharp_pixels), in_axes=-1, out_axes=-1)(d_img)
-                return jnp.concatenate([d_c, jax.jacfwd(lambda k: camera(img, k, sharp_pixels))(cam)], axis=-1)
+                return jnp.concatenate([photo_tangents(d_img, cam, sharp_pixels),
+                                        jax.jacfwd(lambda k: camera(img, k, sharp_pixels))(cam)], axis=-1)
 
             return predict, jacobian
 
@@ -1032,26 +1047,25 @@ class ImageFitter:
             if moment.size:
                 orders_root = jnp.asarray(np.linalg.cholesky(moment + 1e-12 * np.eye(len(moment))).T, self.dtype)
 
+        render_fit_eye = make_render_eye(fit_render)
+
         def orders_response(theta, scene):
             """∂predict/∂h · (M's Cholesky columns) at h = 0 [h, w, C, n_h]: how the photo would change
             had the eye the unmodelled orders at their population size (the fit's own render settings)."""
             c_fit, cam = theta[:n_fit], theta[n_fit:]
             zero = jnp.zeros(orders_root.shape[1], theta.dtype)
-
-            def eye_image(h):
-                c = jnp.concatenate([jnp.zeros(3, theta.dtype), c_fit, h])
-                return render_planned(scene[0], scene[1], base.with_zernike(c), setup, settings=fit_render, key=key,
-                                      check_inputs=False)[0]
-
-            _, d_img = jax.vmap(lambda v: jax.jvp(eye_image, (zero,), (v,)), out_axes=(None, -1))(orders_root)
-            return cam[2] * jax.vmap(lambda d: camera_filter(d, cam), in_axes=-1, out_axes=-1)(d_img)
+            _, d_img = jax.vmap(lambda v: jax.jvp(lambda h: render_fit_eye(jnp.concatenate([c_fit, h]), scene),
+                                                  (zero,), (v,)), out_axes=(None, -1))(orders_root)
+            return photo_tangents(d_img, cam)
 
         @jit_fast_compile
         def discrepancy_shifts(theta, obs, scene, w, residual, jac_r):
             """Linear response of the fitted θ to each plausible alternative forward model (the
             module docstring's model discrepancy): ``Δθ_k = (J_rᵀ J_r)⁻¹ J_rᵀ √w (μ_k − μ) / σ_s``,
             ``μ`` this model's prediction, from the solve's own weighted residuals ``r = √w (μ − obs)/σ_s``
-            (so ``√w μ = σ_s r + √w obs``: no render of μ) and Jacobian ``J_r``. [K, P]."""
+            (so ``√w μ = σ_s r + √w obs``: no render of μ) and Jacobian ``J_r``: ``(shifts, seen)``,
+            ``shifts`` [K + n_h, P] (the unmodelled orders' rows last: A's columns) and ``seen`` their
+            ``(G, b)`` (None without them)."""
             root_w = jnp.sqrt(w)[..., None]
             weighted_pred = sigma * residual + (root_w * obs).ravel()
             scores = [jac_r.T @ ((alt(theta, scene) * root_w).ravel() - weighted_pred) / sigma
@@ -1309,8 +1323,10 @@ class ImageFitter:
         n_alt = len(self.alternative_names)
         if self.unmodelled_modes:  # one group: all of its modes or none
             used[n_alt:] = [all(used[n_alt:])] * self.unmodelled_modes
-        correction = np.zeros(fit.theta.size)
-        if self.unmodelled_modes and used[-1]:
+        orders_used = bool(self.unmodelled_modes) and used[-1]
+        s = self.settings
+        correction = None
+        if orders_used:
             # Linearised joint fit of θ and the unmodelled orders u under their population prior
             # u ~ N(0, I) (module docstring): posterior E[u] = −(I + G′)⁻¹ b′, the answer moves by
             # −A E[u], and A (I + G′)⁻¹ Aᵀ (≤ the prior's A Aᵀ where the photo sees the orders) enters
@@ -1320,29 +1336,27 @@ class ImageFitter:
             post = np.linalg.inv(np.eye(self.unmodelled_modes) + c2 * gram)
             post = 0.5 * (post + post.T)
             a = shifts[n_alt:].T
-            correction = a @ (post @ (c2 * proj))
+            correction = (a @ (post @ (c2 * proj)))[:self.n_fit]
             shifts[n_alt:] = (a @ np.linalg.cholesky(post)).T
-        shifts = shifts[np.asarray(used, bool)] * self.settings.discrepancy_scale
+        shifts = shifts[np.asarray(used, bool)] * s.discrepancy_scale
         disc = shifts.T @ shifts
         names = [n for n, u in zip(self.alternative_names, used) if u]
-        if self.unmodelled_modes and used[-1]:
-            s_ = self.settings
-            lo, top = s_.n_max + 1, min(s_.n_max + s_.unmodelled_orders, BUILTIN_MAX_ORDER)
+        if orders_used:
+            lo, top = s.n_max + 1, min(s.n_max + s.unmodelled_orders, BUILTIN_MAX_ORDER)
             orders = f"radial order {lo}" if top == lo else f"radial orders {lo}–{top}"
             larger = self.pupil_diameter_mm > BUILTIN_PUPIL_DIAMETER_MM
             names.append(f"an eye with the unmodelled {orders} at the built-in population's size "
                          f"({self.unmodelled_modes} modes" + (f", its {BUILTIN_PUPIL_DIAMETER_MM:g} mm table kept "
                                                                "over this larger pupil)" if larger else ")"))
-        s = self.settings
         cov = s.uncertainty_scale**2 * (fit.covariance + disc)
         cov[:self.n_fit, :self.n_fit] += s.uncertainty_floor_um**2 * np.eye(self.n_fit)
         z = fit.zernike_um.copy()
-        z[3:] += correction[:self.n_fit]
+        if correction is not None:
+            z[3:] += correction
         return dataclasses.replace(fit, covariance=cov, discrepancy_covariance=cov - fit.covariance,
                                    uncertainty=self._uncertainty_words(names), tail_dof=s.uncertainty_tail_dof,
                                    zernike_um=z, eye=fit.eye.with_zernike(jnp.asarray(z, fit.eye.zernike_um.dtype)),
-                                   unmodelled_orders_correction_um=correction[:self.n_fit] if used[-1] and
-                                   self.unmodelled_modes else None)
+                                   unmodelled_orders_correction_um=correction)
 
     def _returns_to(self, first: ImageFit, theta, at_solution, obs) -> bool:
         """Whether the solve from the twin ended at ``first``'s minimum, no lower: then :meth:`fit`

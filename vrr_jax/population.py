@@ -28,8 +28,7 @@ __all__ = ["BUILTIN_POPULATION", "is_builtin", "builtin_statistics", "typical_ey
            "BUILTIN_PUPIL_DIAMETER_MM", "BUILTIN_MAX_ORDER"]
 
 BUILTIN_POPULATION = "builtin:thibos2002-6mm"
-_PUPIL_DIAMETER_MM = 6.0
-BUILTIN_PUPIL_DIAMETER_MM = _PUPIL_DIAMETER_MM  # the pupil of the built-in table
+BUILTIN_PUPIL_DIAMETER_MM = 6.0  # the pupil of the built-in table
 BUILTIN_MAX_ORDER = 6  # its highest radial order (j ≤ 27)
 # j: (mean, standard deviation), µm over a 6 mm pupil (Thibos et al. 2002, 200 eyes pooled)
 _THIBOS2002_6MM = {
@@ -45,6 +44,15 @@ _THIBOS2002_6MM_ORDERS_5_6 = {
 }
 
 
+def _table(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(mean, sd)`` [n] of OSA j = 0 … n − 1 from the built-in table (0 where it has none)."""
+    mean, sd = np.zeros(n), np.zeros(n)
+    for j, (m, s) in {**_THIBOS2002_6MM, **_THIBOS2002_6MM_ORDERS_5_6}.items():
+        if j < n:
+            mean[j], sd[j] = m, s
+    return mean, sd
+
+
 def is_builtin(name) -> bool:
     return isinstance(name, str) and name.startswith("builtin:")
 
@@ -53,11 +61,8 @@ def builtin_statistics(name: str) -> tuple[np.ndarray, np.ndarray, float]:
     """``(mean [15], cov [15, 15], pupil_diameter_mm)`` of a built-in population (OSA j from 0)."""
     if name != BUILTIN_POPULATION:
         raise ValueError(f"unknown built-in population {name!r}; the built-in one is {BUILTIN_POPULATION!r}")
-    n = _PRIOR_MAX_J + 1
-    mean, sd = np.zeros(n), np.zeros(n)
-    for j, (m, s) in _THIBOS2002_6MM.items():
-        mean[j], sd[j] = m, s
-    return mean, np.diag(sd**2), _PUPIL_DIAMETER_MM
+    mean, sd = _table(_PRIOR_MAX_J + 1)
+    return mean, np.diag(sd**2), BUILTIN_PUPIL_DIAMETER_MM
 
 
 def typical_eye_um(n_coef: int, pupil_diameter_mm: float) -> np.ndarray:
@@ -85,18 +90,14 @@ def unmodelled_orders_covariance(n_max: int, orders: int, pupil_diameter_mm: flo
     underestimate: aberrations grow with the pupil)."""
     from .zernike import n_modes, rescale_pupil_matrix
 
-    table = {**_THIBOS2002_6MM, **_THIBOS2002_6MM_ORDERS_5_6}
     top = n_modes(BUILTIN_MAX_ORDER) - 1
-    assert max(table) == top
     lo, hi = n_modes(n_max), min(n_modes(n_max + orders), top + 1)
     if hi <= lo:
         return np.zeros((0, 0))
-    mean, sd = np.zeros(top + 1), np.zeros(top + 1)
-    for j, (m, s) in table.items():
-        mean[j], sd[j] = m, s
+    mean, sd = _table(top + 1)
     second = np.diag(sd**2) + np.outer(mean, mean)
     second[:3, :] = second[:, :3] = 0.0  # piston and tilt: not aberrations a fit sees
-    if pupil_diameter_mm < _PUPIL_DIAMETER_MM:
-        t = rescale_pupil_matrix(BUILTIN_MAX_ORDER, pupil_diameter_mm / _PUPIL_DIAMETER_MM)[: top + 1, : top + 1]
+    if pupil_diameter_mm < BUILTIN_PUPIL_DIAMETER_MM:
+        t = rescale_pupil_matrix(BUILTIN_MAX_ORDER, pupil_diameter_mm / BUILTIN_PUPIL_DIAMETER_MM)  # [top + 1]²
         second = t @ second @ t.T
     return second[lo:hi, lo:hi]
