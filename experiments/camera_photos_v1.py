@@ -56,7 +56,8 @@ def score(fit, truth: np.ndarray) -> dict:
                 within_3_sigma=bool(np.all(np.abs(z) <= 3)),
                 misfit=bool(fit.misfit), ambiguous=bool(fit.ambiguous), reduced_chi2=float(fit.reduced_chi2),
                 best_alternative_rms_um=float(min((np.sqrt(np.mean(a**2)) for a in alts), default=np.nan)),
-                median_sigma_um=float(np.median(fit.standard_error_um)), **per)
+                median_sigma_um=float(np.median(fit.standard_error_um)), **per,
+                orders_score=float(fit.unmodelled_orders_score), orders_p_value=float(fit.unmodelled_orders_p_value))
 
 
 def summary_lines(rows: list[dict], label: str) -> list[str]:

@@ -3,12 +3,14 @@ scene 4× finer than the sensor per pupil ray with exact occlusion, adds the Air
 over pixels, blurs by a camera (σ = 0.3 px, unknown to the fit) and adds noise. The fit's camera
 model (the blur as a nuisance) and its error bars must hold."""
 
+import math
 import sys
 import warnings
 from pathlib import Path
 
 import jax
 import numpy as np
+import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import independent_camera as ic  # noqa: E402
@@ -147,6 +149,48 @@ def test_the_unmodelled_orders_step_is_the_joint_linear_fit_of_them_under_the_po
     assert np.all(np.diag(added) > 0)
     # The fit's discrepancy covariance holds this term and the alternative models' (positive) spread.
     assert np.linalg.eigvalsh(fit.discrepancy_covariance[:12, :12] - added).min() > -0.03 * np.diag(added).max()
+    # The score test of the orders' prior, brute force: b = DᵀP⊥r, G = DᵀP⊥D, s = bᵀ(G + G²)⁻¹b.
+    perp = lambda v: v - j @ np.linalg.lstsq(j, v, rcond=None)[0]  # noqa: E731
+    gram, proj = d.T @ perp(d), d.T @ perp(r)
+    assert fit.unmodelled_orders_dof == 13
+    np.testing.assert_allclose(fit.unmodelled_orders_score, proj @ np.linalg.solve(gram + gram @ gram, proj), rtol=0.02)
+    assert fit.unmodelled_orders_p_value > 0.01 and not fit.misfit  # a typical eye's orders are not flagged
     back = ImageFit.load(fit.save(tmp_path / "fit.json"))
     np.testing.assert_allclose(back.unmodelled_orders_correction_um, fit.unmodelled_orders_correction_um)
     np.testing.assert_allclose(back.zernike_um, fit.zernike_um)
+    assert (back.unmodelled_orders_score, back.unmodelled_orders_dof) == (fit.unmodelled_orders_score, 13)
+
+
+def test_the_unmodelled_orders_score_is_chi_square_for_an_eye_of_the_prior_and_flags_larger_ones():
+    """unmodelled_orders_score on the linear-Gaussian model it assumes, by Monte Carlo: photos
+    r = J θ + D u + ε with u ~ N(0, I) and unit white noise ε give χ² scores with rank(D) degrees of
+    freedom (mean, the 1% tail, Kolmogorov–Smirnov), a column the photo cannot see is left out of
+    the rank, and orders 4× the prior's are flagged at p < 1% in most photos. chi2_survival against
+    SciPy's."""
+    from scipy import stats
+
+    from vrr_jax.inverse import UNMODELLED_ORDERS_MISFIT_P, chi2_survival, unmodelled_orders_score
+
+    rng = np.random.default_rng(0)
+    n, p = 300, 6
+    jac = rng.standard_normal((n, p))
+    d = rng.standard_normal((n, 6)) * np.array([0.05, 0.2, 0.5, 1.0, 3.0, 0.0])  # the last: unseen
+    perp = lambda v: v - jac @ np.linalg.lstsq(jac, v, rcond=None)[0]  # noqa: E731
+    gram = d.T @ perp(d)
+    typical, large = [], []
+    for _ in range(3000):
+        u, noise = rng.standard_normal(6), rng.standard_normal(n)
+        photo = jac @ rng.standard_normal(p) + noise
+        score, dof = unmodelled_orders_score(gram, d.T @ perp(photo + d @ u))
+        typical.append(score)
+        large.append(unmodelled_orders_score(gram, d.T @ perp(photo + d @ (4 * u)))[0])
+    assert dof == 5
+    typical, large = np.array(typical), np.array(large)
+    assert abs(typical.mean() - 5) < 0.25  # measured 4.95
+    threshold = stats.chi2.isf(UNMODELLED_ORDERS_MISFIT_P, 5)
+    assert abs(np.mean(typical > threshold) - 0.01) < 0.006
+    assert stats.kstest(typical, stats.chi2(5).cdf).pvalue > 0.01
+    assert np.mean(large > threshold) > 0.8  # measured 0.95
+    for x, k in ((15.09, 5), (0.3, 1), (40.0, 13), (4.0, 2), (27.7, 13), (1e-9, 3), (300.0, 12)):
+        assert chi2_survival(x, k) == pytest.approx(stats.chi2.sf(x, k), rel=1e-9, abs=1e-300)
+    assert math.isnan(chi2_survival(float("nan"), 5)) and math.isnan(chi2_survival(3.0, 0))

@@ -121,7 +121,9 @@ u ~ N(0, I); D = ∂r/∂u at h = 0 (forward tangents through the render), A = (
 G = Dᵀ P⊥ D and b = Dᵀ P⊥ r (P⊥ = 1 − J_r (J_rᵀ J_r)⁻¹ J_rᵀ, residuals and Jacobians in units of the
 fitted noise σ). The answer moves by A (I + G)⁻¹ b (``ImageFit.unmodelled_orders_correction_um``;
 ``theta`` stays the solve's minimum) and the covariance gains A (I + G)⁻¹ Aᵀ — the population's
-A Aᵀ, shrunk where the photo sees the orders.
+A Aᵀ, shrunk where the photo sees the orders. Both hold for an eye whose orders are the population's;
+the score ``bᵀ (G + G²)⁺ b`` (:func:`unmodelled_orders_score`, χ² for such an eye) tests that, and
+a p-value below ``UNMODELLED_ORDERS_MISFIT_P`` flags the fit ``misfit`` (fit with a larger n_max).
 That linear spread is a first-order estimate and, measured on photos that share no code with the
 model, too small: the errors there are ~2× the reported σ with heavy tails. So the covariance is
 then scaled by ``uncertainty_scale`` (λ), and the intervals (:meth:`ImageFit.interval`) are a Student-t's
@@ -171,7 +173,8 @@ from .units import ARCMIN_IN_MRAD, pixel_arcmin
 from .zernike import n_modes, nm_from_osa
 
 __all__ = ["ImageFit", "FitData", "ImageFitter", "fit_image", "FIT_FORMAT", "twin_coefficients",
-           "meridian_flip_coefficients", "point_reflection_coefficients", "mirror_coefficients", "fourier_shift"]
+           "meridian_flip_coefficients", "point_reflection_coefficients", "mirror_coefficients", "fourier_shift",
+           "unmodelled_orders_score"]
 
 
 class _FactoredState(eqx.Module):
@@ -409,7 +412,9 @@ class ImageFit:
     reduced_chi2: float = float("nan")  # residual variance / noise variance (known σ, or estimated from the photo)
     residual_correlation: float = float("nan")  # lag-1 autocorrelation of the residual image (white noise: ~0)
     noise_sigma_estimate: float = float("nan")  # white-noise σ of the residual (finest Haar wavelet RMS)
-    misfit: bool = False  # reduced_chi2 > MISFIT_CHI2 or residual_correlation > MISFIT_CORRELATION
+    # reduced_chi2 > MISFIT_CHI2, residual_correlation > MISFIT_CORRELATION, or the unmodelled orders'
+    # p-value < UNMODELLED_ORDERS_MISFIT_P
+    misfit: bool = False
     residual: np.ndarray = dataclasses.field(default=None, repr=False)  # prediction − observed, 0 where unused
     psf_method: str = ""  # the forward model's PSFs ("wave" or "splat"; what "auto" chose)
     psf_size: int = 0  # the forward model's PSF grid (pixels)
@@ -427,6 +432,17 @@ class ImageFit:
     # c_3 … added to the solve's minimum (theta) for the unmodelled orders (FitSettings.unmodelled_orders):
     # zernike_um = theta's coefficients + this; None where no such step was applied
     unmodelled_orders_correction_um: np.ndarray | None = None
+    # What the photo says of those orders in units of their population prior (unmodelled_orders_score):
+    # χ² with unmodelled_orders_dof degrees of freedom for an eye of the population; NaN / 0 where not applied.
+    # Above its 1 − UNMODELLED_ORDERS_MISFIT_P quantile the fit is flagged misfit.
+    unmodelled_orders_score: float = float("nan")
+    unmodelled_orders_dof: int = 0
+
+    @property
+    def unmodelled_orders_p_value(self) -> float:
+        """P(χ²_dof ≥ ``unmodelled_orders_score``): how often an eye of the built-in population would show
+        this much of the orders the fit leaves out; NaN where the step was not applied."""
+        return chi2_survival(self.unmodelled_orders_score, self.unmodelled_orders_dof)
 
     @property
     def camera_blur_px(self) -> float:
@@ -496,7 +512,9 @@ class ImageFit:
                 "discrepancy_covariance": None if self.discrepancy_covariance is None
                 else np.asarray(self.discrepancy_covariance).tolist(),
                 "unmodelled_orders_correction_um": None if self.unmodelled_orders_correction_um is None
-                else np.asarray(self.unmodelled_orders_correction_um).tolist()}
+                else np.asarray(self.unmodelled_orders_correction_um).tolist(),
+                "unmodelled_orders_score": {"score": self.unmodelled_orders_score, "dof": self.unmodelled_orders_dof,
+                                            "p_value": self.unmodelled_orders_p_value}}
 
     def to_dict(self) -> dict:
         """The JSON form (without the arrays of :attr:`data`, which :meth:`save` writes beside it)."""
@@ -594,7 +612,9 @@ class ImageFit:
                        else np.asarray(s["discrepancy_covariance"]),
                        tail_dof=_saved_tail_dof(path, s.get("error_distribution")),
                        unmodelled_orders_correction_um=None if s.get("unmodelled_orders_correction_um") is None
-                       else np.asarray(s["unmodelled_orders_correction_um"], np.float64))
+                       else np.asarray(s["unmodelled_orders_correction_um"], np.float64),
+                       unmodelled_orders_score=float(s.get("unmodelled_orders_score", {}).get("score", float("nan"))),
+                       unmodelled_orders_dof=int(s.get("unmodelled_orders_score", {}).get("dof", 0)))
 
         alternatives = tuple(build(a) for a in saved.get("alternatives", []))
         return build(saved, arrays["residual"] if arrays["residual"].size else None, alternatives)
@@ -709,6 +729,34 @@ START_NUDGE_UM = 0.005  # added to every fitted coefficient of the first start (
 FIT_WAVE_MAX_PUPIL_SAMPLES = 512
 MISFIT_CHI2 = 1.25  # residual variance above 1.25x the noise variance: the model does not explain the photo
 MISFIT_CORRELATION = 0.1  # white noise has lag-1 autocorrelation ~ 1/sqrt(N); model misfit is smooth
+# The unmodelled orders' score beyond the χ² quantile 1 − p: more of them than the population prior allows.
+UNMODELLED_ORDERS_MISFIT_P = 0.01
+
+
+def chi2_survival(x: float, dof: int) -> float:
+    """P(χ²_dof ≥ x) for an integer ``dof`` in closed form (h = x/2): ``e^{−h} Σ_{i<dof/2} hⁱ/i!`` for
+    even dof, ``erfc(√h) + e^{−h} Σ_{i=1}^{(dof−1)/2} h^{i−½}/Γ(i+½)`` for odd; NaN for dof < 1 or x NaN."""
+    if dof < 1 or not math.isfinite(x):
+        return float("nan")
+    h = max(float(x), 0.0) / 2
+    if dof % 2 == 0:
+        return math.exp(-h) * sum(h**i / math.factorial(i) for i in range(dof // 2))
+    return math.erfc(math.sqrt(h)) + math.exp(-h) * sum(h ** (i - 0.5) / math.gamma(i + 0.5)
+                                                          for i in range(1, (dof - 1) // 2 + 1))
+
+
+def unmodelled_orders_score(gram, proj) -> tuple[float, int]:
+    """The score test of the unmodelled orders' prior: ``s = b′ᵀ (G′ + G′²)⁺ b′`` and its degrees of
+    freedom (the rank kept), from G′ = DᵀP⊥D and b′ = DᵀP⊥r in units of the fitted noise σ (the module
+    docstring's model discrepancy). If the photo is r = D u + ε with u ~ N(0, I) (the eye's orders drawn
+    from the prior) and ε white unit noise, then b′ = G′u + DᵀP⊥ε has covariance G′² + G′, so s is χ²
+    with rank(G′) degrees of freedom; where the photo sees the orders well (G′ ≫ 1) s ≈ |E[u]|², their
+    size in units of the population's. Directions the photo cannot see (eigenvalues of G′ below 10⁻⁹
+    of its largest) are left out."""
+    g, v = np.linalg.eigh(0.5 * (np.asarray(gram, np.float64) + np.asarray(gram, np.float64).T))
+    keep = g > 1e-9 * max(float(g.max()), 1e-300)
+    b = v[:, keep].T @ np.asarray(proj, np.float64)
+    return float(np.sum(b**2 / (g[keep] + g[keep] ** 2))), int(keep.sum())
 
 
 def white_noise_sigma(image, used=None) -> float:
@@ -1325,7 +1373,7 @@ class ImageFitter:
             used[n_alt:] = [all(used[n_alt:])] * self.unmodelled_modes
         orders_used = bool(self.unmodelled_modes) and used[-1]
         s = self.settings
-        correction = None
+        correction, score, score_dof = None, float("nan"), 0
         if orders_used:
             # Linearised joint fit of θ and the unmodelled orders u under their population prior
             # u ~ N(0, I) (module docstring): posterior E[u] = −(I + G′)⁻¹ b′, the answer moves by
@@ -1337,6 +1385,7 @@ class ImageFitter:
             post = 0.5 * (post + post.T)
             a = shifts[n_alt:].T
             correction = (a @ (post @ (c2 * proj)))[:self.n_fit]
+            score, score_dof = unmodelled_orders_score(c2 * gram, c2 * proj)
             shifts[n_alt:] = (a @ np.linalg.cholesky(post)).T
         shifts = shifts[np.asarray(used, bool)] * s.discrepancy_scale
         disc = shifts.T @ shifts
@@ -1353,7 +1402,10 @@ class ImageFitter:
         z = fit.zernike_um.copy()
         if correction is not None:
             z[3:] += correction
+        too_many = score_dof > 0 and chi2_survival(score, score_dof) < UNMODELLED_ORDERS_MISFIT_P
         return dataclasses.replace(fit, covariance=cov, discrepancy_covariance=cov - fit.covariance,
+                                   unmodelled_orders_score=score, unmodelled_orders_dof=score_dof,
+                                   misfit=fit.misfit or too_many,
                                    uncertainty=self._uncertainty_words(names), tail_dof=s.uncertainty_tail_dof,
                                    zernike_um=z, eye=fit.eye.with_zernike(jnp.asarray(z, fit.eye.zernike_um.dtype)),
                                    unmodelled_orders_correction_um=correction)
@@ -1448,6 +1500,11 @@ class ImageFitter:
                  f"(sandwich) one — check the residual image")
         lost = self._grid_loss(best.zernike_um)
         best = self._with_discrepancy(best, found[0][1])
+        if best.misfit and best.unmodelled_orders_p_value < UNMODELLED_ORDERS_MISFIT_P:
+            warn(f"the photo shows more of the radial orders beyond n_max = {self.settings.n_max} than the built-in "
+                 f"population has (score {best.unmodelled_orders_score:.1f}, χ² with {best.unmodelled_orders_dof} "
+                 f"degrees of freedom, p = {best.unmodelled_orders_p_value:.1e} < {UNMODELLED_ORDERS_MISFIT_P:g}): "
+                 f"the error bars assume a typical eye there — flagged misfit; fit with a larger n_max")
         alternatives = tuple(self._with_discrepancy(f, at) for f, at in distinct)
         return dataclasses.replace(best, ambiguous=ambiguous, alternatives=alternatives, psf_lost_fraction=lost)
 
