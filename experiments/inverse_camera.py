@@ -19,6 +19,7 @@ Ladder:
     .venv/bin/python experiments/inverse_camera.py [--eyes 30] [--size 64] [--sharp-supersample 2 --tag _k2_orders2]
     (the ``_k2`` files: ``--sharp-supersample 2 --unmodelled-orders 0 --tag _k2``)
     .venv/bin/python experiments/inverse_camera.py --time 128 256 [--sharp-supersample 2]
+    .venv/bin/python experiments/inverse_camera.py --orders-flag   (the unmodelled orders' flag on the k = 2 ladders)
 
 ``--sharp-supersample 2`` gives each fit a sharp image (and depth map) 2× finer than the photo, as a
 researcher with a target known at a higher resolution than the camera samples it would
@@ -44,7 +45,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from camera_photos_v1 import score  # noqa: E402
-from common import RESULTS, machine, write_csv  # noqa: E402
+from common import COMMITTED_RESULTS, RESULTS, machine, write_csv  # noqa: E402
 import independent_camera as ic  # noqa: E402
 
 from vrr_jax.inverse import ImageFitter  # noqa: E402
@@ -65,7 +66,12 @@ def main() -> None:
                    help="FitSettings.unmodelled_orders (default: its AUTO, 2 with --sharp-supersample 2, else 0)")
     p.add_argument("--steps", type=int, nargs="+", choices=(1, 2, 3), default=(1, 2, 3), help="ladder steps to fit")
     p.add_argument("--time", type=int, nargs="+", metavar="SIZE", help="only time fits at these photo sizes")
+    p.add_argument("--orders-flag", action="store_true",
+                   help="only the table of the unmodelled orders' misfit flag on the saved k = 2 ladders")
     args = p.parse_args()
+    if args.orders_flag:
+        orders_flag_table()
+        return
     if args.time:
         time_fits(args.time, args.sharp_supersample)
         return
@@ -137,6 +143,39 @@ def time_fits(sizes, supersample: int = 1) -> None:
             print(out["fits"][-1], flush=True)
     tag = "" if supersample == 1 else f"_k{supersample}"
     (RESULTS / f"inverse_camera_timing{tag}.json").write_text(json.dumps(out, indent=1) + "\n")
+
+
+def orders_flag_table() -> None:
+    """The unmodelled orders' score and misfit flag (``ImageFit.unmodelled_orders_p_value`` <
+    ``UNMODELLED_ORDERS_MISFIT_P``) per step of the saved k = 2 ladders (``_k2_orders2``, 96² and 128²),
+    scored at their calibration's λ: how often it fires, and what it adds to "within 3σ or flagged"
+    beyond the χ² / correlation flag. Output: inverse_camera_orders_flag.md."""
+    import csv
+
+    from vrr_jax.inverse import MISFIT_CHI2, UNMODELLED_ORDERS_MISFIT_P
+    from vrr_jax.settings import CALIBRATED_ERROR_MODEL
+
+    lam = CALIBRATED_ERROR_MODEL[(2, 2)][0]
+    lines = [f"Machine: {machine()}", "", f"λ = {lam:g} (CALIBRATED_ERROR_MODEL[(2, 2)]), flag at p < "
+             f"{UNMODELLED_ORDERS_MISFIT_P:g}", "",
+             "| photo | step | fits | orders score (median) | flagged by the orders | misfit (any) | "
+             "within 3σ | within 3σ or flagged, χ² flag only | within 3σ or flagged, now |", "|---|---|---|---|---|---|---|---|---|"]
+    for size, tag in ((96, "_k2_orders2"), (128, "_128_k2_orders2")):
+        rows = list(csv.DictReader((COMMITTED_RESULTS / f"inverse_camera{tag}.csv").open()))
+        for step in STEPS:
+            sel = [r for r in rows if r["step"] == step]
+            within = np.array([all(abs(float(r[f"err_c{j}"])) <= 3 * lam * float(r[f"sigma_c{j}"]) for j in range(3, 15))
+                               for r in sel])
+            orders = np.array([float(r["orders_p_value"]) < UNMODELLED_ORDERS_MISFIT_P for r in sel])
+            misfit = np.array([r["misfit"] == "True" for r in sel])
+            # the χ² / residual-correlation flag alone: where the orders flagged too, χ² > MISFIT_CHI2 tells
+            # (the residual correlation is not saved: such a fit counts as unflagged by it)
+            before = (misfit & ~orders) | np.array([float(r["reduced_chi2"]) > MISFIT_CHI2 for r in sel])
+            lines.append(f"| {size}² | {step} | {len(sel)} | {np.median([float(r['orders_score']) for r in sel]):.1f} | "
+                         f"{orders.mean():.0%} | {misfit.mean():.0%} | {within.mean():.0%} | "
+                         f"{(within | before).mean():.0%} | {(within | misfit).mean():.0%} |")
+    (RESULTS / "inverse_camera_orders_flag.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
 
 
 def summarize(rows, tag="") -> None:
