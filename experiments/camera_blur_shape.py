@@ -50,7 +50,8 @@ def sampled_kernel_variance(sigma_px: float) -> float:
 
 
 def z_scores(row: dict, scale: float) -> np.ndarray:
-    """Errors of c3…c14 in units of the reported σ (``scale`` × the λ = 1 σ of the ladder's CSV)."""
+    """Errors of c3…c14 in units of the reported σ: ``scale`` × the row's σ (λ for the ladder's CSV, fitted
+    at λ = 1; 1 for a fit at the defaults)."""
     return np.array([float(row[f"err_c{j}"]) / (scale * float(row[f"sigma_c{j}"])) for j in range(3, 15)])
 
 
@@ -91,7 +92,7 @@ def main() -> None:
             warnings.simplefilter("ignore")
             fit = fitters[name].fit(photo.observed)
         new = score(fit, eye)
-        z_new = np.array([new[f"err_c{j}"] / new[f"sigma_c{j}"] for j in range(3, 15)])
+        z_new = z_scores(new, 1.0)  # this fit's σ is already the reported one
         old = ladder[10 + i]
         z_old = z_scores(old, lam)
         assert abs(float(old["camera_sigma_px"]) - sigma) < 1e-9, "the ladder's draws differ"

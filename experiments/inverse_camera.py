@@ -152,6 +152,8 @@ def orders_flag_table() -> None:
     beyond the χ² / correlation flag. Output: inverse_camera_orders_flag.md."""
     import csv
 
+    from discrepancy_calibration import load
+
     from vrr_jax.inverse import MISFIT_CHI2, UNMODELLED_ORDERS_MISFIT_P
     from vrr_jax.settings import CALIBRATED_ERROR_MODEL
 
@@ -161,13 +163,15 @@ def orders_flag_table() -> None:
              "| photo | step | fits | orders score (median) | flagged by the orders | misfit (any) | "
              "within 3σ | within 3σ or flagged, χ² flag only | within 3σ or flagged, now |", "|---|---|---|---|---|---|---|---|---|"]
     for size, tag in ((96, "_k2_orders2"), (128, "_128_k2_orders2")):
-        rows = list(csv.DictReader((COMMITTED_RESULTS / f"inverse_camera{tag}.csv").open()))
+        path = COMMITTED_RESULTS / f"inverse_camera{tag}.csv"
+        rows, data = list(csv.DictReader(path.open())), load(path)
+        z = np.abs(data["err"] / data["sig"]) / lam  # in reported σ
         for step in STEPS:
-            sel = [r for r in rows if r["step"] == step]
-            within = np.array([all(abs(float(r[f"err_c{j}"])) <= 3 * lam * float(r[f"sigma_c{j}"]) for j in range(3, 15))
-                               for r in sel])
+            m = np.array([s == step for s in data["steps"]])
+            sel = [r for r, keep in zip(rows, m) if keep]
+            within = np.all(z[m] <= 3, axis=1)
             orders = np.array([float(r["orders_p_value"]) < UNMODELLED_ORDERS_MISFIT_P for r in sel])
-            misfit = np.array([r["misfit"] == "True" for r in sel])
+            misfit = data["misfit"][m]
             # the χ² / residual-correlation flag alone: where the orders flagged too, χ² > MISFIT_CHI2 tells
             # (the residual correlation is not saved: such a fit counts as unflagged by it)
             before = (misfit & ~orders) | np.array([float(r["reduced_chi2"]) > MISFIT_CHI2 for r in sel])

@@ -155,6 +155,7 @@ def test_the_unmodelled_orders_step_is_the_joint_linear_fit_of_them_under_the_po
     assert fit.unmodelled_orders_dof == 13
     np.testing.assert_allclose(fit.unmodelled_orders_score, proj @ np.linalg.solve(gram + gram @ gram, proj), rtol=0.02)
     assert fit.unmodelled_orders_p_value > 0.01 and not fit.misfit  # a typical eye's orders are not flagged
+    assert not fit.unmodelled_orders_flagged
     back = ImageFit.load(fit.save(tmp_path / "fit.json"))
     np.testing.assert_allclose(back.unmodelled_orders_correction_um, fit.unmodelled_orders_correction_um)
     np.testing.assert_allclose(back.zernike_um, fit.zernike_um)

@@ -386,7 +386,7 @@ def _cmd_fit_image(args) -> int:
     import jax
 
     from . import io
-    from .inverse import UNMODELLED_ORDERS_MISFIT_P, fit_image
+    from .inverse import fit_image
     from .settings import FitSettings, SettingsError
 
     output = _check_output(args.output, (".json",))
@@ -434,11 +434,10 @@ def _cmd_fit_image(args) -> int:
           + ("  (MISFIT: the model does not explain the photo to its noise; errors are the robust ones — see the "
              "residual image)" if fit.misfit else ""))
     if fit.misfit:  # written, but flagged: the exit code says so
-        orders = fit.unmodelled_orders_p_value
+        orders = (f", orders above --n-max beyond the population's (p = {fit.unmodelled_orders_p_value:.1e}; fit "
+                  "with a larger --n-max)" if fit.unmodelled_orders_flagged else "")
         print(f"vrr fit-image: untrustworthy: reduced chi-square {fit.reduced_chi2:.2f}, residual correlation "
-              f"{fit.residual_correlation:.2f}" + (f", orders above --n-max beyond the population's (p = {orders:.1e}; "
-                                                   "fit with a larger --n-max)" if orders < UNMODELLED_ORDERS_MISFIT_P
-                                                   else "") + f" (wrote {args.output})", file=sys.stderr)
+              f"{fit.residual_correlation:.2f}{orders} (wrote {args.output})", file=sys.stderr)
         return EXIT_UNTRUSTWORTHY
     return 0
 

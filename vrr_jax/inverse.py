@@ -445,6 +445,12 @@ class ImageFit:
         return chi2_survival(self.unmodelled_orders_score, self.unmodelled_orders_dof)
 
     @property
+    def unmodelled_orders_flagged(self) -> bool:
+        """Whether the photo shows more of the unmodelled orders than the built-in population has
+        (p-value below ``UNMODELLED_ORDERS_MISFIT_P``; False where the step was not applied)."""
+        return self.unmodelled_orders_p_value < UNMODELLED_ORDERS_MISFIT_P
+
+    @property
     def camera_blur_px(self) -> float:
         """The fitted camera blur's σ (px): √max(variance, 0); NaN when not fitted."""
         v = self.camera_blur_var_px2
@@ -753,7 +759,8 @@ def unmodelled_orders_score(gram, proj) -> tuple[float, int]:
     with rank(G′) degrees of freedom; where the photo sees the orders well (G′ ≫ 1) s ≈ |E[u]|², their
     size in units of the population's. Directions the photo cannot see (eigenvalues of G′ below 10⁻⁹
     of its largest) are left out."""
-    g, v = np.linalg.eigh(0.5 * (np.asarray(gram, np.float64) + np.asarray(gram, np.float64).T))
+    gram = np.asarray(gram, np.float64)
+    g, v = np.linalg.eigh(0.5 * (gram + gram.T))
     keep = g > 1e-9 * max(float(g.max()), 1e-300)
     b = v[:, keep].T @ np.asarray(proj, np.float64)
     return float(np.sum(b**2 / (g[keep] + g[keep] ** 2))), int(keep.sum())
@@ -1402,13 +1409,12 @@ class ImageFitter:
         z = fit.zernike_um.copy()
         if correction is not None:
             z[3:] += correction
-        too_many = score_dof > 0 and chi2_survival(score, score_dof) < UNMODELLED_ORDERS_MISFIT_P
-        return dataclasses.replace(fit, covariance=cov, discrepancy_covariance=cov - fit.covariance,
-                                   unmodelled_orders_score=score, unmodelled_orders_dof=score_dof,
-                                   misfit=fit.misfit or too_many,
-                                   uncertainty=self._uncertainty_words(names), tail_dof=s.uncertainty_tail_dof,
-                                   zernike_um=z, eye=fit.eye.with_zernike(jnp.asarray(z, fit.eye.zernike_um.dtype)),
-                                   unmodelled_orders_correction_um=correction)
+        fit = dataclasses.replace(fit, covariance=cov, discrepancy_covariance=cov - fit.covariance,
+                                  unmodelled_orders_score=score, unmodelled_orders_dof=score_dof,
+                                  uncertainty=self._uncertainty_words(names), tail_dof=s.uncertainty_tail_dof,
+                                  zernike_um=z, eye=fit.eye.with_zernike(jnp.asarray(z, fit.eye.zernike_um.dtype)),
+                                  unmodelled_orders_correction_um=correction)
+        return dataclasses.replace(fit, misfit=fit.misfit or fit.unmodelled_orders_flagged)
 
     def _returns_to(self, first: ImageFit, theta, at_solution, obs) -> bool:
         """Whether the solve from the twin ended at ``first``'s minimum, no lower: then :meth:`fit`
@@ -1500,7 +1506,7 @@ class ImageFitter:
                  f"(sandwich) one — check the residual image")
         lost = self._grid_loss(best.zernike_um)
         best = self._with_discrepancy(best, found[0][1])
-        if best.misfit and best.unmodelled_orders_p_value < UNMODELLED_ORDERS_MISFIT_P:
+        if best.unmodelled_orders_flagged:
             warn(f"the photo shows more of the radial orders beyond n_max = {self.settings.n_max} than the built-in "
                  f"population has (score {best.unmodelled_orders_score:.1f}, χ² with {best.unmodelled_orders_dof} "
                  f"degrees of freedom, p = {best.unmodelled_orders_p_value:.1e} < {UNMODELLED_ORDERS_MISFIT_P:g}): "
