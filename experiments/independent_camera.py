@@ -21,7 +21,9 @@ What it does, and how it differs from the fitting model at every step:
 * **Camera** — misregistration (a shift of the fine image by whole fine pixels: quarter-pixel
   steps), pixel integration (the mean of each 4×4 block), a Gaussian camera blur of
   ``camera_sigma_px`` sensor pixels (``scipy.ndimage.gaussian_filter`` over an image wider than the
-  photo), the photo's crop; noise: Gaussian σ, or Poisson with ``photons`` per unit intensity plus
+  photo; for σ < 0.5 px a 3–5-tap kernel of less variance than σ², ``experiments/camera_blur_shape.py``),
+  optionally the sensor's nearest-neighbour crosstalk ``crosstalk_var_px2`` (``[c/2, 1 − c, c/2]``
+  per axis, ``scipy.ndimage.convolve1d``), the photo's crop; noise: Gaussian σ, or Poisson with ``photons`` per unit intensity plus
   Gaussian read noise in electrons; optional 8-bit sRGB encoding (rounded, decoded back).
 * **Sharp image** — the same camera's pinhole image of the wider scene (fine, box-averaged), without
   the camera's blur; depth: the front-most plane at each sensor pixel's centre.
@@ -277,7 +279,7 @@ def sharp_and_depth(scene: Scene, per_px: int = 1) -> tuple[np.ndarray, np.ndarr
 
 def take_photo(eye_image_fine: np.ndarray, scene: Scene, photo_px: int, *, diffraction: bool = True,
                pupil_diameter_mm: float = 6.0, wavelength_nm: float = 550.0, pixel_arcmin: float = 3.75,
-               camera_sigma_px: float = 0.0, shift_fine=(0, 0), noise_sigma: float = 0.01,
+               camera_sigma_px: float = 0.0, crosstalk_var_px2: float = 0.0, shift_fine=(0, 0), noise_sigma: float = 0.01,
                photons: float | None = None, read_noise_e: float = 3.0, bits: int | None = None,
                seed: int = 0) -> Photo:
     """A camera's photo of the eye's image (module docstring, "Camera")."""
@@ -292,6 +294,10 @@ def take_photo(eye_image_fine: np.ndarray, scene: Scene, photo_px: int, *, diffr
     if camera_sigma_px > 0:
         sensor = np.stack([ndimage.gaussian_filter(sensor[..., c], camera_sigma_px, mode="nearest")
                            for c in range(3)], axis=-1)
+    if crosstalk_var_px2 > 0:  # the sensor's nearest-neighbour crosstalk: [c/2, 1 − c, c/2] on each axis
+        taps = np.array([crosstalk_var_px2 / 2, 1 - crosstalk_var_px2, crosstalk_var_px2 / 2])
+        for axis in (0, 1):
+            sensor = ndimage.convolve1d(sensor, taps, axis=axis, mode="nearest")
     m = (n - photo_px) // 2
     photo = sensor[m:m + photo_px, m:m + photo_px]
     if photons is None:

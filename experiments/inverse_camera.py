@@ -20,6 +20,8 @@ Ladder:
     (the ``_k2`` files: ``--sharp-supersample 2 --unmodelled-orders 0 --tag _k2``)
     .venv/bin/python experiments/inverse_camera.py --time 128 256 [--sharp-supersample 2]
     .venv/bin/python experiments/inverse_camera.py --orders-flag   (the unmodelled orders' flag on the k = 2 ladders)
+    .venv/bin/python experiments/inverse_camera.py --eyes 30 --size 96 --sharp-supersample 2 --camera-crosstalk fit --tag _k2_xtalk
+    .venv/bin/python experiments/inverse_camera.py --crosstalk-table   (those fits against the _k2_orders2 ones)
 
 ``--sharp-supersample 2`` gives each fit a sharp image (and depth map) 2× finer than the photo, as a
 researcher with a target known at a higher resolution than the camera samples it would
@@ -33,6 +35,7 @@ with setup and compilation: experiments/results/inverse_camera_timing.json.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import sys
 import time
@@ -64,13 +67,19 @@ def main() -> None:
                    help="give the fit a sharp image K× finer than the photo (FitSettings.sharp_supersample)")
     p.add_argument("--unmodelled-orders", type=int, metavar="K",
                    help="FitSettings.unmodelled_orders (default: its AUTO, 2 with --sharp-supersample 2, else 0)")
+    p.add_argument("--camera-crosstalk", choices=("fit", "off"), help="FitSettings.camera_crosstalk (default: its default)")
     p.add_argument("--steps", type=int, nargs="+", choices=(1, 2, 3), default=(1, 2, 3), help="ladder steps to fit")
     p.add_argument("--time", type=int, nargs="+", metavar="SIZE", help="only time fits at these photo sizes")
+    p.add_argument("--crosstalk-table", action="store_true",
+                   help="only the table of the saved 96² k = 2 ladders with and without the sensor's crosstalk fitted")
     p.add_argument("--orders-flag", action="store_true",
                    help="only the table of the unmodelled orders' misfit flag on the saved k = 2 ladders")
     args = p.parse_args()
     if args.orders_flag:
         orders_flag_table()
+        return
+    if args.crosstalk_table:
+        crosstalk_table()
         return
     if args.time:
         time_fits(args.time, args.sharp_supersample)
@@ -90,7 +99,9 @@ def main() -> None:
                                         observed_shape=(n, n), uncertainty_scale=1.0,
                                         sharp_supersample=args.sharp_supersample,
                                         **({} if args.unmodelled_orders is None
-                                           else {"unmodelled_orders": args.unmodelled_orders}))
+                                           else {"unmodelled_orders": args.unmodelled_orders}),
+                                        **({} if args.camera_crosstalk is None
+                                           else {"camera_crosstalk": args.camera_crosstalk}))
         rng = np.random.default_rng(1000 + i)
         low = eye.copy()
         low[15:] = 0.0
@@ -111,7 +122,8 @@ def main() -> None:
                 warnings.simplefilter("ignore")
                 fit = fitters[name].fit(photo.observed)
             row = dict(eye=10 + i, scene=name, step=step, camera_sigma_px=camera["camera_sigma_px"] if step != STEPS[0] else 0.0,
-                       **score(fit, eye), camera_blur_px=fit.camera_blur_px, seconds=time.perf_counter() - t0)
+                       **score(fit, eye), camera_blur_px=fit.camera_blur_px,
+                       camera_crosstalk_var_px2=fit.camera_crosstalk_var_px2, seconds=time.perf_counter() - t0)
             rows.append(row)
             print(row, flush=True)
         write_csv(RESULTS / f"inverse_camera{args.tag}.csv", rows)
@@ -150,8 +162,6 @@ def orders_flag_table() -> None:
     ``UNMODELLED_ORDERS_MISFIT_P``) per step of the saved k = 2 ladders (``_k2_orders2``, 96² and 128²),
     scored at their calibration's λ: how often it fires, and what it adds to "within 3σ or flagged"
     beyond the χ² / correlation flag. Output: inverse_camera_orders_flag.md."""
-    import csv
-
     from discrepancy_calibration import load
 
     from vrr_jax.inverse import MISFIT_CHI2, UNMODELLED_ORDERS_MISFIT_P
@@ -179,6 +189,40 @@ def orders_flag_table() -> None:
                          f"{orders.mean():.0%} | {misfit.mean():.0%} | {within.mean():.0%} | "
                          f"{(within | before).mean():.0%} | {(within | misfit).mean():.0%} |")
     (RESULTS / "inverse_camera_orders_flag.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+def crosstalk_table() -> None:
+    """The 96² k = 2 ladder fitted with the sensor's crosstalk as a second nuisance parameter
+    (``--camera-crosstalk fit``, ``_k2_xtalk``) against the same photos fitted without it
+    (``_k2_orders2``), both scored at the calibration made without it (CALIBRATED_ERROR_MODEL[(2, 2)]).
+    Output: inverse_camera_crosstalk.md."""
+    from discrepancy_calibration import load, scored
+
+    from vrr_jax.settings import CALIBRATED_ERROR_MODEL
+
+    lam, nu = CALIBRATED_ERROR_MODEL[(2, 2)]
+    lines = [f"Machine: {machine()}", "", f"96², sharp_supersample=2, unmodelled_orders=2; scored at λ = {lam:g}, "
+             f"ν = {nu:g} (CALIBRATED_ERROR_MODEL[(2, 2)], calibrated without the crosstalk)", "",
+             "| step | camera model | fits | RMS error (µm, median) | inside 68% | inside 95% | within 3σ or flagged | "
+             "fits beyond 3σ (eye: worst \|z\|) |", "|---|---|---|---|---|---|---|---|"]
+    sets = {name: (load(COMMITTED_RESULTS / f"inverse_camera{tag}.csv"),
+                   list(csv.DictReader((COMMITTED_RESULTS / f"inverse_camera{tag}.csv").open())))
+            for name, tag in (("Gaussian", "_k2_orders2"), ("Gaussian + crosstalk", "_k2_xtalk"))}
+    for step in STEPS:
+        for name, (data, rows) in sets.items():
+            m = np.array([s == step for s in data["steps"]])
+            if not m.any():
+                continue
+            r = next(x for x in scored({k: (v[m] if k != "steps" else [s for s in v if s == step])
+                                        for k, v in data.items()}, lam, nu) if x["step"] == step)
+            z = np.abs(data["err"][m] / data["sig"][m]).max(axis=1) / lam
+            eyes = [x["eye"] for x, keep in zip(rows, m) if keep]
+            rms = np.sqrt(np.mean(data["err"][m] ** 2, axis=1))
+            beyond = ", ".join(f"{e}: {v:.1f}" for e, v, f in zip(eyes, z, data["misfit"][m]) if v > 3 and not f)
+            lines.append(f"| {step} | {name} | {r['fits']} | {np.median(rms):.4f} | {r['inside_68']:.0%} | "
+                         f"{r['inside_95']:.0%} | {r['within_3_sigma_or_flagged']:.0%} | {beyond or '—'} |")
+    (RESULTS / "inverse_camera_crosstalk.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -117,6 +117,24 @@ def test_gaussian_camera_blur_matches_scipy():
         assert np.max(np.abs(ours - wrong)) > 3 * np.max(np.abs(ours - ref))  # the bound can tell σ from 1.2σ
 
 
+def test_pixel_crosstalk_is_scipys_small_gaussian_kernel():
+    """The crosstalk of variance c is the per-axis kernel [c/2, 1 − c, c/2] on the pixel grid — exactly
+    scipy's ``gaussian_filter`` for σ small enough that its taps at ±2 px vanish (the kernel the
+    independent camera generator uses), whatever the Gaussian of the same variance would do."""
+    rng = np.random.default_rng(2)
+    img = rng.random((32, 40, 1))
+    for sigma in (0.25, 0.35):
+        taps = np.exp(-0.5 * np.arange(-4, 5) ** 2 / sigma**2)
+        taps /= taps.sum()
+        assert taps[2] < 1e-7  # its taps at ±2 px are nothing: a nearest-neighbour kernel
+        c = 2 * taps[3]  # the kernel's variance
+        ref = ndimage.gaussian_filter(img[..., 0], sigma, mode="wrap")
+        ours = np.asarray(apply_camera(jnp.asarray(img), jnp.zeros(2), crosstalk_var_px2=c, pad_px=0))[..., 0]
+        np.testing.assert_allclose(ours, ref, atol=1e-5)
+        gauss = np.asarray(apply_camera(jnp.asarray(img), jnp.zeros(2), blur_var_px2=c, pad_px=0))[..., 0]
+        assert np.max(np.abs(gauss - ref)) > 30 * np.max(np.abs(ours - ref))  # the shapes differ
+
+
 def test_measured_transfer_of_a_psf_and_an_mtf():
     shape = (40, 40)
     hp, wp = padded_shape(shape)

@@ -1,6 +1,6 @@
 """A fit of a photo that shares no code with the model: experiments/independent_camera.py renders a
 scene 4× finer than the sensor per pupil ray with exact occlusion, adds the Airy core, integrates
-over pixels, blurs by a camera (σ = 0.3 px, unknown to the fit) and adds noise. The fit's camera
+over pixels, blurs by a camera (σ = 0.3 px and the pixels' crosstalk, unknown to the fit) and adds noise. The fit's camera
 model (the blur as a nuisance) and its error bars must hold."""
 
 import math
@@ -26,18 +26,24 @@ def test_a_small_supersampled_camera_photo_is_recovered_within_3_sigma(tmp_path)
     truth[4], truth[5], truth[7], truth[12] = 0.12, -0.09, 0.05, 0.07
     fine = ic.render_eye_image(scene, truth, focus_m=focus, pupil_diameter_mm=PUPIL, pixel_arcmin=PIXEL_ARCMIN,
                                n_rays=400)
-    photo = ic.take_photo(fine, scene, N, pupil_diameter_mm=PUPIL, camera_sigma_px=0.3, seed=0)
+    photo = ic.take_photo(fine, scene, N, pupil_diameter_mm=PUPIL, camera_sigma_px=0.3, crosstalk_var_px2=0.3, seed=0)
     assert photo.observed.shape == (N, N, 3) and photo.sharp_wide.shape == (N + 2 * MARGIN, N + 2 * MARGIN, 3)
     fitter = ImageFitter(photo.sharp_wide, photo.depth_wide_m, fov_deg=(N + 2 * MARGIN) * PIXEL_ARCMIN / 60,
-                         focus_m=focus, pupil_diameter_mm=PUPIL, n_max=4, key=jax.random.key(0), observed_shape=(N, N))
+                         focus_m=focus, pupil_diameter_mm=PUPIL, n_max=4, key=jax.random.key(0), observed_shape=(N, N),
+                         camera_crosstalk="fit")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         fit = fitter.fit(photo.observed)
     err = fit.zernike_um[3:] - truth[3:]
     assert np.all(np.abs(err) < 3 * fit.standard_error_um), (err, fit.standard_error_um)  # measured: max 2.6 σ
     assert np.sqrt(np.mean(err**2)) < 0.04  # measured: 0.019–0.023 µm over three noise seeds
-    # The camera's blur is found (the fit's pixel convention adds up to a pixel box, 1/12 px², to it).
-    assert 0.2 < fit.camera_blur_px < 0.5 and "model discrepancy" in fit.uncertainty
+    # The camera's blur is found: the crosstalk planted (0.3 px²) within its error, and with the Gaussian
+    # the total variance (measured 0.40 px²: the fit's pixel convention adds up to a pixel box, 1/12 px²;
+    # at the photo's pitch the two shapes are nearly one parameter, measured ±0.16 px² each).
+    xt, xt_err = fit.camera_crosstalk_var_px2, fit.camera_crosstalk_var_error_px2
+    assert abs(xt - 0.3) < 3 * xt_err and 0.05 < xt_err < 0.3, (xt, xt_err)
+    assert 0.3 < fit.camera_blur_var_px2 + xt < 0.3 + 0.25 and "model discrepancy" in fit.uncertainty
+    assert "sensor's crosstalk" in fit.uncertainty and "camera_crosstalk_var_px2" in fit.parameter_names
     # Heavy-tailed intervals (vrr_jax.error_model): the 95% one is inside the truth's reach, the 68% one
     # narrower than ±1 σ; the fit file carries them and their family, and they read back.
     lo, hi = fit.interval(0.95).T
@@ -54,6 +60,7 @@ def test_a_small_supersampled_camera_photo_is_recovered_within_3_sigma(tmp_path)
     np.testing.assert_allclose(saved["interval_95_um"], fit.interval(0.95))
     back = ImageFit.load(path)
     assert back.tail_dof == fit.tail_dof and np.allclose(back.interval(0.68), fit.interval(0.68))
+    assert saved["camera"]["crosstalk_var_px2"] == xt and back.camera_crosstalk_var_px2 == xt
 
 
 def test_a_sharp_image_twice_as_fine_cuts_the_model_error_on_an_independent_photo():

@@ -270,6 +270,8 @@ def test_fit_image_flags_reach_the_fit_settings():
         _settings_from_flags(FitSettings, _parser().parse_args(base + ["--psf-size", "60"]), FIT_FLAGS)
     args = _parser().parse_args(base + ["--sharp-supersample", "2"])
     assert _settings_from_flags(FitSettings, args, FIT_FLAGS).sharp_supersample == 2
+    args = _parser().parse_args(base + ["--camera-crosstalk", "fit"])
+    assert _settings_from_flags(FitSettings, args, FIT_FLAGS).camera_crosstalk == "fit"
     with pytest.raises(UsageError, match="--sharp-supersample"):
         _settings_from_flags(FitSettings, _parser().parse_args(base + ["--sharp-supersample", "0"]), FIT_FLAGS)
     args = _parser().parse_args(base + ["--unmodelled-orders", "1"])

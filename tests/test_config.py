@@ -28,6 +28,9 @@ def test_unknown_keys_and_bad_types_are_named():
         load_config({"colour": "red"})
     with pytest.raises(ConfigError, match="in sweep"):
         load_config({"sweep": {"rendering.zoom": [1, 2]}})
+    assert load_config({"fitting": {"camera_crosstalk": "fit"}}).fitting.camera_crosstalk == "fit"
+    with pytest.raises(ConfigError, match="fitting.camera_crosstalk: expected one of 'fit', 'off'"):
+        load_config({"fitting": {"camera_crosstalk": "auto"}})
     with pytest.raises(ConfigError, match="fitting.sharp_supersample: expected 1 in a run"):
         load_config({"fitting": {"sharp_supersample": 2}})
     with pytest.raises(ConfigError, match="fitting.uncertainty_scale: 'auto' has no calibration for sharp_supersample=1 "

@@ -22,6 +22,14 @@ not its σ, is the parameter, so the model is smooth at ``v = 0`` and a slightly
 model a little blurrier than the photo) is representable — or given as a measured PSF or radial MTF
 (:func:`measured_transfer`).
 
+A sensor blurs once more after it samples: light and charge leak into the neighbouring pixels
+(crosstalk), and demosaicing mixes them. That blur lives on the pixel grid: per axis the kernel
+``[c/2, 1 − c, c/2]`` of variance ``c`` (px²), transfer ``1 − c (1 − cos 2π f)``, periodic in f with the
+pixel pitch (:func:`crosstalk_transfer`). It shares the Gaussian's f² term and differs from f⁴ on,
+so at the photo's pitch the two are nearly one parameter; with a sharp image finer than the photo
+the fit tells them apart (``FitSettings.camera_crosstalk="fit"``, a second nuisance parameter, applied
+on the photo's grid after the pixels integrate).
+
 All of it is one Fourier filter on a mirrored-padded frame (:func:`apply_camera`): the shift's phase
 ramp, the pixel correction, the blur, the measured transfer; then the photo's crop, gain, offset.
 Frequencies are those of the padded frame, in cycles per sensor pixel; ``shift_px = (cols, rows)``.
@@ -33,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["SHIFT_PAD_PX", "SHARP_PIXELS", "fourier_shift", "apply_camera", "padded_shape", "measured_transfer",
-           "pixel_transfer", "gaussian_transfer", "integrate_pixels"]
+           "pixel_transfer", "gaussian_transfer", "crosstalk_transfer", "integrate_pixels"]
 
 SHIFT_PAD_PX = 16  # mirrored padding of the Fourier filter (its ringing then falls as 1/d², not 1/d)
 SHARP_PIXELS = ("integrated", "point")
@@ -60,11 +68,20 @@ def gaussian_transfer(fy, fx, variance_px2):
     return jnp.exp(-2.0 * jnp.pi**2 * variance_px2 * (fx**2 + fy**2))
 
 
-def apply_camera(image, shift_px, *, blur_var_px2=0.0, sharp_pixels: str = "point", transfer=None,
-                 pad_px: int = SHIFT_PAD_PX):
+def crosstalk_transfer(fy, fx, variance_px2):
+    """Transfer function of the sensor's nearest-neighbour crosstalk of variance ``variance_px2`` (px²)
+    per axis: the kernel ``[c/2, 1 − c, c/2]`` on the pixel grid in each axis (c = the variance),
+    ``(1 − c (1 − cos 2π f_x)) (1 − c (1 − cos 2π f_y))`` — periodic in f with the pixel pitch."""
+    return (1.0 - variance_px2 * (1.0 - jnp.cos(2 * jnp.pi * fx))) * (1.0 - variance_px2 * (1.0 - jnp.cos(2 * jnp.pi * fy)))
+
+
+def apply_camera(image, shift_px, *, blur_var_px2=0.0, crosstalk_var_px2=0.0, sharp_pixels: str = "point",
+                 transfer=None, pad_px: int = SHIFT_PAD_PX):
     """The camera's image of ``image`` [H, W, C]: shifted by ``shift_px = (cols, rows)`` pixels, the
     pixel convention corrected (``sharp_pixels="integrated"`` divides one pixel sinc out; module
-    docstring), blurred by a Gaussian of variance ``blur_var_px2`` and by ``transfer`` (the rfft2
+    docstring), blurred by a Gaussian of variance ``blur_var_px2``, by the pixel grid's crosstalk of
+    variance ``crosstalk_var_px2`` (:func:`crosstalk_transfer`; the frame's pixels must be the
+    sensor's) and by ``transfer`` (the rfft2
     grid of the padded frame, :func:`measured_transfer`), one Fourier filter, differentiable.
 
     A Fourier filter is periodic: the jump between opposite edges rings into the frame (~jump ·
@@ -85,6 +102,8 @@ def apply_camera(image, shift_px, *, blur_var_px2=0.0, sharp_pixels: str = "poin
         h_f = h_f / pixel_transfer(fy, fx)
     if not (isinstance(blur_var_px2, (int, float)) and blur_var_px2 == 0.0):
         h_f = h_f * gaussian_transfer(fy, fx, blur_var_px2)
+    if not (isinstance(crosstalk_var_px2, (int, float)) and crosstalk_var_px2 == 0.0):
+        h_f = h_f * crosstalk_transfer(fy, fx, crosstalk_var_px2)
     if transfer is not None:
         h_f = h_f * transfer
     spectrum = jnp.fft.rfft2(image, axes=(0, 1)) * (h_f[..., None] if image.ndim == 3 else h_f)

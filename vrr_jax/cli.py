@@ -328,7 +328,8 @@ def _numbers(text: str) -> tuple[float, ...]:
 
 FIT_FLAGS = {"n_max": "n_max", "psf_method": "psf_method", "n_rays": "n_rays", "noise_sigma": "noise_sigma",
              "border": "border", "depth_edges": "depth_edges", "psf_size": "psf_size",
-             "aberration_mrad": "aberration_mrad", "camera_blur": "camera_blur", "sharp_pixels": "sharp_pixels",
+             "aberration_mrad": "aberration_mrad", "camera_blur": "camera_blur", "camera_crosstalk": "camera_crosstalk",
+             "sharp_pixels": "sharp_pixels",
              "sharp_supersample": "sharp_supersample", "model_discrepancy": "model_discrepancy",
              "unmodelled_orders": "unmodelled_orders"}
 
@@ -717,6 +718,9 @@ def _parser() -> argparse.ArgumentParser:
     fi.add_argument("--camera-blur", choices=["auto", "fit", "off"],
                     help="the camera's own blur: fit a Gaussian's variance (a nuisance parameter), off, or auto "
                     "(default: fitted unless --camera-psf/--camera-mtf is given)")
+    fi.add_argument("--camera-crosstalk", choices=["fit", "off"],
+                    help="the sensor's nearest-neighbour crosstalk: fit its variance (a second nuisance parameter) "
+                    "or off (default; the calibrated error model was made without it)")
     fi.add_argument("--camera-psf", help="a measured camera PSF in sensor pixels (.npy [k, k], odd k, centred)")
     fi.add_argument("--camera-mtf", help="a measured radial camera MTF (.npy or .csv [n, 2]: cycles/pixel, MTF)")
     fi.add_argument("--sharp-pixels", choices=["integrated", "point"],

@@ -465,6 +465,22 @@ class ImageFit:
         return float(np.sqrt(max(self.covariance[i, i], 0.0)))
 
     @property
+    def camera_crosstalk_var_px2(self) -> float:
+        """The fitted crosstalk of the sensor's pixels, as its kernel's variance (px², per axis;
+        :func:`vrr_jax.camera.crosstalk_transfer`); NaN when not fitted."""
+        if "camera_crosstalk_var_px2" not in self.parameter_names:
+            return float("nan")
+        return float(self.theta[self.parameter_names.index("camera_crosstalk_var_px2")])
+
+    @property
+    def camera_crosstalk_var_error_px2(self) -> float:
+        """1-σ error of the crosstalk's variance (px²); NaN when not fitted."""
+        if "camera_crosstalk_var_px2" not in self.parameter_names:
+            return float("nan")
+        i = self.parameter_names.index("camera_crosstalk_var_px2")
+        return float(np.sqrt(max(self.covariance[i, i], 0.0)))
+
+    @property
     def standard_error_um(self) -> np.ndarray:
         """1-σ errors of c_3 … c_{J-1} (µm) from ``covariance`` (Fisher, or Laplace with covariance="hessian")."""
         n = len(self.zernike_um) - 3
@@ -510,7 +526,8 @@ class ImageFit:
                              "misfit": self.misfit},
                 "psf": {"method": self.psf_method, "size": self.psf_size, "lost_fraction": self.psf_lost_fraction},
                 "camera": {"blur_var_px2": self.camera_blur_var_px2, "blur_var_error_px2": self.camera_blur_var_error_px2,
-                           "blur_px": self.camera_blur_px},
+                           "blur_px": self.camera_blur_px, "crosstalk_var_px2": self.camera_crosstalk_var_px2,
+                           "crosstalk_var_error_px2": self.camera_crosstalk_var_error_px2},
                 "start": self.start, "log_evidence": self.log_evidence, "uncertainty": self.uncertainty,
                 "error_distribution": ({"family": "gaussian"} if self.tail_dof is None
                                        else {"family": "student-t", "dof": self.tail_dof}),
@@ -674,7 +691,7 @@ def _check_saved_fit(path: Path, saved: dict, arrays: dict, settings: FitSetting
     r = arrays["residual"]
     if r.size and r.shape != observed.shape:
         bad(f"its residual {r.shape} does not match the photo {observed.shape}")
-    n_par = n_modes(settings.n_max) - 3 + 4 + (settings.camera_blur == "fit")
+    n_par = n_modes(settings.n_max) - 3 + 4 + (settings.camera_blur == "fit") + (settings.camera_crosstalk == "fit")
     try:
         theta = np.asarray(saved["theta"], np.float64)
         z = np.asarray(saved["zernike_um"], np.float64)
@@ -850,7 +867,7 @@ class ImageFitter:
         self.camera_mtf = None if camera_mtf is None else np.asarray(camera_mtf, np.float64)
         self.transfer = (measured_transfer(photo_frame, psf=self.camera_psf, mtf=self.camera_mtf)
                          if measured else None)
-        self.n_camera = 4 + (s.camera_blur == "fit")
+        self.n_camera = 4 + (s.camera_blur == "fit") + (s.camera_crosstalk == "fit")
         depth_np = np.asarray(depth_m, dtype=np.float64)
         if depth_np.shape != sharp.shape[:2]:
             raise ValueError(f"depth_m {depth_np.shape} does not match the images {sharp.shape[:2]}")
@@ -920,6 +937,7 @@ class ImageFitter:
         sigma = 1.0 if s.noise_sigma is None else float(s.noise_sigma)
 
         fit_blur = s.camera_blur == "fit"
+        i_crosstalk = 4 + fit_blur if s.camera_crosstalk == "fit" else None  # its index in the camera's parameters
         transfer = None if self.transfer is None else jnp.asarray(self.transfer)
 
         k = self.supersample
@@ -930,14 +948,15 @@ class ImageFitter:
             frame is k× finer than the photo: shift and blur act there (in photo pixels: ×k, ×k²),
             then each photo pixel integrates its k × k block, then a measured camera transfer (given
             in photo pixels) acts on the photo's grid."""
+            crosstalk = 0.0 if i_crosstalk is None else cam[i_crosstalk]
             if k == 1:
-                out = apply_camera(img, cam[:2], blur_var_px2=cam[4] if fit_blur else 0.0, sharp_pixels=sharp_pixels,
-                                   transfer=transfer)
+                out = apply_camera(img, cam[:2], blur_var_px2=cam[4] if fit_blur else 0.0, crosstalk_var_px2=crosstalk,
+                                   sharp_pixels=sharp_pixels, transfer=transfer)
             else:
                 out = integrate_pixels(apply_camera(img, k * cam[:2], blur_var_px2=k * k * cam[4] if fit_blur else 0.0,
                                                     sharp_pixels=sharp_pixels), k)
-                if transfer is not None:
-                    out = apply_camera(out, jnp.zeros(2, out.dtype), transfer=transfer)
+                if transfer is not None or i_crosstalk is not None:
+                    out = apply_camera(out, jnp.zeros(2, out.dtype), crosstalk_var_px2=crosstalk, transfer=transfer)
             return out[m_r:m_r + h_o, m_c:m_c + w_o]
 
         def camera(img, cam, sharp_pixels=s.sharp_pixels):
@@ -1320,6 +1339,7 @@ class ImageFitter:
         c = np.concatenate([np.zeros(3), theta[:n_fit]])
         names = tuple(f"c{j}" for j in range(3, self.n_coef)) + ("shift_col_px", "shift_row_px", "gain", "offset")
         names += ("camera_blur_var_px2",) if s.camera_blur == "fit" else ()
+        names += ("camera_crosstalk_var_px2",) if s.camera_crosstalk == "fit" else ()
         geometry = {"fov_deg": self.fov_deg, "focus_m": float(self.focus_m),
                     "pupil_diameter_mm": float(self.pupil_diameter_mm),
                     "key_data": np.asarray(jax.random.key_data(self.key)).ravel().tolist()}
@@ -1344,7 +1364,8 @@ class ImageFitter:
                             f"are not white, {s.tile_px}-px tiles)",
                   "fisher": "noise (Fisher information)", "hessian": "noise (Laplace: Hessian of the NLL)"}[s.covariance],
                  "marginalised over registration, gain, offset" + (" and the camera blur" if s.camera_blur == "fit"
-                                                                   else "")]
+                                                                   else "")
+                 + (" and the sensor's crosstalk" if s.camera_crosstalk == "fit" else "")]
         if s.camera_blur != "fit":
             parts.append("the camera blur taken as known" + (" (measured)" if self.transfer is not None else " (none)"))
         if discrepancy is not None:

@@ -448,6 +448,9 @@ class FitSettings(_Base):
     one more solve from a typical eye (:func:`vrr_jax.population.typical_eye_um`).
     The camera (:mod:`vrr_jax.camera`): ``camera_blur`` ``"fit"`` (a Gaussian's variance, a
     nuisance parameter), ``"off"``, or ``"auto"`` (fitted unless a measured camera PSF/MTF is given);
+    ``camera_crosstalk`` ``"fit"`` (the sensor's nearest-neighbour crosstalk, its kernel's variance a
+    second nuisance parameter: :func:`vrr_jax.camera.crosstalk_transfer`) or ``"off"`` (default: the
+    error model's calibrations were made without it; BENCHMARKS, "The sensor's crosstalk");
     ``sharp_pixels`` ``"integrated"`` (the sharp image's pixels integrate light, as a photo's do: one
     pixel sinc is divided out of the pixel-integrated PSFs) or ``"point"`` (point samples);
     ``sharp_supersample`` k: the sharp image and depth map hold k × k pixels per photo pixel (a
@@ -486,6 +489,7 @@ class FitSettings(_Base):
     wavelength_nm: float = 550.0
     restart_on_misfit: bool = True
     camera_blur: Literal["auto", "fit", "off"] = "auto"
+    camera_crosstalk: Literal["fit", "off"] = "off"
     sharp_pixels: Literal["integrated", "point"] = "integrated"
     sharp_supersample: int = 1
     model_discrepancy: Literal["spread", "off"] = "spread"
@@ -522,6 +526,7 @@ class FitSettings(_Base):
         self._int("refine_supersample", 1)
         self._number("wavelength_nm")
         self._choice("camera_blur", ("auto", "fit", "off"))
+        self._choice("camera_crosstalk", ("fit", "off"))
         self._choice("sharp_pixels", ("integrated", "point"))
         self._int("sharp_supersample", 1, optional=False)
         self._choice("model_discrepancy", ("spread", "off"))

@@ -1,0 +1,84 @@
+"""Which element of the ladder's ``+ camera`` step puts a fit beyond 3σ? Eyes 13 and 25 of the 96²
+k = 2 ladder (``inverse_camera.py --sharp-supersample 2``) are the step's fits with a coefficient
+beyond 3 reported σ that the crosstalk term does not bring back (BENCHMARKS, "The sensor's
+crosstalk"). Their photos are remade here with one element of the step changed at a time — no
+misregistration, no 8 bits, Gaussian noise (σ = 0.01) instead of Poisson + read noise, no camera
+blur, another noise seed — and fitted with the ladder's fitter (defaults at ``sharp_supersample=2``,
+scored at CALIBRATED_ERROR_MODEL[(2, 2)]'s λ).
+
+    VRR_REFRESH_RESULTS=1 .venv/bin/python experiments/camera_step_ablation.py [--eyes 13 25]
+
+Output: experiments/results/camera_step_ablation.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+from pathlib import Path
+
+import jax
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from common import RESULTS, machine  # noqa: E402
+import independent_camera as ic  # noqa: E402
+from inverse_camera import EYES, MARGIN, N_MAX, PIXEL_ARCMIN, PUPIL  # noqa: E402
+
+from vrr_jax.inverse import ImageFitter  # noqa: E402
+from vrr_jax.settings import CALIBRATED_ERROR_MODEL  # noqa: E402
+
+SIZE = 96
+
+
+def variants(camera: dict) -> dict:
+    """The photo's take_photo arguments per variant (the ladder's: ``step 2``)."""
+    return {"step 2 (the ladder's photo)": camera, "no misregistration": {**camera, "shift_fine": (0, 0)},
+            "no 8 bits": {**camera, "bits": None}, "Gaussian noise σ = 0.01": {**camera, "photons": None},
+            "no camera blur": {**camera, "camera_sigma_px": 0.0}, "step 2, noise seed 7": {**camera, "seed": 7},
+            "step 1 (the ladder's photo)": {}, "step 1, noise seed 7": {"seed": 7}}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--eyes", type=int, nargs="+", default=(13, 25))
+    args = p.parse_args()
+    eyes = np.asarray(json.loads(EYES.read_text())["OD_right_eyes"], np.float64)[:, :28]
+    eyes[:, :3] = 0.0
+    lam = CALIBRATED_ERROR_MODEL[(2, 2)][0]
+    lines = [f"Machine: {machine()}", "", f"96², sharp_supersample=2, z in reported σ at λ = {lam:g}", "",
+             "| eye | photo | worst coefficient | its z | z of c3 … c14 |", "|---|---|---|---|---|"]
+    fitters = {}
+    for eye_id in args.eyes:
+        i = eye_id - 10  # the ladder's eyes are OD_right_eyes[10:]; its seeds follow i
+        name = ("shelf", "frame")[i % 2]
+        scene, focus = ic.make_scene(name, SIZE, MARGIN, seed=0)
+        if name not in fitters:
+            sharp, depth = ic.sharp_and_depth(scene, 2)
+            fitters[name] = ImageFitter(sharp, depth, fov_deg=scene.wide_px * PIXEL_ARCMIN / 60, focus_m=focus,
+                                        pupil_diameter_mm=PUPIL, n_max=N_MAX, key=jax.random.key(0),
+                                        observed_shape=(SIZE, SIZE), uncertainty_scale=1.0, sharp_supersample=2)
+        rng = np.random.default_rng(1000 + i)  # the ladder's camera of this eye
+        low = eyes[eye_id].copy()
+        low[15:] = 0.0
+        camera = dict(camera_sigma_px=float(rng.uniform(0, 0.5)), photons=1e4, read_noise_e=3.0, bits=8,
+                      shift_fine=tuple(int(v) for v in rng.integers(-2, 3, 2)))
+        image = ic.render_eye_image(scene, low, focus_m=focus, pupil_diameter_mm=PUPIL, pixel_arcmin=PIXEL_ARCMIN,
+                                    n_rays=1024, seed=i)
+        for label, cam in variants(camera).items():
+            photo = ic.take_photo(image, scene, SIZE, **{"seed": i, **cam})
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                fit = fitters[name].fit(photo.observed)
+            z = (fit.zernike_um[3:] - low[3:15]) / (lam * fit.standard_error_um)
+            j = int(np.argmax(np.abs(z)))
+            lines.append(f"| {eye_id} | {label} | c{j + 3} | {z[j]:+.1f} | {' '.join(f'{v:+.1f}' for v in z)} |")
+            print(lines[-1], flush=True)
+    (RESULTS / "camera_step_ablation.md").write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
