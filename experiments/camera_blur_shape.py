@@ -22,7 +22,6 @@ import sys
 import warnings
 from pathlib import Path
 
-import jax
 import numpy as np
 from scipy import ndimage
 
@@ -31,9 +30,8 @@ sys.path.insert(0, str(HERE))
 from camera_photos_v1 import score  # noqa: E402
 from common import COMMITTED_RESULTS, RESULTS, machine, write_csv  # noqa: E402
 import independent_camera as ic  # noqa: E402
-from inverse_camera import EYES, MARGIN, N_MAX, PIXEL_ARCMIN, PUPIL  # noqa: E402
+from inverse_camera import EYES, PIXEL_ARCMIN, PUPIL, ladder_fitter  # noqa: E402
 
-from vrr_jax.inverse import ImageFitter  # noqa: E402
 
 SIZE, WAVELENGTH_NM = 96, 550.0
 
@@ -67,13 +65,8 @@ def main() -> None:
     lam = None
     for i, eye in enumerate(eyes):
         name = ("shelf", "frame")[i % 2]
-        scene, focus = ic.make_scene(name, SIZE, MARGIN, seed=0)
-        if name not in fitters:
-            sharp, depth = ic.sharp_and_depth(scene, 2)
-            fitters[name] = ImageFitter(sharp, depth, fov_deg=scene.wide_px * PIXEL_ARCMIN / 60, focus_m=focus,
-                                        pupil_diameter_mm=PUPIL, n_max=N_MAX, key=jax.random.key(0),
-                                        observed_shape=(SIZE, SIZE), sharp_supersample=2)
-            lam = fitters[name].settings.uncertainty_scale
+        scene, focus, fitter = ladder_fitter(fitters, name, SIZE, 2)
+        lam = fitter.settings.uncertainty_scale
         rng = np.random.default_rng(1000 + i)  # inverse_camera.py's draws, in its order
         low = eye.copy()
         low[15:] = 0.0
@@ -90,7 +83,7 @@ def main() -> None:
                               shift_fine=shift)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            fit = fitters[name].fit(photo.observed)
+            fit = fitter.fit(photo.observed)
         new = score(fit, eye)
         z_new = z_scores(new, 1.0)  # this fit's σ is already the reported one
         old = ladder[10 + i]

@@ -19,16 +19,14 @@ import sys
 import warnings
 from pathlib import Path
 
-import jax
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from common import RESULTS, machine  # noqa: E402
 import independent_camera as ic  # noqa: E402
-from inverse_camera import EYES, MARGIN, N_MAX, PIXEL_ARCMIN, PUPIL  # noqa: E402
+from inverse_camera import EYES, PIXEL_ARCMIN, PUPIL, ladder_fitter  # noqa: E402
 
-from vrr_jax.inverse import ImageFitter  # noqa: E402
 from vrr_jax.settings import CALIBRATED_ERROR_MODEL  # noqa: E402
 
 SIZE = 96
@@ -55,12 +53,7 @@ def main() -> None:
     for eye_id in args.eyes:
         i = eye_id - 10  # the ladder's eyes are OD_right_eyes[10:]; its seeds follow i
         name = ("shelf", "frame")[i % 2]
-        scene, focus = ic.make_scene(name, SIZE, MARGIN, seed=0)
-        if name not in fitters:
-            sharp, depth = ic.sharp_and_depth(scene, 2)
-            fitters[name] = ImageFitter(sharp, depth, fov_deg=scene.wide_px * PIXEL_ARCMIN / 60, focus_m=focus,
-                                        pupil_diameter_mm=PUPIL, n_max=N_MAX, key=jax.random.key(0),
-                                        observed_shape=(SIZE, SIZE), uncertainty_scale=1.0, sharp_supersample=2)
+        scene, focus, fitter = ladder_fitter(fitters, name, SIZE, 2, uncertainty_scale=1.0)
         rng = np.random.default_rng(1000 + i)  # the ladder's camera of this eye
         low = eyes[eye_id].copy()
         low[15:] = 0.0
@@ -72,7 +65,7 @@ def main() -> None:
             photo = ic.take_photo(image, scene, SIZE, **{"seed": i, **cam})
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                fit = fitters[name].fit(photo.observed)
+                fit = fitter.fit(photo.observed)
             z = (fit.zernike_um[3:] - low[3:15]) / (lam * fit.standard_error_um)
             j = int(np.argmax(np.abs(z)))
             lines.append(f"| {eye_id} | {label} | c{j + 3} | {z[j]:+.1f} | {' '.join(f'{v:+.1f}' for v in z)} |")

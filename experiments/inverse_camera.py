@@ -58,6 +58,18 @@ PUPIL, PIXEL_ARCMIN, MARGIN, N_MAX = 6.0, 3.75, 16, 4
 STEPS = ("rays + Airy + pixels", "+ camera", "+ orders 5–6")
 
 
+def ladder_fitter(fitters: dict, name: str, size: int, sharp_supersample: int, **changes):
+    """The ladder's scene ``name`` at ``size``² photo pixels, its focus, and its fitter (one per scene,
+    kept in ``fitters``; the wide sharp scene ``sharp_supersample``× finer than the photo)."""
+    scene, focus = ic.make_scene(name, size, MARGIN, seed=0)
+    if name not in fitters:
+        sharp, depth = ic.sharp_and_depth(scene, sharp_supersample)
+        fitters[name] = ImageFitter(sharp, depth, fov_deg=scene.wide_px * PIXEL_ARCMIN / 60, focus_m=focus,
+                                    pupil_diameter_mm=PUPIL, n_max=N_MAX, key=jax.random.key(0),
+                                    observed_shape=(size, size), sharp_supersample=sharp_supersample, **changes)
+    return scene, focus, fitters[name]
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--eyes", type=int, default=30)
@@ -91,17 +103,11 @@ def main() -> None:
     fitters = {}
     for i, eye in enumerate(eyes):
         name = ("shelf", "frame")[i % 2]
-        scene, focus = ic.make_scene(name, n, MARGIN, seed=0)
-        if name not in fitters:
-            sharp, depth = ic.sharp_and_depth(scene, args.sharp_supersample)
-            fitters[name] = ImageFitter(sharp, depth, fov_deg=scene.wide_px * PIXEL_ARCMIN / 60, focus_m=focus,
-                                        pupil_diameter_mm=PUPIL, n_max=N_MAX, key=jax.random.key(0),
-                                        observed_shape=(n, n), uncertainty_scale=1.0,
-                                        sharp_supersample=args.sharp_supersample,
-                                        **({} if args.unmodelled_orders is None
-                                           else {"unmodelled_orders": args.unmodelled_orders}),
-                                        **({} if args.camera_crosstalk is None
-                                           else {"camera_crosstalk": args.camera_crosstalk}))
+        scene, focus, fitter = ladder_fitter(fitters, name, n, args.sharp_supersample, uncertainty_scale=1.0,
+                                             **({} if args.unmodelled_orders is None
+                                                else {"unmodelled_orders": args.unmodelled_orders}),
+                                             **({} if args.camera_crosstalk is None
+                                                else {"camera_crosstalk": args.camera_crosstalk}))
         rng = np.random.default_rng(1000 + i)
         low = eye.copy()
         low[15:] = 0.0
@@ -120,7 +126,7 @@ def main() -> None:
             t0 = time.perf_counter()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                fit = fitters[name].fit(photo.observed)
+                fit = fitter.fit(photo.observed)
             row = dict(eye=10 + i, scene=name, step=step, camera_sigma_px=camera["camera_sigma_px"] if step != STEPS[0] else 0.0,
                        **score(fit, eye), camera_blur_px=fit.camera_blur_px,
                        camera_crosstalk_var_px2=fit.camera_crosstalk_var_px2, seconds=time.perf_counter() - t0)

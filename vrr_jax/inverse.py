@@ -456,13 +456,17 @@ class ImageFit:
         v = self.camera_blur_var_px2
         return float("nan") if not math.isfinite(v) else math.sqrt(max(v, 0.0))
 
+    def _parameter_error(self, name: str) -> float:
+        """1-σ error of the parameter ``name`` from ``covariance``; NaN when it was not fitted."""
+        if name not in self.parameter_names:
+            return float("nan")
+        i = self.parameter_names.index(name)
+        return float(np.sqrt(max(self.covariance[i, i], 0.0)))
+
     @property
     def camera_blur_var_error_px2(self) -> float:
         """1-σ error of the camera blur's variance (px²); NaN when not fitted."""
-        if "camera_blur_var_px2" not in self.parameter_names:
-            return float("nan")
-        i = self.parameter_names.index("camera_blur_var_px2")
-        return float(np.sqrt(max(self.covariance[i, i], 0.0)))
+        return self._parameter_error("camera_blur_var_px2")
 
     @property
     def camera_crosstalk_var_px2(self) -> float:
@@ -475,10 +479,7 @@ class ImageFit:
     @property
     def camera_crosstalk_var_error_px2(self) -> float:
         """1-σ error of the crosstalk's variance (px²); NaN when not fitted."""
-        if "camera_crosstalk_var_px2" not in self.parameter_names:
-            return float("nan")
-        i = self.parameter_names.index("camera_crosstalk_var_px2")
-        return float(np.sqrt(max(self.covariance[i, i], 0.0)))
+        return self._parameter_error("camera_crosstalk_var_px2")
 
     @property
     def standard_error_um(self) -> np.ndarray:
