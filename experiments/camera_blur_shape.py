@@ -30,7 +30,7 @@ sys.path.insert(0, str(HERE))
 from camera_photos_v1 import score  # noqa: E402
 from common import COMMITTED_RESULTS, RESULTS, machine, write_csv  # noqa: E402
 import independent_camera as ic  # noqa: E402
-from inverse_camera import EYES, PIXEL_ARCMIN, PUPIL, ladder_fitter  # noqa: E402
+from inverse_camera import EYES, PIXEL_ARCMIN, PUPIL, ladder_camera, ladder_fitter  # noqa: E402
 
 
 SIZE, WAVELENGTH_NM = 96, 550.0
@@ -67,20 +67,18 @@ def main() -> None:
         name = ("shelf", "frame")[i % 2]
         scene, focus, fitter = ladder_fitter(fitters, name, SIZE, 2)
         lam = fitter.settings.uncertainty_scale
-        rng = np.random.default_rng(1000 + i)  # inverse_camera.py's draws, in its order
         low = eye.copy()
         low[15:] = 0.0
         fine = ic.render_eye_image(scene, low, focus_m=focus, pupil_diameter_mm=PUPIL, pixel_arcmin=PIXEL_ARCMIN,
                                    n_rays=1024, seed=i)
-        sigma = float(rng.uniform(0, 0.5))
-        shift = tuple(int(v) for v in rng.integers(-2, 3, 2))
+        camera = ladder_camera(i)  # the ladder's draws; its blur is made here on the fine grid instead
+        sigma = camera["camera_sigma_px"]
         airy = ic.airy_kernel(PUPIL, WAVELENGTH_NM, PIXEL_ARCMIN)
         fine = np.stack([ndimage.convolve(fine[..., c], airy, mode="nearest") for c in range(3)], axis=-1)
         if sigma > 0:  # the camera blur on the fine grid, before the pixels: a Gaussian of σ sensor pixels
             fine = np.stack([ndimage.gaussian_filter(fine[..., c], sigma * ic.FINE, mode="nearest")
                              for c in range(3)], axis=-1)
-        photo = ic.take_photo(fine, scene, SIZE, diffraction=False, seed=i, photons=1e4, read_noise_e=3.0, bits=8,
-                              shift_fine=shift)
+        photo = ic.take_photo(fine, scene, SIZE, diffraction=False, seed=i, **{**camera, "camera_sigma_px": 0.0})
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             fit = fitter.fit(photo.observed)

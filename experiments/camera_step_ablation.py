@@ -25,7 +25,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from common import RESULTS, machine  # noqa: E402
 import independent_camera as ic  # noqa: E402
-from inverse_camera import EYES, PIXEL_ARCMIN, PUPIL, ladder_fitter  # noqa: E402
+from inverse_camera import EYES, PIXEL_ARCMIN, PUPIL, ladder_camera, ladder_fitter  # noqa: E402
 
 from vrr_jax.settings import CALIBRATED_ERROR_MODEL  # noqa: E402
 
@@ -54,11 +54,9 @@ def main() -> None:
         i = eye_id - 10  # the ladder's eyes are OD_right_eyes[10:]; its seeds follow i
         name = ("shelf", "frame")[i % 2]
         scene, focus, fitter = ladder_fitter(fitters, name, SIZE, 2, uncertainty_scale=1.0)
-        rng = np.random.default_rng(1000 + i)  # the ladder's camera of this eye
         low = eyes[eye_id].copy()
         low[15:] = 0.0
-        camera = dict(camera_sigma_px=float(rng.uniform(0, 0.5)), photons=1e4, read_noise_e=3.0, bits=8,
-                      shift_fine=tuple(int(v) for v in rng.integers(-2, 3, 2)))
+        camera = ladder_camera(i)
         image = ic.render_eye_image(scene, low, focus_m=focus, pupil_diameter_mm=PUPIL, pixel_arcmin=PIXEL_ARCMIN,
                                     n_rays=1024, seed=i)
         for label, cam in variants(camera).items():

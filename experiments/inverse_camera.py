@@ -70,6 +70,15 @@ def ladder_fitter(fitters: dict, name: str, size: int, sharp_supersample: int, *
     return scene, focus, fitters[name]
 
 
+def ladder_camera(i: int) -> dict:
+    """The ``+ camera`` step's take_photo arguments for the ladder's i-th eye (its own seeded draws: a
+    camera blur σ ~ U(0, 0.5) px, then a misregistration of whole fine pixels in [−2, 2]; Poisson +
+    read noise, 8 bits)."""
+    rng = np.random.default_rng(1000 + i)
+    return dict(camera_sigma_px=float(rng.uniform(0, 0.5)), photons=1e4, read_noise_e=3.0, bits=8,
+                shift_fine=tuple(int(v) for v in rng.integers(-2, 3, 2)))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--eyes", type=int, default=30)
@@ -108,15 +117,13 @@ def main() -> None:
                                                 else {"unmodelled_orders": args.unmodelled_orders}),
                                              **({} if args.camera_crosstalk is None
                                                 else {"camera_crosstalk": args.camera_crosstalk}))
-        rng = np.random.default_rng(1000 + i)
         low = eye.copy()
         low[15:] = 0.0
         images = {}
         for label, c in (("low", low), ("high", eye)):
             images[label] = ic.render_eye_image(scene, c, focus_m=focus, pupil_diameter_mm=PUPIL,
                                                 pixel_arcmin=PIXEL_ARCMIN, n_rays=1024, seed=i)
-        camera = dict(camera_sigma_px=float(rng.uniform(0, 0.5)), photons=1e4, read_noise_e=3.0, bits=8,
-                      shift_fine=tuple(int(v) for v in rng.integers(-2, 3, 2)))
+        camera = ladder_camera(i)
         photos = {STEPS[0]: ic.take_photo(images["low"], scene, n, seed=i),
                   STEPS[1]: ic.take_photo(images["low"], scene, n, seed=i, **camera),
                   STEPS[2]: ic.take_photo(images["high"], scene, n, seed=i, **camera)}
@@ -215,13 +222,13 @@ def crosstalk_table() -> None:
     sets = {name: (load(COMMITTED_RESULTS / f"inverse_camera{tag}.csv"),
                    list(csv.DictReader((COMMITTED_RESULTS / f"inverse_camera{tag}.csv").open())))
             for name, tag in (("Gaussian", "_k2_orders2"), ("Gaussian + crosstalk", "_k2_xtalk"))}
+    per_step = {name: {r["step"]: r for r in scored(data, lam, nu)} for name, (data, _) in sets.items()}
     for step in STEPS:
         for name, (data, rows) in sets.items():
             m = np.array([s == step for s in data["steps"]])
             if not m.any():
                 continue
-            r = next(x for x in scored({k: (v[m] if k != "steps" else [s for s in v if s == step])
-                                        for k, v in data.items()}, lam, nu) if x["step"] == step)
+            r = per_step[name][step]
             z = np.abs(data["err"][m] / data["sig"][m]).max(axis=1) / lam
             eyes = [x["eye"] for x, keep in zip(rows, m) if keep]
             rms = np.sqrt(np.mean(data["err"][m] ** 2, axis=1))

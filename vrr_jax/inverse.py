@@ -621,7 +621,7 @@ class ImageFit:
                        *(arrays[k].astype(np.float64) if arrays[k].size else None for k in ("camera_psf", "camera_mtf")))
 
         def build(s: dict, residual=None, alternatives=()) -> ImageFit:
-            good, psf = s["goodness"], s["psf"]
+            good, psf, orders_score = s["goodness"], s["psf"], s.get("unmodelled_orders_score", {})
             return cls(eye.with_zernike(jnp.asarray(s["zernike_um"], jnp.result_type(float))),
                        np.asarray(s["zernike_um"]), np.asarray(s["shift_px"]), s["gain"], s["offset"],
                        s["noise_sigma"], s["neg_log_likelihood"], s["iterations"], s["converged"],
@@ -637,8 +637,8 @@ class ImageFit:
                        tail_dof=_saved_tail_dof(path, s.get("error_distribution")),
                        unmodelled_orders_correction_um=None if s.get("unmodelled_orders_correction_um") is None
                        else np.asarray(s["unmodelled_orders_correction_um"], np.float64),
-                       unmodelled_orders_score=float(s.get("unmodelled_orders_score", {}).get("score", float("nan"))),
-                       unmodelled_orders_dof=int(s.get("unmodelled_orders_score", {}).get("dof", 0)))
+                       unmodelled_orders_score=float(orders_score.get("score", float("nan"))),
+                       unmodelled_orders_dof=int(orders_score.get("dof", 0)))
 
         alternatives = tuple(build(a) for a in saved.get("alternatives", []))
         return build(saved, arrays["residual"] if arrays["residual"].size else None, alternatives)
@@ -692,7 +692,7 @@ def _check_saved_fit(path: Path, saved: dict, arrays: dict, settings: FitSetting
     r = arrays["residual"]
     if r.size and r.shape != observed.shape:
         bad(f"its residual {r.shape} does not match the photo {observed.shape}")
-    n_par = n_modes(settings.n_max) - 3 + 4 + (settings.camera_blur == "fit") + (settings.camera_crosstalk == "fit")
+    n_par = n_modes(settings.n_max) - 3 + len(camera_parameter_names(settings))
     try:
         theta = np.asarray(saved["theta"], np.float64)
         z = np.asarray(saved["zernike_um"], np.float64)
@@ -755,6 +755,14 @@ MISFIT_CHI2 = 1.25  # residual variance above 1.25x the noise variance: the mode
 MISFIT_CORRELATION = 0.1  # white noise has lag-1 autocorrelation ~ 1/sqrt(N); model misfit is smooth
 # The unmodelled orders' score beyond the χ² quantile 1 − p: more of them than the population prior allows.
 UNMODELLED_ORDERS_MISFIT_P = 0.01
+
+
+def camera_parameter_names(settings: FitSettings) -> tuple[str, ...]:
+    """The camera's parameters in θ, after the coefficients, in order: registration, exposure, and the
+    blur and the crosstalk where ``settings`` fits them (``camera_blur`` resolved)."""
+    return (("shift_col_px", "shift_row_px", "gain", "offset")
+            + (("camera_blur_var_px2",) if settings.camera_blur == "fit" else ())
+            + (("camera_crosstalk_var_px2",) if settings.camera_crosstalk == "fit" else ()))
 
 
 def chi2_survival(x: float, dof: int) -> float:
@@ -868,7 +876,8 @@ class ImageFitter:
         self.camera_mtf = None if camera_mtf is None else np.asarray(camera_mtf, np.float64)
         self.transfer = (measured_transfer(photo_frame, psf=self.camera_psf, mtf=self.camera_mtf)
                          if measured else None)
-        self.n_camera = 4 + (s.camera_blur == "fit") + (s.camera_crosstalk == "fit")
+        self.camera_names = camera_parameter_names(s)
+        self.n_camera = len(self.camera_names)
         depth_np = np.asarray(depth_m, dtype=np.float64)
         if depth_np.shape != sharp.shape[:2]:
             raise ValueError(f"depth_m {depth_np.shape} does not match the images {sharp.shape[:2]}")
@@ -938,7 +947,8 @@ class ImageFitter:
         sigma = 1.0 if s.noise_sigma is None else float(s.noise_sigma)
 
         fit_blur = s.camera_blur == "fit"
-        i_crosstalk = 4 + fit_blur if s.camera_crosstalk == "fit" else None  # its index in the camera's parameters
+        i_crosstalk = (self.camera_names.index("camera_crosstalk_var_px2") if s.camera_crosstalk == "fit"
+                       else None)  # its index in the camera's parameters
         transfer = None if self.transfer is None else jnp.asarray(self.transfer)
 
         k = self.supersample
@@ -1338,9 +1348,7 @@ class ImageFitter:
                              s.noise_sigma if s.noise_model == "gaussian" else None, s.noise_model)
         n_fit = self.n_fit
         c = np.concatenate([np.zeros(3), theta[:n_fit]])
-        names = tuple(f"c{j}" for j in range(3, self.n_coef)) + ("shift_col_px", "shift_row_px", "gain", "offset")
-        names += ("camera_blur_var_px2",) if s.camera_blur == "fit" else ()
-        names += ("camera_crosstalk_var_px2",) if s.camera_crosstalk == "fit" else ()
+        names = tuple(f"c{j}" for j in range(3, self.n_coef)) + self.camera_names
         geometry = {"fov_deg": self.fov_deg, "focus_m": float(self.focus_m),
                     "pupil_diameter_mm": float(self.pupil_diameter_mm),
                     "key_data": np.asarray(jax.random.key_data(self.key)).ravel().tolist()}
@@ -1353,7 +1361,8 @@ class ImageFitter:
                         psf_size=int(self.psf_size), settings=s, geometry=geometry,
                         data=FitData(self.sharp, self.depth_m, np.asarray(obs, np.float64), self.user_weights,
                                      self.camera_psf, self.camera_mtf),
-                        fitter=self, camera_blur_var_px2=float(theta[n_fit + 4]) if s.camera_blur == "fit" else float("nan"),
+                        fitter=self, camera_blur_var_px2=float(theta[names.index("camera_blur_var_px2")]) if s.camera_blur == "fit"
+                        else float("nan"),
                         start=start, log_evidence=float(-nll + 0.5 * logdet) if sign > 0 else float("nan"),
                         uncertainty=self._uncertainty_words(None), **goodness)
 
