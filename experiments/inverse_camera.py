@@ -22,10 +22,14 @@ Ladder:
     .venv/bin/python experiments/inverse_camera.py --orders-flag   (the unmodelled orders' flag on the k = 2 ladders)
     .venv/bin/python experiments/inverse_camera.py --eyes 30 --size 96 --sharp-supersample 2 --camera-crosstalk fit --tag _k2_xtalk
     .venv/bin/python experiments/inverse_camera.py --crosstalk-table   (those fits against the _k2_orders2 ones)
+    .venv/bin/python experiments/inverse_camera.py --eyes 30 --size 96 --sharp-supersample 4 --steps 2 3 --tag _k4
+    .venv/bin/python experiments/inverse_camera.py --eyes 30 --size 96 --sharp-supersample 4 --steps 1 --tag _k4_step1
+    .venv/bin/python experiments/inverse_camera.py --supersample-table   (those fits against the _k2_orders2 ones)
 
 ``--sharp-supersample 2`` gives each fit a sharp image (and depth map) 2× finer than the photo, as a
 researcher with a target known at a higher resolution than the camera samples it would
-(``FitSettings.sharp_supersample``); the fits are then at λ = 1 of that calibration.
+(``FitSettings.sharp_supersample``); the fits are then at λ = 1 of that calibration. ``4`` gives the
+generator's own scene grid (``independent_camera.FINE``): the scene exactly as the eye saw it.
 
 Output: experiments/results/inverse_camera.{csv,md,png}; with ``--time``, the wall time of two fits
 (eyes 60 and 61, ``+ camera`` photos with a 0.3 px blur) per size on one compiled fitter, the first
@@ -93,6 +97,8 @@ def main() -> None:
     p.add_argument("--time", type=int, nargs="+", metavar="SIZE", help="only time fits at these photo sizes")
     p.add_argument("--crosstalk-table", action="store_true",
                    help="only the table of the saved 96² k = 2 ladders with and without the sensor's crosstalk fitted")
+    p.add_argument("--supersample-table", action="store_true",
+                   help="only the table of the saved 96² ladders fitted with a sharp image 2× and 4× finer than the photo")
     p.add_argument("--orders-flag", action="store_true",
                    help="only the table of the unmodelled orders' misfit flag on the saved k = 2 ladders")
     args = p.parse_args()
@@ -101,6 +107,9 @@ def main() -> None:
         return
     if args.crosstalk_table:
         crosstalk_table()
+        return
+    if args.supersample_table:
+        supersample_table()
         return
     if args.time:
         time_fits(args.time, args.sharp_supersample)
@@ -210,32 +219,58 @@ def crosstalk_table() -> None:
     (``--camera-crosstalk fit``, ``_k2_xtalk``) against the same photos fitted without it
     (``_k2_orders2``), both scored at the calibration made without it (CALIBRATED_ERROR_MODEL[(2, 2)]).
     Output: inverse_camera_crosstalk.md."""
+    comparison_table({"Gaussian": ("_k2_orders2",), "Gaussian + crosstalk": ("_k2_xtalk",)}, "camera model",
+                     "96², sharp_supersample=2, unmodelled_orders=2", "calibrated without the crosstalk",
+                     "inverse_camera_crosstalk.md")
+
+
+def supersample_table() -> None:
+    """The 96² ladder's photos fitted with a sharp image 4× finer than the photo (``--sharp-supersample 4``:
+    the generator's own scene grid, ``_k4`` steps 2–3 and ``_k4_step1``) against 2× finer
+    (``_k2_orders2``), both scored at k = 2's calibration (CALIBRATED_ERROR_MODEL[(2, 2)], which k ≥ 3
+    takes). Output: inverse_camera_supersample.md."""
+    comparison_table({"2× finer": ("_k2_orders2",), "4× finer": ("_k4_step1", "_k4")}, "sharp image",
+                     "96², unmodelled_orders=2", "calibrated at k = 2", "inverse_camera_supersample.md")
+
+
+def comparison_table(sets: dict, column: str, setting: str, calibration: str, out: str) -> None:
+    """Per step, the 96² ladder fitted two ways (``sets``: label → the tags of its CSVs, concatenated),
+    each scored at CALIBRATED_ERROR_MODEL[(2, 2)]: median error, coverage, "within 3σ or flagged",
+    the fits beyond 3σ, and the median fit time."""
     from discrepancy_calibration import load, scored
 
     from vrr_jax.settings import CALIBRATED_ERROR_MODEL
 
     lam, nu = CALIBRATED_ERROR_MODEL[(2, 2)]
-    lines = [f"Machine: {machine()}", "", f"96², sharp_supersample=2, unmodelled_orders=2; scored at λ = {lam:g}, "
-             f"ν = {nu:g} (CALIBRATED_ERROR_MODEL[(2, 2)], calibrated without the crosstalk)", "",
-             "| step | camera model | fits | RMS error (µm, median) | inside 68% | inside 95% | within 3σ or flagged | "
-             "fits beyond 3σ (eye: worst \|z\|) |", "|---|---|---|---|---|---|---|---|"]
-    sets = {name: (load(COMMITTED_RESULTS / f"inverse_camera{tag}.csv"),
-                   list(csv.DictReader((COMMITTED_RESULTS / f"inverse_camera{tag}.csv").open())))
-            for name, tag in (("Gaussian", "_k2_orders2"), ("Gaussian + crosstalk", "_k2_xtalk"))}
-    per_step = {name: {r["step"]: r for r in scored(data, lam, nu)} for name, (data, _) in sets.items()}
+    lines = [f"Machine: {machine()}", "", f"{setting}; scored at λ = {lam:g}, ν = {nu:g} (CALIBRATED_ERROR_MODEL[(2, 2)], "
+             f"{calibration})", "",
+             f"| step | {column} | fits | RMS error (µm, median) | inside 68% | inside 95% | within 3σ or flagged | "
+             "fits beyond 3σ (eye: worst \\|z\\|) | fit (s, median) |", "|---|---|---|---|---|---|---|---|---|"]
+    loaded = {}
+    for name, tags in sets.items():
+        paths = [COMMITTED_RESULTS / f"inverse_camera{tag}.csv" for tag in tags]
+        paths = [p for p in paths if p.exists()]
+        if not paths:
+            raise FileNotFoundError(f"no fits for {name!r}: run inverse_camera.py with --tag {tags[0]}")
+        parts = [load(p) for p in paths]
+        data = {k: (np.concatenate([d[k] for d in parts]) if k != "steps" else sum((d[k] for d in parts), []))
+                for k in parts[0]}
+        loaded[name] = (data, [r for p in paths for r in csv.DictReader(p.open())])
+    per_step = {name: {r["step"]: r for r in scored(data, lam, nu)} for name, (data, _) in loaded.items()}
     for step in STEPS:
-        for name, (data, rows) in sets.items():
+        for name, (data, rows) in loaded.items():
             m = np.array([s == step for s in data["steps"]])
             if not m.any():
                 continue
             r = per_step[name][step]
             z = np.abs(data["err"][m] / data["sig"][m]).max(axis=1) / lam
-            eyes = [x["eye"] for x, keep in zip(rows, m) if keep]
+            sel = [x for x, keep in zip(rows, m) if keep]
             rms = np.sqrt(np.mean(data["err"][m] ** 2, axis=1))
-            beyond = ", ".join(f"{e}: {v:.1f}" for e, v, f in zip(eyes, z, data["misfit"][m]) if v > 3 and not f)
+            beyond = ", ".join(f"{x['eye']}: {v:.1f}" for x, v, f in zip(sel, z, data["misfit"][m]) if v > 3 and not f)
+            seconds = np.median([float(x["seconds"]) for x in sel])
             lines.append(f"| {step} | {name} | {r['fits']} | {np.median(rms):.4f} | {r['inside_68']:.0%} | "
-                         f"{r['inside_95']:.0%} | {r['within_3_sigma_or_flagged']:.0%} | {beyond or '—'} |")
-    (RESULTS / "inverse_camera_crosstalk.md").write_text("\n".join(lines) + "\n")
+                         f"{r['inside_95']:.0%} | {r['within_3_sigma_or_flagged']:.0%} | {beyond or '—'} | {seconds:.1f} |")
+    (RESULTS / out).write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
