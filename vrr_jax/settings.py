@@ -100,7 +100,9 @@ MAX_WALKERS = 4096  # emcee walkers (sampling.n_walkers, vrr sample --walkers)
 # errors of the independent camera generator's fits at 96² and 128² given a sharp image of that pitch
 # and that model-discrepancy term (experiments/discrepancy_calibration.py [--sharp-supersample 2]
 # [--unmodelled-orders K]; tests/test_error_model.py holds the table to the committed fits). k ≥ 3
-# takes k = 2's: the model error only shrinks with k. A pair not in the table has no AUTO.
+# takes k = 2's: the model error only shrinks with k (k = 4 at 96², the ladder's camera and orders steps:
+# 71–73% / 95–98% coverage and 97% within 3σ or flagged, experiments/results/inverse_camera_supersample.md).
+# A pair not in the table has no AUTO.
 CALIBRATED_ERROR_MODEL = {(1, 0): (2.9, 4.5), (2, 0): (2.19, 3.49), (2, 2): (1.52, 7.04)}
 # unmodelled_orders = AUTO, per sharp_supersample: the orders above n_max whose population size enters
 # the error bars. 0 at k = 1, where the pixel model's own error dominates (not measured with them).
@@ -456,6 +458,9 @@ class FitSettings(_Base):
     ``sharp_supersample`` k: the sharp image and depth map hold k × k pixels per photo pixel (a
     target known finer than the camera samples it); the model renders at that pitch and integrates
     over each photo pixel, so it makes the photo's aliasing too (≈ k² the work; :mod:`vrr_jax.inverse`);
+    a target at 4× the photo's pitch also removes the biases that k = 2 leaves in eyes near the
+    diffraction limit, whose MTF passes the content a 2× image lacks (BENCHMARKS, "The tail is the
+    sharp image's resolution"; ≈ 3× k = 2's fit time);
     ``model_discrepancy`` ``"spread"`` (the intervals include the spread of the answer across the
     plausible forward models: :mod:`vrr_jax.inverse`, "Model discrepancy") or ``"off"``, each
     alternative's difference taken as ``discrepancy_scale`` σ — among them ``unmodelled_orders``: the
