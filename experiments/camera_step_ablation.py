@@ -14,7 +14,6 @@ Output: experiments/results/camera_step_ablation.md.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import warnings
 from pathlib import Path
@@ -25,7 +24,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from common import RESULTS, machine  # noqa: E402
 import independent_camera as ic  # noqa: E402
-from inverse_camera import EYES, PIXEL_ARCMIN, PUPIL, ladder_camera, ladder_fitter  # noqa: E402
+from inverse_camera import PIXEL_ARCMIN, PUPIL, ladder_eye  # noqa: E402
 
 from vrr_jax.settings import CALIBRATED_ERROR_MODEL  # noqa: E402
 
@@ -44,19 +43,12 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--eyes", type=int, nargs="+", default=(13, 25))
     args = p.parse_args()
-    eyes = np.asarray(json.loads(EYES.read_text())["OD_right_eyes"], np.float64)[:, :28]
-    eyes[:, :3] = 0.0
     lam = CALIBRATED_ERROR_MODEL[(2, 2)][0]
     lines = [f"Machine: {machine()}", "", f"96², sharp_supersample=2, z in reported σ at λ = {lam:g}", "",
              "| eye | photo | worst coefficient | its z | z of c3 … c14 |", "|---|---|---|---|---|"]
     fitters = {}
     for eye_id in args.eyes:
-        i = eye_id - 10  # the ladder's eyes are OD_right_eyes[10:]; its seeds follow i
-        name = ("shelf", "frame")[i % 2]
-        scene, focus, fitter = ladder_fitter(fitters, name, SIZE, 2, uncertainty_scale=1.0)
-        low = eyes[eye_id].copy()
-        low[15:] = 0.0
-        camera = ladder_camera(i)
+        i, scene, focus, fitter, low, camera = ladder_eye(fitters, eye_id, SIZE, 2, uncertainty_scale=1.0)
         image = ic.render_eye_image(scene, low, focus_m=focus, pupil_diameter_mm=PUPIL, pixel_arcmin=PIXEL_ARCMIN,
                                     n_rays=1024, seed=i)
         for label, cam in variants(camera).items():

@@ -31,8 +31,6 @@ Output: experiments/results/diffraction_ablation.md.
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import sys
 import warnings
 from pathlib import Path
@@ -44,7 +42,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from common import RESULTS, machine  # noqa: E402
 import independent_camera as ic  # noqa: E402
-from inverse_camera import EYES, PIXEL_ARCMIN, PUPIL, ladder_camera, ladder_fitter  # noqa: E402
+from inverse_camera import PIXEL_ARCMIN, PUPIL, ladder_eye  # noqa: E402
 
 from vrr_jax.settings import CALIBRATED_ERROR_MODEL  # noqa: E402
 
@@ -138,8 +136,6 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--eyes", type=int, nargs="+", default=(13, 25, 39, 16, 21))
     args = p.parse_args()
-    eyes = np.asarray(json.loads(EYES.read_text())["OD_right_eyes"], np.float64)[:, :28]
-    eyes[:, :3] = 0.0
     lam = CALIBRATED_ERROR_MODEL[(2, 2)][0]
     lines = [f"Machine: {machine()}", "", f"96², sharp_supersample=2, the `+ camera` step's camera; z in reported σ at "
              f"λ = {lam:g}. `photo RMS vs ladder`: the noise-free photo's RMS difference from the ladder's noise-free "
@@ -148,12 +144,7 @@ def main() -> None:
              "|---|---|---|---|---|---|---|---|---|"]
     fitters = {}
     for eye_id in args.eyes:
-        i = eye_id - 10  # the ladder's eyes are OD_right_eyes[10:]; its seeds follow i
-        name = ("shelf", "frame")[i % 2]
-        scene, focus, fitter = ladder_fitter(fitters, name, SIZE, 2, uncertainty_scale=1.0)
-        low = eyes[eye_id].copy()
-        low[15:] = 0.0
-        camera = ladder_camera(i)
+        i, scene, focus, fitter, low, camera = ladder_eye(fitters, eye_id, SIZE, 2, uncertainty_scale=1.0)
         shifts = plane_shifts(scene, low, focus, 1024, seed=i)
         geo = [ray_kernel(shifts[:, k]) for k in range(len(scene.depths_m))]
         wave = [wave_kernel(low, 1.0 / focus - 1.0 / d) for d in scene.depths_m]

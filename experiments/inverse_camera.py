@@ -83,6 +83,18 @@ def ladder_camera(i: int) -> dict:
                 shift_fine=tuple(int(v) for v in rng.integers(-2, 3, 2)))
 
 
+def ladder_eye(fitters: dict, eye_id: int, size: int, sharp_supersample: int, **changes):
+    """Eye ``eye_id`` of the ladder (``OD_right_eyes[10:]``; its seeds and scene follow i = eye_id − 10):
+    ``(i, scene, focus, fitter, low, camera)`` — ``low`` its coefficients to n = 4 (piston and tilt 0,
+    steps 1–2's truth), ``camera`` its ``+ camera`` draws (:func:`ladder_camera`)."""
+    eyes = np.asarray(json.loads(EYES.read_text())["OD_right_eyes"], np.float64)
+    i = eye_id - 10
+    scene, focus, fitter = ladder_fitter(fitters, ("shelf", "frame")[i % 2], size, sharp_supersample, **changes)
+    low = np.zeros(28)
+    low[3:15] = eyes[eye_id, 3:15]
+    return i, scene, focus, fitter, low, ladder_camera(i)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--eyes", type=int, default=30)
