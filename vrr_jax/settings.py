@@ -101,7 +101,8 @@ MAX_WALKERS = 4096  # emcee walkers (sampling.n_walkers, vrr sample --walkers)
 # and that model-discrepancy term (experiments/discrepancy_calibration.py [--sharp-supersample 2]
 # [--unmodelled-orders K]; tests/test_error_model.py holds the table to the committed fits). k ≥ 3
 # takes k = 2's: the model error only shrinks with k (k = 4 at 96², the ladder's camera and orders steps:
-# 71–73% / 95–98% coverage and 97% within 3σ or flagged, experiments/results/inverse_camera_supersample.md).
+# 71–73% / 95–98% coverage and 97% within 3σ or flagged; step 1 over-covers, 81% inside 68%:
+# experiments/results/inverse_camera_supersample.md).
 # A pair not in the table has no AUTO.
 CALIBRATED_ERROR_MODEL = {(1, 0): (2.9, 4.5), (2, 0): (2.19, 3.49), (2, 2): (1.52, 7.04)}
 # unmodelled_orders = AUTO, per sharp_supersample: the orders above n_max whose population size enters
