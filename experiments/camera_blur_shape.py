@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import sys
 import warnings
 from pathlib import Path
@@ -30,7 +29,7 @@ sys.path.insert(0, str(HERE))
 from camera_photos_v1 import score  # noqa: E402
 from common import COMMITTED_RESULTS, RESULTS, machine, write_csv  # noqa: E402
 import independent_camera as ic  # noqa: E402
-from inverse_camera import EYES, PIXEL_ARCMIN, PUPIL, ladder_camera, ladder_fitter  # noqa: E402
+from inverse_camera import PIXEL_ARCMIN, PUPIL, ladder_eye  # noqa: E402
 
 
 SIZE, WAVELENGTH_NM = 96, 550.0
@@ -59,19 +58,14 @@ def main() -> None:
     args = p.parse_args()
     ladder = {int(r["eye"]): r for r in csv.DictReader((COMMITTED_RESULTS / "inverse_camera_k2_orders2.csv").open())
               if r["step"] == "+ camera"}
-    eyes = np.asarray(json.loads(EYES.read_text())["OD_right_eyes"], np.float64)[10:10 + args.eyes, :28]
-    eyes[:, :3] = 0.0
     fitters, rows = {}, []
     lam = None
-    for i, eye in enumerate(eyes):
-        name = ("shelf", "frame")[i % 2]
-        scene, focus, fitter = ladder_fitter(fitters, name, SIZE, 2)
+    for i in range(args.eyes):
+        _, scene, focus, fitter, eye, low, camera = ladder_eye(fitters, 10 + i, SIZE, 2)
         lam = fitter.settings.uncertainty_scale
-        low = eye.copy()
-        low[15:] = 0.0
         fine = ic.render_eye_image(scene, low, focus_m=focus, pupil_diameter_mm=PUPIL, pixel_arcmin=PIXEL_ARCMIN,
                                    n_rays=1024, seed=i)
-        camera = ladder_camera(i)  # the ladder's draws; its blur is made here on the fine grid instead
+        # camera: the ladder's draws; its blur is made here on the fine grid instead
         sigma = camera["camera_sigma_px"]
         airy = ic.airy_kernel(PUPIL, WAVELENGTH_NM, PIXEL_ARCMIN)
         fine = np.stack([ndimage.convolve(fine[..., c], airy, mode="nearest") for c in range(3)], axis=-1)
@@ -87,7 +81,7 @@ def main() -> None:
         old = ladder[10 + i]
         z_old = z_scores(old, lam)
         assert abs(float(old["camera_sigma_px"]) - sigma) < 1e-9, "the ladder's draws differ"
-        rows.append(dict(eye=10 + i, scene=name, camera_sigma_px=sigma,
+        rows.append(dict(eye=10 + i, scene=scene.name, camera_sigma_px=sigma,
                          sampled_kernel_sigma_px=float(np.sqrt(sampled_kernel_variance(sigma))),
                          ladder_fitted_blur_px=float(old["camera_blur_px"]), gaussian_fitted_blur_px=fit.camera_blur_px,
                          ladder_rms_error_um=float(old["rms_error_um"]), gaussian_rms_error_um=new["rms_error_um"],

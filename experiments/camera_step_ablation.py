@@ -48,7 +48,7 @@ def main() -> None:
              "| eye | photo | worst coefficient | its z | z of c3 … c14 |", "|---|---|---|---|---|"]
     fitters = {}
     for eye_id in args.eyes:
-        i, scene, focus, fitter, low, camera = ladder_eye(fitters, eye_id, SIZE, 2, uncertainty_scale=1.0)
+        i, scene, focus, fitter, _, low, camera = ladder_eye(fitters, eye_id, SIZE, 2, uncertainty_scale=1.0)
         image = ic.render_eye_image(scene, low, focus_m=focus, pupil_diameter_mm=PUPIL, pixel_arcmin=PIXEL_ARCMIN,
                                     n_rays=1024, seed=i)
         for label, cam in variants(camera).items():

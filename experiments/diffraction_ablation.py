@@ -53,10 +53,6 @@ SUB = 5  # wave PSF samples per fine pixel and axis (odd: a fine pixel's block i
 N_PUPIL = 640  # pupil-plane samples per axis: the PSF field is N_PUPIL / SUB = 128 fine pixels
 
 
-def fine_mrad() -> float:
-    return PIXEL_ARCMIN * ic.ARCMIN_MRAD / ic.FINE
-
-
 def wave_kernel(c_um, defocus_D: float) -> np.ndarray:
     """The wave-optics PSF of the pupil field ``P·exp(2πi W_total / λ)`` as a [KERNEL, KERNEL] kernel on
     the fine grid (normalised), in the generator's image convention: light arriving at angle θ
@@ -64,7 +60,7 @@ def wave_kernel(c_um, defocus_D: float) -> np.ndarray:
 
     |FFT|² at index k is the intensity at angle k·λ/L (L = N_PUPIL·du, the pupil grid's width), so
     L = SUB·λ / fine pixel gives SUB samples per fine pixel, summed over SUB × SUB blocks."""
-    length_mm = SUB * WAVELENGTH_UM / fine_mrad()  # µm / mrad = mm
+    length_mm = SUB * WAVELENGTH_UM / (PIXEL_ARCMIN * ic.ARCMIN_MRAD / ic.FINE)  # µm / (mrad per fine px) = mm
     du = length_mm / N_PUPIL
     radius = PUPIL / 2
     if 2 * radius >= length_mm:
@@ -101,19 +97,6 @@ def ray_kernel(shifts: np.ndarray) -> np.ndarray:
     return k / k.sum()
 
 
-def plane_shifts(scene, c_um, focus_m: float, n_rays: int, seed: int) -> np.ndarray:
-    """[R, P, 2] the generator's per-ray shifts (fine px), as ``render_eye_image`` draws them."""
-    rng = np.random.default_rng(seed)
-    radius = PUPIL / 2
-    x, y = ic.pupil_points(n_rays, radius, rng)
-    gx, gy = ic.wavefront_gradient_mrad(c_um, x, y, radius)
-    out = []
-    for depth in scene.depths_m:
-        d = 1.0 / focus_m - 1.0 / depth
-        out.append(np.stack([-(gx + d * x) / fine_mrad(), -(gy + d * y) / fine_mrad()], axis=-1))
-    return np.stack(out, axis=1)
-
-
 def layered_image(scene, kernels) -> np.ndarray:
     """Each plane's premultiplied colour and alpha convolved with its kernel, composited far to near
     ("over" with the blurred alpha), cropped as ``render_eye_image`` crops."""
@@ -144,8 +127,9 @@ def main() -> None:
              "|---|---|---|---|---|---|---|---|---|"]
     fitters = {}
     for eye_id in args.eyes:
-        i, scene, focus, fitter, low, camera = ladder_eye(fitters, eye_id, SIZE, 2, uncertainty_scale=1.0)
-        shifts = plane_shifts(scene, low, focus, 1024, seed=i)
+        i, scene, focus, fitter, _, low, camera = ladder_eye(fitters, eye_id, SIZE, 2, uncertainty_scale=1.0)
+        shifts = ic.ray_shifts(scene, low, focus_m=focus, pupil_diameter_mm=PUPIL, pixel_arcmin=PIXEL_ARCMIN,
+                               n_rays=1024, seed=i)
         geo = [ray_kernel(shifts[:, k]) for k in range(len(scene.depths_m))]
         wave = [wave_kernel(low, 1.0 / focus - 1.0 / d) for d in scene.depths_m]
         for g, w in zip(geo, wave):  # the two kernels' centroids agree (the mean ray = the wave centroid)

@@ -204,10 +204,10 @@ def _accumulate(planes, shifts):
     return total / shifts.shape[0]
 
 
-def render_eye_image(scene: Scene, zernike_um, *, focus_m: float, pupil_diameter_mm: float,
-                     pixel_arcmin: float, n_rays: int = 1024, seed: int = 0) -> np.ndarray:
-    """The eye's image of ``scene`` on the fine grid (linear, [Hr, Wr, 3]): the wide scene less 8
-    sensor pixels per side, mean over ``n_rays`` pupil rays, exact occlusion."""
+def ray_shifts(scene: Scene, zernike_um, *, focus_m: float, pupil_diameter_mm: float, pixel_arcmin: float,
+               n_rays: int = 1024, seed: int = 0) -> np.ndarray:
+    """[R, P, 2] each ray's shift of each plane on the fine grid (columns, rows; fine pixels): the ray
+    through pupil point u lands at ∇W(u) + (1/focus − 1/depth)·u (mrad), drawn in the subject's frame."""
     rng = np.random.default_rng(seed)
     radius = pupil_diameter_mm / 2
     x, y = pupil_points(n_rays, radius, rng)
@@ -218,7 +218,15 @@ def render_eye_image(scene: Scene, zernike_um, *, focus_m: float, pupil_diameter
         d = 1.0 / focus_m - 1.0 / depth
         ax, ay = gx + d * x, gy + d * y  # mrad
         shifts.append(np.stack([-ax / fine_mrad, -ay / fine_mrad], axis=-1))  # subject frame (−x); rows down (−y)
-    shifts = np.stack(shifts, axis=1)  # [R, P, 2]
+    return np.stack(shifts, axis=1)
+
+
+def render_eye_image(scene: Scene, zernike_um, *, focus_m: float, pupil_diameter_mm: float,
+                     pixel_arcmin: float, n_rays: int = 1024, seed: int = 0) -> np.ndarray:
+    """The eye's image of ``scene`` on the fine grid (linear, [Hr, Wr, 3]): the wide scene less 8
+    sensor pixels per side, mean over ``n_rays`` pupil rays, exact occlusion."""
+    shifts = ray_shifts(scene, zernike_um, focus_m=focus_m, pupil_diameter_mm=pupil_diameter_mm,
+                        pixel_arcmin=pixel_arcmin, n_rays=n_rays, seed=seed)
     big = float(np.abs(shifts).max())
     if big + 1 > MAX_SHIFT_PX * FINE:
         raise ValueError(f"ray shifts of {big / FINE:.1f} px exceed the generator's {MAX_SHIFT_PX}-px allowance")

@@ -40,11 +40,13 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import sys
 import time
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -83,16 +85,34 @@ def ladder_camera(i: int) -> dict:
                 shift_fine=tuple(int(v) for v in rng.integers(-2, 3, 2)))
 
 
-def ladder_eye(fitters: dict, eye_id: int, size: int, sharp_supersample: int, **changes):
-    """Eye ``eye_id`` of the ladder (``OD_right_eyes[10:]``; its seeds and scene follow i = eye_id − 10):
-    ``(i, scene, focus, fitter, low, camera)`` — ``low`` its coefficients to n = 4 (piston and tilt 0,
-    steps 1–2's truth), ``camera`` its ``+ camera`` draws (:func:`ladder_camera`)."""
-    eyes = np.asarray(json.loads(EYES.read_text())["OD_right_eyes"], np.float64)
+@functools.cache
+def _ladder_eyes() -> np.ndarray:
+    """``OD_right_eyes`` to n = 6 with piston and tilt 0, read once (read-only)."""
+    eyes = np.asarray(json.loads(EYES.read_text())["OD_right_eyes"], np.float64)[:, :28]
+    eyes[:, :3] = 0.0
+    eyes.flags.writeable = False
+    return eyes
+
+
+class LadderEye(NamedTuple):
+    i: int  # eye_id − 10: the ladder's index, which its seeds and scene follow
+    scene: ic.Scene
+    focus_m: float
+    fitter: ImageFitter
+    truth: np.ndarray  # [28] to n = 6 (step 3's truth)
+    low: np.ndarray  # [28] to n = 4 (steps 1–2's truth)
+    camera: dict  # its ``+ camera`` draws (ladder_camera)
+
+
+def ladder_eye(fitters: dict, eye_id: int, size: int, sharp_supersample: int, **changes) -> LadderEye:
+    """Eye ``eye_id`` of the ladder (``OD_right_eyes[10:]``), its scene and fitter (:func:`ladder_fitter`,
+    ``changes`` to its settings) and its camera."""
     i = eye_id - 10
     scene, focus, fitter = ladder_fitter(fitters, ("shelf", "frame")[i % 2], size, sharp_supersample, **changes)
-    low = np.zeros(28)
-    low[3:15] = eyes[eye_id, 3:15]
-    return i, scene, focus, fitter, low, ladder_camera(i)
+    truth = _ladder_eyes()[eye_id].copy()
+    low = truth.copy()
+    low[15:] = 0.0
+    return LadderEye(i, scene, focus, fitter, truth, low, ladder_camera(i))
 
 
 def main() -> None:
@@ -126,25 +146,18 @@ def main() -> None:
     if args.time:
         time_fits(args.time, args.sharp_supersample)
         return
-    eyes = np.asarray(json.loads(EYES.read_text())["OD_right_eyes"], np.float64)[10:10 + args.eyes, :28]
-    eyes[:, :3] = 0.0
     n = args.size
     rows = []
     fitters = {}
-    for i, eye in enumerate(eyes):
-        name = ("shelf", "frame")[i % 2]
-        scene, focus, fitter = ladder_fitter(fitters, name, n, args.sharp_supersample, uncertainty_scale=1.0,
-                                             **({} if args.unmodelled_orders is None
-                                                else {"unmodelled_orders": args.unmodelled_orders}),
-                                             **({} if args.camera_crosstalk is None
-                                                else {"camera_crosstalk": args.camera_crosstalk}))
-        low = eye.copy()
-        low[15:] = 0.0
+    for i in range(args.eyes):
+        _, scene, focus, fitter, eye, low, camera = ladder_eye(
+            fitters, 10 + i, n, args.sharp_supersample, uncertainty_scale=1.0,
+            **({} if args.unmodelled_orders is None else {"unmodelled_orders": args.unmodelled_orders}),
+            **({} if args.camera_crosstalk is None else {"camera_crosstalk": args.camera_crosstalk}))
         images = {}
         for label, c in (("low", low), ("high", eye)):
             images[label] = ic.render_eye_image(scene, c, focus_m=focus, pupil_diameter_mm=PUPIL,
                                                 pixel_arcmin=PIXEL_ARCMIN, n_rays=1024, seed=i)
-        camera = ladder_camera(i)
         photos = {STEPS[0]: ic.take_photo(images["low"], scene, n, seed=i),
                   STEPS[1]: ic.take_photo(images["low"], scene, n, seed=i, **camera),
                   STEPS[2]: ic.take_photo(images["high"], scene, n, seed=i, **camera)}
@@ -155,7 +168,7 @@ def main() -> None:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 fit = fitter.fit(photo.observed)
-            row = dict(eye=10 + i, scene=name, step=step, camera_sigma_px=camera["camera_sigma_px"] if step != STEPS[0] else 0.0,
+            row = dict(eye=10 + i, scene=scene.name, step=step, camera_sigma_px=camera["camera_sigma_px"] if step != STEPS[0] else 0.0,
                        **score(fit, eye), camera_blur_px=fit.camera_blur_px,
                        camera_crosstalk_var_px2=fit.camera_crosstalk_var_px2, seconds=time.perf_counter() - t0)
             rows.append(row)
@@ -165,8 +178,7 @@ def main() -> None:
 
 
 def time_fits(sizes, supersample: int = 1) -> None:
-    eyes = np.asarray(json.loads(EYES.read_text())["OD_right_eyes"], np.float64)[:, :15]
-    eyes[:, :3] = 0.0
+    eyes = _ladder_eyes()[:, :15]  # to n = 4, piston and tilt 0
     out = {"machine": machine(), "sharp_supersample": supersample, "fits": []}
     for n in sizes:
         scene, focus = ic.make_scene("shelf", n, MARGIN)
