@@ -19,8 +19,10 @@ the per-step coverage of each calibration's own intervals.
 
 Default: 96=results/inverse_camera.csv 128=results/inverse_camera_128.csv; with
 ``--sharp-supersample 2`` (fits given a sharp image 2× finer than the photo, ``unmodelled_orders``
-its AUTO 2) the ``_k2_orders2`` CSVs, and with ``--unmodelled-orders 0`` too the ``_k2`` ones.
-Output: experiments/results/discrepancy_calibration{,_k2,_k2_orders2}.{md,csv}.
+its AUTO 2) the ``_k2_orders2`` CSVs, and with ``--unmodelled-orders 0`` too the ``_k2`` ones. With
+``--sharp-supersample 4``: the 96² fits given a sharp image 4× finer (``_k4_step1``, ``_k4``; no 128²
+ladder, so for the record only: k ≥ 3 takes k = 2's calibration).
+Output: experiments/results/discrepancy_calibration{,_k2,_k2_orders2,_k4}.{md,csv}.
 """
 
 from __future__ import annotations
@@ -87,6 +89,10 @@ def scored(data: dict, lam: float, nu: float | None) -> list[dict]:
 
 
 TAGS = {(1, 0): "", (2, 0): "_k2", (2, 2): "_k2_orders2"}  # (sharp_supersample, unmodelled_orders) -> files
+# Fits with no 128² ladder, calibrated for the record but not a default (k ≥ 3 takes k = 2's): the
+# 96² photos given a sharp image 4× finer, step 1 and steps 2–3 in two files (cross-validated
+# against each other as the sizes are).
+RECORD_ONLY = {(4, 2): ("_k4", {"96² step 1": "inverse_camera_k4_step1.csv", "96² steps 2–3": "inverse_camera_k4.csv"})}
 
 
 def main() -> None:
@@ -96,22 +102,27 @@ def main() -> None:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("sets", nargs="*", metavar="SIZE=CSV")
-    p.add_argument("--sharp-supersample", type=int, choices=sorted({k for k, _ in TAGS}), default=1,
+    p.add_argument("--sharp-supersample", type=int, choices=sorted({k for k, _ in TAGS | RECORD_ONLY}), default=1,
                    help="calibrate on the fits made with this sharp_supersample (default: 1)")
     p.add_argument("--unmodelled-orders", type=int, metavar="K",
                    help="... and this FitSettings.unmodelled_orders (default: its AUTO for the sharp_supersample)")
     a = p.parse_args()
     orders = (FitSettings(sharp_supersample=a.sharp_supersample).resolved_unmodelled_orders()
               if a.unmodelled_orders is None else a.unmodelled_orders)
-    if (a.sharp_supersample, orders) not in TAGS:
+    key = (a.sharp_supersample, orders)
+    if key not in TAGS and key not in RECORD_ONLY:
         p.error(f"no committed fits for sharp_supersample={a.sharp_supersample} with unmodelled_orders={orders}")
-    tag = TAGS[a.sharp_supersample, orders]
-    args = a.sets or [f"96={COMMITTED_RESULTS / f'inverse_camera{tag}.csv'}",
-                      f"128={COMMITTED_RESULTS / f'inverse_camera_128{tag}.csv'}"]
-    sets = {}
-    for arg in args:
-        size, path = arg.split("=", 1)
-        sets[f"{size}²"] = load(path)
+    if key in RECORD_ONLY and not a.sets:
+        tag, files = RECORD_ONLY[key]
+        sets = {label: load(COMMITTED_RESULTS / name) for label, name in files.items()}
+    else:
+        tag = TAGS.get(key, RECORD_ONLY.get(key, ("",))[0])
+        args = a.sets or [f"96={COMMITTED_RESULTS / f'inverse_camera{tag}.csv'}",
+                          f"128={COMMITTED_RESULTS / f'inverse_camera_128{tag}.csv'}"]
+        sets = {}
+        for arg in args:
+            size, path = arg.split("=", 1)
+            sets[f"{size}²"] = load(path)
     first = next(iter(sets.values()))
     lines = [f"Machine: {machine()}", "", f"Part 1 — candidate terms on the {next(iter(sets))} fits "
              f"({len(first['err'])} fits, pooled)", "",
