@@ -60,6 +60,7 @@ import dataclasses
 import math
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike
 
@@ -244,14 +245,28 @@ def wavefront_map_um(eye: Eye, defocus_D: float = 0.0, samples: int = 256) -> np
     c = np.pad(c, (0, max(0, 5 - c.size)))
     c[4] += float(defocus_um_from_diopters(defocus_D, eye.pupil_diameter_mm))
     u = ((np.arange(samples) + 0.5) / samples * 2 - 1) * r
-    w = np.full((samples, samples), np.nan)
-    rows = max(1, (1 << 19) // samples)  # the basis is evaluated a block of rows at a time (bounded memory)
-    for a in range(0, samples, rows):
-        y = np.repeat(-u[a:a + rows], samples)
-        x = np.tile(u, min(rows, samples - a))
-        w[a:a + rows] = np.asarray(zk.wavefront_um(c, x, y, r), np.float64).reshape(-1, samples)
+    x = np.tile(u, samples)
+    y = np.repeat(-u, samples)
+    # The basis is evaluated _WAVEFRONT_CHUNK points at a time (bounded memory), the last chunk padded,
+    # so one compiled program serves every grid size (eager evaluation compiled each op per shape).
+    pad = -x.size % _WAVEFRONT_CHUNK
+    x, y = np.pad(x, (0, pad)), np.pad(y, (0, pad))
+    coefficients = jnp.asarray(c)
+    w = np.concatenate([np.asarray(_wavefront_chunk(coefficients, x[a:a + _WAVEFRONT_CHUNK], y[a:a + _WAVEFRONT_CHUNK], r),
+                                   np.float64) for a in range(0, x.size, _WAVEFRONT_CHUNK)])
+    w = w[:samples * samples].reshape(samples, samples)
     w[u[None, :] ** 2 + u[:, None] ** 2 > r * r] = np.nan
     return w
+
+
+_WAVEFRONT_CHUNK = 1 << 18  # pupil points per evaluation of wavefront_map_um's basis
+
+
+@jax.jit
+def _wavefront_chunk(zernike_um, x_mm, y_mm, pupil_radius_mm):
+    from . import zernike as zk
+
+    return zk.wavefront_um(zernike_um, x_mm, y_mm, pupil_radius_mm)
 
 
 def wavefront_peak_to_valley_um(eye: Eye, samples: int = 256) -> float:
