@@ -60,6 +60,12 @@ def load(path) -> dict:
     return dict(err=np.array(err), sig=np.array(sig), disc=np.array(disc), steps=steps, misfit=np.array(misfit))
 
 
+def pool(parts: list[dict]) -> dict:
+    """Several :func:`load` results as one (fits concatenated in order)."""
+    return {k: (np.concatenate([d[k] for d in parts]) if k != "steps" else sum((d[k] for d in parts), []))
+            for k in parts[0]}
+
+
 def coverage(err, sig, disc, kappa=1.0, lam=1.0, floor=0.0):
     s = lam * np.sqrt(np.clip(sig**2 + (kappa**2 - 1.0) * disc**2, 1e-30, None))
     z = np.abs(err) / np.sqrt(s**2 + floor**2)
@@ -95,6 +101,14 @@ TAGS = {(1, 0): "", (2, 0): "_k2", (2, 2): "_k2_orders2"}  # (sharp_supersample,
 RECORD_ONLY = {(4, 2): ("_k4", {"96² step 1": "inverse_camera_k4_step1.csv", "96² steps 2–3": "inverse_camera_k4.csv"})}
 
 
+def committed_sets(key: tuple[int, int]) -> tuple[str, dict]:
+    """``(tag, {label: CSV name})`` of the committed fits for ``(sharp_supersample, unmodelled_orders)``."""
+    if key in RECORD_ONLY:
+        return RECORD_ONLY[key]
+    tag = TAGS[key]
+    return tag, {"96²": f"inverse_camera{tag}.csv", "128²": f"inverse_camera_128{tag}.csv"}
+
+
 def main() -> None:
     import argparse
 
@@ -112,17 +126,11 @@ def main() -> None:
     key = (a.sharp_supersample, orders)
     if key not in TAGS and key not in RECORD_ONLY:
         p.error(f"no committed fits for sharp_supersample={a.sharp_supersample} with unmodelled_orders={orders}")
-    if key in RECORD_ONLY and not a.sets:
-        tag, files = RECORD_ONLY[key]
-        sets = {label: load(COMMITTED_RESULTS / name) for label, name in files.items()}
+    tag, files = committed_sets(key)
+    if a.sets:
+        sets = {f"{size}²": load(path) for size, path in (arg.split("=", 1) for arg in a.sets)}
     else:
-        tag = TAGS.get(key, RECORD_ONLY.get(key, ("",))[0])
-        args = a.sets or [f"96={COMMITTED_RESULTS / f'inverse_camera{tag}.csv'}",
-                          f"128={COMMITTED_RESULTS / f'inverse_camera_128{tag}.csv'}"]
-        sets = {}
-        for arg in args:
-            size, path = arg.split("=", 1)
-            sets[f"{size}²"] = load(path)
+        sets = {label: load(COMMITTED_RESULTS / name) for label, name in files.items()}
     first = next(iter(sets.values()))
     lines = [f"Machine: {machine()}", "", f"Part 1 — candidate terms on the {next(iter(sets))} fits "
              f"({len(first['err'])} fits, pooled)", "",
@@ -132,8 +140,7 @@ def main() -> None:
             c68, c95, all3 = coverage(first["err"], first["sig"], first["disc"], **{key: v})
             lines.append(f"| {name} | {v:g} | {c68:.0%} | {c95:.0%} | {all3:.0%} |")
 
-    pooled = {"all sizes": {k: (np.concatenate([d[k] for d in sets.values()]) if k != "steps"
-                                else sum((d[k] for d in sets.values()), [])) for k in first}}
+    pooled = {"all sizes": pool(list(sets.values()))}
     rows = []
     lines += ["", "Part 2 — maximum-likelihood error distributions of z = error / σ_total, and the per-step coverage "
               "of their own intervals (68%, 95%: central intervals of the family; 3σ: 3 reported standard deviations)", "",

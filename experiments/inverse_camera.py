@@ -261,7 +261,7 @@ def comparison_table(sets: dict, column: str, setting: str, calibration: str, ou
     """Per step, the 96² ladder fitted two ways (``sets``: label → the tags of its CSVs, concatenated),
     each scored at CALIBRATED_ERROR_MODEL[(2, 2)]: median error, coverage, "within 3σ or flagged",
     the fits beyond 3σ, and the median fit time."""
-    from discrepancy_calibration import load, scored
+    from discrepancy_calibration import load, pool, scored
 
     from vrr_jax.settings import CALIBRATED_ERROR_MODEL
 
@@ -276,10 +276,7 @@ def comparison_table(sets: dict, column: str, setting: str, calibration: str, ou
         paths = [p for p in paths if p.exists()]
         if not paths:
             raise FileNotFoundError(f"no fits for {name!r}: run inverse_camera.py with --tag {tags[0]}")
-        parts = [load(p) for p in paths]
-        data = {k: (np.concatenate([d[k] for d in parts]) if k != "steps" else sum((d[k] for d in parts), []))
-                for k in parts[0]}
-        loaded[name] = (data, [r for p in paths for r in csv.DictReader(p.open())])
+        loaded[name] = (pool([load(p) for p in paths]), [r for p in paths for r in csv.DictReader(p.open())])
     per_step = {name: {r["step"]: r for r in scored(data, lam, nu)} for name, (data, _) in loaded.items()}
     for step in STEPS:
         for name, (data, rows) in loaded.items():

@@ -11,6 +11,7 @@ os.environ.setdefault("VRR_JAX_COMPILE_CACHE", "off")
 
 
 _SUITE_CACHE_ENV = "VRR_JAX_SUITE_XLA_CACHE"
+_SUITE_CACHE_MIN_COMPILE_S = 0.2  # programs compiled faster than this are not worth a file
 
 
 def pytest_configure(config):
@@ -24,9 +25,9 @@ def pytest_configure(config):
         os.environ[_SUITE_CACHE_ENV] = tempfile.mkdtemp(prefix="vrr-jax-suite-xla-")
         config._vrr_suite_cache = os.environ[_SUITE_CACHE_ENV]
     os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[_SUITE_CACHE_ENV]  # for subprocesses
-    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.2"
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(_SUITE_CACHE_MIN_COMPILE_S)
     jax.config.update("jax_compilation_cache_dir", os.environ[_SUITE_CACHE_ENV])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", _SUITE_CACHE_MIN_COMPILE_S)
 
 
 def pytest_unconfigure(config):

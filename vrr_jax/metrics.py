@@ -60,13 +60,13 @@ import dataclasses
 import math
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike
 
 from .acuity import AcuitySettings, describe, predicted_acuity
+from . import zernike as zk
 from .acuity import normalised_psf as _psf
-from .clinical import Refraction, paraxial_refraction, refraction, rms
+from .clinical import Refraction, defocus_um_from_diopters, paraxial_refraction, refraction, rms
 from .eye import Eye
 from .psf import max_ray_angle_mrad, psf_stack
 from .units import ARCMIN_IN_MRAD
@@ -233,13 +233,14 @@ def airy_encircled_energy(r_arcmin: ArrayLike, pupil_diameter_mm: float, wavelen
     return 1.0 - j0(v) ** 2 - j1(v) ** 2
 
 
+_WAVEFRONT_CHUNK = 1 << 18  # pupil points per evaluation of wavefront_map_um's basis
+_wavefront_chunk = jax.jit(zk.wavefront_um)  # one compiled program per coefficient count
+
+
 def wavefront_map_um(eye: Eye, defocus_D: float = 0.0, samples: int = 256) -> np.ndarray:
     """The wavefront ``W`` (µm) of ``eye`` plus the defocus ``defocus_D`` (its c(2,0), as the PSFs add it)
     on a ``samples``² cell-centred grid over the pupil, NaN outside it. ANSI frame: columns run to +x,
     rows grow downward (row → −y, README), so the top row is +y."""
-    from . import zernike as zk
-    from .clinical import defocus_um_from_diopters
-
     r = eye.pupil_radius_mm
     c = np.array(eye.zernike_um, np.float64)
     c = np.pad(c, (0, max(0, 5 - c.size)))
@@ -251,22 +252,11 @@ def wavefront_map_um(eye: Eye, defocus_D: float = 0.0, samples: int = 256) -> np
     # so one compiled program serves every grid size (eager evaluation compiled each op per shape).
     pad = -x.size % _WAVEFRONT_CHUNK
     x, y = np.pad(x, (0, pad)), np.pad(y, (0, pad))
-    coefficients = jnp.asarray(c)
-    w = np.concatenate([np.asarray(_wavefront_chunk(coefficients, x[a:a + _WAVEFRONT_CHUNK], y[a:a + _WAVEFRONT_CHUNK], r),
+    w = np.concatenate([np.asarray(_wavefront_chunk(c, x[a:a + _WAVEFRONT_CHUNK], y[a:a + _WAVEFRONT_CHUNK], r),
                                    np.float64) for a in range(0, x.size, _WAVEFRONT_CHUNK)])
     w = w[:samples * samples].reshape(samples, samples)
     w[u[None, :] ** 2 + u[:, None] ** 2 > r * r] = np.nan
     return w
-
-
-_WAVEFRONT_CHUNK = 1 << 18  # pupil points per evaluation of wavefront_map_um's basis
-
-
-@jax.jit
-def _wavefront_chunk(zernike_um, x_mm, y_mm, pupil_radius_mm):
-    from . import zernike as zk
-
-    return zk.wavefront_um(zernike_um, x_mm, y_mm, pupil_radius_mm)
 
 
 def wavefront_peak_to_valley_um(eye: Eye, samples: int = 256) -> float:
