@@ -273,9 +273,10 @@ def comparison_table(sets: dict, column: str, setting: str, calibration: str, ou
     loaded = {}
     for name, tags in sets.items():
         paths = [COMMITTED_RESULTS / f"inverse_camera{tag}.csv" for tag in tags]
-        paths = [p for p in paths if p.exists()]
-        if not paths:
-            raise FileNotFoundError(f"no fits for {name!r}: run inverse_camera.py with --tag {tags[0]}")
+        missing = [tag for tag, path in zip(tags, paths) if not path.exists()]
+        if missing:  # a table without some of its fits would look complete
+            raise FileNotFoundError(f"no fits for {name!r} ({', '.join(missing)}): run inverse_camera.py with --tag "
+                                    f"{missing[0]}")
         loaded[name] = (pool([load(p) for p in paths]), [r for p in paths for r in csv.DictReader(p.open())])
     per_step = {name: {r["step"]: r for r in scored(data, lam, nu)} for name, (data, _) in loaded.items()}
     for step in STEPS:
