@@ -157,7 +157,7 @@ try:  # optimistix 0.1.0's Gauss–Newton internals, for _LevenbergMarquardt's p
 except ImportError:  # another layout: optimistix's own step (the same iterates, a slower compilation)
     _GaussNewtonState = None
 
-from .camera import apply_camera, fourier_shift, integrate_pixels, measured_transfer
+from .camera import apply_camera, fourier_shift, halve_resolution, integrate_pixels, measured_transfer
 from .messages import warn
 from .clinical import defocus_um_from_diopters
 from .compile_options import jit_fast_compile
@@ -437,6 +437,10 @@ class ImageFit:
     # Above its 1 − UNMODELLED_ORDERS_MISFIT_P quantile the fit is flagged misfit.
     unmodelled_orders_score: float = float("nan")
     unmodelled_orders_dof: int = 0
+    # The linear response of c_3 … to each alternative forward model (model discrepancy), in µm at
+    # discrepancy_scale 1 and before uncertainty_scale: what each would move the answer by, reported
+    # whether or not it enters ``covariance`` (the half-resolution one only at resolution_discrepancy_scale > 0)
+    discrepancy_shifts_um: dict = dataclasses.field(default_factory=dict, repr=False)
 
     @property
     def unmodelled_orders_p_value(self) -> float:
@@ -537,6 +541,7 @@ class ImageFit:
                 else np.asarray(self.discrepancy_covariance).tolist(),
                 "unmodelled_orders_correction_um": None if self.unmodelled_orders_correction_um is None
                 else np.asarray(self.unmodelled_orders_correction_um).tolist(),
+                "discrepancy_shifts_um": {k: np.asarray(v).tolist() for k, v in self.discrepancy_shifts_um.items()},
                 "unmodelled_orders_score": {"score": self.unmodelled_orders_score, "dof": self.unmodelled_orders_dof,
                                             "p_value": self.unmodelled_orders_p_value}}
 
@@ -638,7 +643,9 @@ class ImageFit:
                        unmodelled_orders_correction_um=None if s.get("unmodelled_orders_correction_um") is None
                        else np.asarray(s["unmodelled_orders_correction_um"], np.float64),
                        unmodelled_orders_score=float(orders_score.get("score", float("nan"))),
-                       unmodelled_orders_dof=int(orders_score.get("dof", 0)))
+                       unmodelled_orders_dof=int(orders_score.get("dof", 0)),
+                       discrepancy_shifts_um={k: np.asarray(v, np.float64)
+                                              for k, v in s.get("discrepancy_shifts_um", {}).items()})
 
         alternatives = tuple(build(a) for a in saved.get("alternatives", []))
         return build(saved, arrays["residual"] if arrays["residual"].size else None, alternatives)
@@ -755,6 +762,9 @@ MISFIT_CHI2 = 1.25  # residual variance above 1.25x the noise variance: the mode
 MISFIT_CORRELATION = 0.1  # white noise has lag-1 autocorrelation ~ 1/sqrt(N); model misfit is smooth
 # The unmodelled orders' score beyond the χ² quantile 1 − p: more of them than the population prior allows.
 UNMODELLED_ORDERS_MISFIT_P = 0.01
+# The model-discrepancy alternative of a sharp image finer than the photo: the same image without its
+# top octave (camera.halve_resolution), weighted by FitSettings.resolution_discrepancy_scale
+HALF_RESOLUTION = "sharp image at half resolution"
 
 
 def camera_parameter_names(settings: FitSettings) -> tuple[str, ...]:
@@ -871,7 +881,8 @@ class ImageFitter:
         measured = camera_psf is not None or camera_mtf is not None
         s = s.replace(camera_blur=("off" if measured else "fit") if s.camera_blur == "auto" else s.camera_blur)
         lam, nu = s.error_model()  # resolved: what the fit file records
-        s = s.replace(uncertainty_scale=lam, uncertainty_tail_dof=nu, unmodelled_orders=s.resolved_unmodelled_orders())
+        s = s.replace(uncertainty_scale=lam, uncertainty_tail_dof=nu, unmodelled_orders=s.resolved_unmodelled_orders(),
+                      resolution_discrepancy_scale=s.resolved_resolution_discrepancy_scale())
         self.camera_psf = None if camera_psf is None else np.asarray(camera_psf, np.float64)
         self.camera_mtf = None if camera_mtf is None else np.asarray(camera_mtf, np.float64)
         self.transfer = (measured_transfer(photo_frame, psf=self.camera_psf, mtf=self.camera_mtf)
@@ -1199,6 +1210,9 @@ class ImageFitter:
             self._alternative_wave_samples = samples if alt_psf is not None else None
         if alt_psf is not None:
             out[f"psf {alt_psf.method}"] = make_predict(s.render.replace(psf=alt_psf))[0]
+        if self.supersample >= 2:  # the sharp image's own resolution: the same model without its top octave
+            predict = make_predict(s.render)[0]
+            out[HALF_RESOLUTION] = lambda theta, scene: predict(theta, (halve_resolution(scene[0]), scene[1]))
         return out
 
     def _trust_weights(self, weights) -> np.ndarray:
@@ -1425,6 +1439,11 @@ class ImageFitter:
             correction = (a @ (post @ (c2 * proj)))[:self.n_fit]
             score, score_dof = unmodelled_orders_score(c2 * gram, c2 * proj)
             shifts[n_alt:] = (a @ np.linalg.cholesky(post)).T
+        per_model = {n: shifts[i, :self.n_fit].copy() for i, n in enumerate(self.alternative_names) if used[i]}
+        if HALF_RESOLUTION in self.alternative_names:
+            i = self.alternative_names.index(HALF_RESOLUTION)
+            shifts[i] *= s.resolution_discrepancy_scale
+            used[i] &= s.resolution_discrepancy_scale > 0
         shifts = shifts[np.asarray(used, bool)] * s.discrepancy_scale
         disc = shifts.T @ shifts
         names = [n for n, u in zip(self.alternative_names, used) if u]
@@ -1444,7 +1463,7 @@ class ImageFitter:
                                   unmodelled_orders_score=score, unmodelled_orders_dof=score_dof,
                                   uncertainty=self._uncertainty_words(names), tail_dof=s.uncertainty_tail_dof,
                                   zernike_um=z, eye=fit.eye.with_zernike(jnp.asarray(z, fit.eye.zernike_um.dtype)),
-                                  unmodelled_orders_correction_um=correction)
+                                  unmodelled_orders_correction_um=correction, discrepancy_shifts_um=per_model)
         return dataclasses.replace(fit, misfit=fit.misfit or fit.unmodelled_orders_flagged)
 
     def _returns_to(self, first: ImageFit, theta, at_solution, obs) -> bool:

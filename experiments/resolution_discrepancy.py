@@ -1,0 +1,130 @@
+"""Calibrate the sharp image's resolution term of the model discrepancy on the independent camera
+generator's fits given a sharp image 2× finer than the photo (``inverse_camera.py --sharp-supersample 2``
+at 96² and 128², fitted at λ = 1; never on camera-photos-v1).
+
+Each fit records ``halfres_c*``: the linear response of its answer to the same model given the sharp
+image without its top octave (``ImageFit.discrepancy_shifts_um["sharp image at half resolution"]``,
+:func:`vrr_jax.camera.halve_resolution`), whether or not it is in the fit's covariance. With the
+term's weight a (``FitSettings.resolution_discrepancy_scale``) each coefficient's variance at λ = 1
+becomes ``σ² + (a·Δ)²`` (σ the fit's own, noise + the other alternatives + the unmodelled orders).
+If the sharp image's resolution error falls as the p-th power of its pitch, Richardson's estimate of
+the error left at pitch k is the k/2 → k difference over 2^p − 1: a = 1/3 for p = 2, 1 for p = 1.
+
+For each a on a grid, the maximum-likelihood Student-t (λ, ν) of z = error / σ(a) pooled over both
+sizes, its log-likelihood *of the errors* (``Σ log t(z) − Σ log σ(a)``, so values of a compare), the
+per-step coverage of its 68% / 95% intervals and the share of fits with every coefficient within 3
+reported σ or flagged misfit; and a calibrated on one size, scored on the other.
+
+    .venv/bin/python experiments/resolution_discrepancy.py [96=CSV 128=CSV]
+
+Default: results/inverse_camera_k2_halfres.csv and results/inverse_camera_128_k2_halfres.csv.
+Output: experiments/results/resolution_discrepancy.{md,csv}.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from common import COMMITTED_RESULTS, RESULTS, machine, write_csv  # noqa: E402
+from discrepancy_calibration import pool  # noqa: E402
+
+from vrr_jax.error_model import calibrate_student_t, interval_factor, sigma_multiplier  # noqa: E402
+
+WEIGHTS = (0.0, 0.1, 0.2, 1 / 3, 0.5, 1.0)
+CORRECTIONS = (0.0, 0.1, 1 / 3, -0.1)
+DEFAULT_SETS = {"96²": "inverse_camera_k2_halfres.csv"}  # no 128² ladder: the 96² one decided it
+
+
+def load(path) -> dict:
+    """Per fit: errors, σ (λ = 1), the half-resolution response Δ, the step and the misfit flag."""
+    err, sig, half, steps, misfit = [], [], [], [], []
+    for r in csv.DictReader(Path(path).open()):
+        js = sorted(int(k[5:]) for k in r if k.startswith("err_c"))
+        if not js or f"halfres_c{js[0]}" not in r:
+            raise ValueError(f"{path}: fits without the half-resolution response (halfres_c*): made before it was recorded")
+        err.append([float(r[f"err_c{j}"]) for j in js])
+        sig.append([float(r[f"sigma_c{j}"]) for j in js])
+        half.append([float(r[f"halfres_c{j}"]) for j in js])
+        steps.append(r["step"])
+        misfit.append(r["misfit"] == "True")
+    return dict(err=np.array(err), sig=np.array(sig), half=np.array(half), steps=steps, misfit=np.array(misfit))
+
+
+def sigma_at(data: dict, weight: float) -> np.ndarray:
+    return np.sqrt(data["sig"] ** 2 + (weight * data["half"]) ** 2)
+
+
+def calibrated(data: dict, weight: float) -> tuple[float, float, float]:
+    """``(λ, ν, log-likelihood of the errors)``: the maximum-likelihood Student-t at this weight."""
+    from scipy import stats
+
+    sigma = sigma_at(data, weight)
+    z = (data["err"] / sigma).ravel()
+    scale, nu = calibrate_student_t(z)
+    loglik = float(np.sum(stats.t.logpdf(z, df=nu, scale=scale)) - np.sum(np.log(sigma)))
+    return sigma_multiplier(scale, nu), nu, loglik
+
+
+def scored(data: dict, weight: float, lam: float, nu: float) -> list[dict]:
+    z = np.abs(data["err"]) / (lam * sigma_at(data, weight))
+    h68, h95 = interval_factor(0.68, nu), interval_factor(0.95, nu)
+    out = []
+    for step in list(dict.fromkeys(data["steps"])) + ["all"]:
+        m = np.array([s == step or step == "all" for s in data["steps"]])
+        out.append(dict(step=step, fits=int(m.sum()), inside_68=float(np.mean(z[m] <= h68)),
+                        inside_95=float(np.mean(z[m] <= h95)),
+                        within_3_sigma_or_flagged=float(np.mean(np.all(z[m] <= 3, axis=1) | data["misfit"][m]))))
+    return out
+
+
+def main() -> None:
+    args = sys.argv[1:]
+    if args:
+        sets = {f"{size}²": load(path) for size, path in (a.split("=", 1) for a in args)}
+    else:
+        sets = {label: load(COMMITTED_RESULTS / name) for label, name in DEFAULT_SETS.items()}
+    pooled = pool(list(sets.values()))
+    lines = [f"Machine: {machine()}", "",
+             "Fits: " + ", ".join(f"{k} {len(v['err'])}" for k, v in sets.items()) + "; "
+             f"median |Δ| / σ (the half-resolution response over the fit's σ at λ = 1): "
+             f"{float(np.median(np.abs(pooled['half']) / pooled['sig'])):.2f}; correlation of error and Δ "
+             f"(pooled coefficients): {float(np.corrcoef(pooled['err'].ravel(), pooled['half'].ravel())[0, 1]):+.2f}", "",
+             "| a | calibrated on | λ | ν | log-likelihood of the errors | scored on | step | fits | inside 68% | "
+             "inside 95% | within 3σ or flagged |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    rows = []
+    for weight in WEIGHTS:
+        for train in ["all sizes", *sets]:
+            lam, nu, loglik = calibrated(pooled if train == "all sizes" else sets[train], weight)
+            targets = sets if train == "all sizes" else {k: v for k, v in sets.items() if k != train}
+            for test, data in targets.items():
+                for r in scored(data, weight, lam, nu):
+                    rows.append(dict(weight=weight, calibrated_on=train, lam=lam, dof=nu, loglik=loglik, scored_on=test, **r))
+                    lines.append(f"| {weight:.3g} | {train} | {lam:.2f} | {nu:.2f} | {loglik:.0f} | {test} | {r['step']} | "
+                                 f"{r['fits']} | {r['inside_68']:.0%} | {r['inside_95']:.0%} | "
+                                 f"{r['within_3_sigma_or_flagged']:.0%} |")
+    lines += ["", "As a correction (Richardson: the error left at pitch k ≈ −Δ / (2^p − 1), so e + bΔ with b = 1/3 "
+              "for p = 2): the least-squares b* = −Σ eΔ / Σ Δ², the correlation of e and Δ, and the median RMS error "
+              "(µm, j = 3…14) at b", "",
+              "| scored on | step | fits | corr(e, Δ) | b* | " + " | ".join(f"RMS at b = {b:.2g}" for b in CORRECTIONS) + " |",
+              "|---|---|---|---|---|" + "---|" * len(CORRECTIONS)]
+    for name, data in sets.items():
+        for step in list(dict.fromkeys(data["steps"])) + ["all"]:
+            m = np.array([s == step or step == "all" for s in data["steps"]])
+            e, d = data["err"][m], data["half"][m]
+            rms = [float(np.median(np.sqrt(np.mean((e + b * d) ** 2, axis=1)))) for b in CORRECTIONS]
+            lines.append(f"| {name} | {step} | {int(m.sum())} | {float(np.corrcoef(e.ravel(), d.ravel())[0, 1]):+.2f} | "
+                         f"{float(-np.sum(e * d) / np.sum(d * d)):+.3f} | " + " | ".join(f"{v:.4f}" for v in rms) + " |")
+    write_csv(RESULTS / "resolution_discrepancy.csv", rows)
+    (RESULTS / "resolution_discrepancy.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
