@@ -25,7 +25,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from common import RESULTS, machine, write_csv  # noqa: E402
 
-from vrr_jax.inverse import HALF_RESOLUTION, ImageFitter  # noqa: E402
+from vrr_jax.inverse import ImageFitter  # noqa: E402
 
 DATA = HERE.parents[1] / "shared" / "data" / "camera-photos-v1"
 N_MAX = 4
@@ -48,11 +48,9 @@ def score(fit, truth: np.ndarray) -> dict:
     alts = [a.zernike_um[3:] - truth[3:n] for a in fit.alternatives]
     disc = (np.zeros(n - 3) if fit.discrepancy_covariance is None
             else np.sqrt(np.clip(np.diag(fit.discrepancy_covariance)[:n - 3], 0, None)))
-    half = fit.discrepancy_shifts_um.get(HALF_RESOLUTION)  # recorded whether or not in the covariance
     per = {**{f"err_c{j}": float(e) for j, e in enumerate(err, start=3)},
            **{f"sigma_c{j}": float(v) for j, v in enumerate(fit.standard_error_um, start=3)},
-           **{f"disc_c{j}": float(v) for j, v in enumerate(disc, start=3)},
-           **({} if half is None else {f"halfres_c{j}": float(v) for j, v in enumerate(half, start=3)})}
+           **{f"disc_c{j}": float(v) for j, v in enumerate(disc, start=3)}}
     return dict(rms_error_um=float(np.sqrt(np.mean(err**2))), worst_error_um=float(np.abs(err).max()),
                 max_abs_z=float(np.abs(z).max()), inside_68=inside(fit, truth, 0.68), inside_95=inside(fit, truth, 0.95),
                 within_3_sigma=bool(np.all(np.abs(z) <= 3)),

@@ -151,7 +151,7 @@ def main() -> None:
     fitters = {}
     for i in range(args.eyes):
         _, scene, focus, fitter, eye, low, camera = ladder_eye(
-            fitters, 10 + i, n, args.sharp_supersample, uncertainty_scale=1.0, resolution_discrepancy_scale=0.0,
+            fitters, 10 + i, n, args.sharp_supersample, uncertainty_scale=1.0,
             **({} if args.unmodelled_orders is None else {"unmodelled_orders": args.unmodelled_orders}),
             **({} if args.camera_crosstalk is None else {"camera_crosstalk": args.camera_crosstalk}))
         images = {}

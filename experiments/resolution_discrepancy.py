@@ -1,24 +1,29 @@
-"""Calibrate the sharp image's resolution term of the model discrepancy on the independent camera
-generator's fits given a sharp image 2× finer than the photo (``inverse_camera.py --sharp-supersample 2``
-at 96² and 128², fitted at λ = 1; never on camera-photos-v1).
+"""A trial model-discrepancy term for a sharp image finer than the photo, measured and not taken:
+the sharp image's own resolution, on the independent camera generator's fits given a sharp image 2×
+finer than the photo (96², fitted at λ = 1; never on camera-photos-v1).
 
-Each fit records ``halfres_c*``: the linear response of its answer to the same model given the sharp
-image without its top octave (``ImageFit.discrepancy_shifts_um["sharp image at half resolution"]``,
-:func:`vrr_jax.camera.halve_resolution`), whether or not it is in the fit's covariance. With the
-term's weight a (``FitSettings.resolution_discrepancy_scale``) each coefficient's variance at λ = 1
-becomes ``σ² + (a·Δ)²`` (σ the fit's own, noise + the other alternatives + the unmodelled orders).
-If the sharp image's resolution error falls as the p-th power of its pitch, Richardson's estimate of
-the error left at pitch k is the k/2 → k difference over 2^p − 1: a = 1/3 for p = 2, 1 for p = 1.
+The fits (``experiments/results/inverse_camera_k2_halfres.csv``) were made at commit 0a25bd6, whose
+fitter had one more alternative forward model: the same model given the sharp image without its top
+octave (each 2 × 2 block averaged and repeated). Each fit recorded ``halfres_c*``, the linear response
+Δ of its answer to that model, outside its covariance; the answers equal ``inverse_camera_k2_orders2.csv``'s:
 
-For each a on a grid, the maximum-likelihood Student-t (λ, ν) of z = error / σ(a) pooled over both
-sizes, its log-likelihood *of the errors* (``Σ log t(z) − Σ log σ(a)``, so values of a compare), the
+    git checkout 0a25bd6 && VRR_REFRESH_RESULTS=1 .venv/bin/python experiments/inverse_camera.py --eyes 30 \
+        --size 96 --sharp-supersample 2 --tag _k2_halfres
+
+With a weight a each coefficient's variance at λ = 1 becomes ``σ² + (a·Δ)²`` (σ the fit's own: noise,
+the other alternatives, the unmodelled orders). If the sharp image's resolution error falls as the
+p-th power of its pitch, Richardson's estimate of the error left at pitch k is the k/2 → k difference
+over 2^p − 1: a = 1/3 for p = 2, 1 for p = 1; and, read as a bias, the error ≈ −Δ / (2^p − 1).
+
+For each a on a grid, the maximum-likelihood Student-t (λ, ν) of z = error / σ(a) pooled over the
+fits, its log-likelihood *of the errors* (``Σ log t(z) − Σ log σ(a)``, so values of a compare), the
 per-step coverage of its 68% / 95% intervals and the share of fits with every coefficient within 3
-reported σ or flagged misfit; and a calibrated on one size, scored on the other.
+reported σ or flagged misfit; then Δ as a correction: the correlation of error and Δ, the
+least-squares b, and the median RMS error of e + bΔ.
 
-    .venv/bin/python experiments/resolution_discrepancy.py [96=CSV 128=CSV]
+    .venv/bin/python experiments/resolution_discrepancy.py [SIZE=CSV ...]
 
-Default: results/inverse_camera_k2_halfres.csv and results/inverse_camera_128_k2_halfres.csv.
-Output: experiments/results/resolution_discrepancy.{md,csv}.
+Default: results/inverse_camera_k2_halfres.csv. Output: experiments/results/resolution_discrepancy.{md,csv}.
 """
 
 from __future__ import annotations
@@ -100,9 +105,9 @@ def main() -> None:
              "inside 95% | within 3σ or flagged |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     rows = []
     for weight in WEIGHTS:
-        for train in ["all sizes", *sets]:
-            lam, nu, loglik = calibrated(pooled if train == "all sizes" else sets[train], weight)
-            targets = sets if train == "all sizes" else {k: v for k, v in sets.items() if k != train}
+        for train in ["all fits", *sets]:
+            lam, nu, loglik = calibrated(pooled if train == "all fits" else sets[train], weight)
+            targets = sets if train == "all fits" else {k: v for k, v in sets.items() if k != train}
             for test, data in targets.items():
                 for r in scored(data, weight, lam, nu):
                     rows.append(dict(weight=weight, calibrated_on=train, lam=lam, dof=nu, loglik=loglik, scored_on=test, **r))

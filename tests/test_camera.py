@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from vrr_jax.camera import (apply_camera, gaussian_transfer, halve_resolution, integrate_pixels, measured_transfer,
-                            padded_shape)
+from vrr_jax.camera import apply_camera, gaussian_transfer, integrate_pixels, measured_transfer, padded_shape
 from vrr_jax.inverse import mirror_coefficients, point_reflection_coefficients
 from vrr_jax.zernike import wavefront_um
 
@@ -105,28 +104,6 @@ def test_pixel_integration_is_the_block_mean():
     assert integrate_pixels(img, 1) is img
     with pytest.raises(ValueError, match="whole 2x2"):
         integrate_pixels(img, 2)
-
-
-def test_half_resolution_removes_the_top_octave_and_keeps_the_grid():
-    """camera.halve_resolution (the model discrepancy's sharp image without its top octave): the
-    Nyquist checkerboard goes to its mean, an image already constant on 2 × 2 blocks is kept, it is a
-    projection, and an odd last row / column is a block of its own (brute force)."""
-    rows, cols = np.indices((6, 8))
-    checker = np.where((rows + cols) % 2 == 0, 0.9, 0.1)[..., None]
-    np.testing.assert_allclose(np.asarray(halve_resolution(jnp.asarray(checker))), 0.5, atol=1e-6)
-    rng = np.random.default_rng(5)
-    blocky = np.repeat(np.repeat(rng.random((3, 4, 2)), 2, axis=0), 2, axis=1)
-    np.testing.assert_allclose(np.asarray(halve_resolution(jnp.asarray(blocky))), blocky, atol=1e-6)
-    img = rng.random((5, 7, 3))
-    once = np.asarray(halve_resolution(jnp.asarray(img)))
-    assert once.shape == img.shape
-    np.testing.assert_allclose(np.asarray(halve_resolution(jnp.asarray(once))), once, atol=1e-6)
-    brute = np.empty_like(img)
-    for r in range(5):
-        for c in range(7):
-            r0, c0 = r - r % 2, c - c % 2
-            brute[r, c] = img[r0:r0 + 2, c0:c0 + 2].mean(axis=(0, 1))  # the edge block: the row / column itself
-    np.testing.assert_allclose(once, brute, atol=1e-6)
 
 
 def test_gaussian_camera_blur_matches_scipy():

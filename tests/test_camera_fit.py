@@ -106,55 +106,6 @@ def test_a_sharp_image_twice_as_fine_cuts_the_model_error_on_an_independent_phot
                     observed_shape=(n, n), sharp_supersample=3)
 
 
-def test_the_half_resolution_term_is_the_answers_response_to_the_sharp_image_without_its_top_octave(tmp_path):
-    """With a sharp image finer than the photo, the model discrepancy's "sharp image at half
-    resolution": the linear response of the answer to the same model given the sharp image without
-    its top octave. Brute force: a second fitter given camera.halve_resolution of the sharp image
-    (public predict at the fit's θ), the whitened Jacobian of the first fitter's predict (jacfwd), the
-    least-squares shift. Recorded in discrepancy_shifts_um (and the fit file) whether or not it is in
-    the covariance; in the covariance as (resolution_discrepancy_scale · Δ)² when that is > 0."""
-    import jax.numpy as jnp
-
-    from vrr_jax.camera import halve_resolution
-    from vrr_jax.inverse import HALF_RESOLUTION, ImageFit
-
-    n, margin, k = 32, 12, 2
-    scene, focus = ic.make_scene("frame", n, margin, seed=3)
-    truth = np.zeros(15)
-    truth[4], truth[5], truth[7], truth[12] = 0.12, -0.09, 0.05, 0.07
-    fine = ic.render_eye_image(scene, truth, focus_m=focus, pupil_diameter_mm=PUPIL, pixel_arcmin=PIXEL_ARCMIN,
-                               n_rays=400)
-    photo = ic.take_photo(fine, scene, n, pupil_diameter_mm=PUPIL, seed=0)
-    sharp, depth = ic.sharp_and_depth(scene, k)
-    common = dict(fov_deg=scene.wide_px * PIXEL_ARCMIN / 60, focus_m=focus, pupil_diameter_mm=PUPIL, n_max=4,
-                  key=jax.random.key(0), observed_shape=(n, n), sharp_supersample=k, camera_blur="off",
-                  symmetry_starts=False, unmodelled_orders=0, uncertainty_scale=1.0, uncertainty_tail_dof=None)
-    fitter = ImageFitter(sharp, depth, resolution_discrepancy_scale=0.5, **common)
-    assert HALF_RESOLUTION in fitter.alternative_names
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        fit = fitter.fit(photo.observed)
-    coarse = ImageFitter(np.asarray(halve_resolution(jnp.asarray(sharp))), depth, model_discrepancy="off", **common)
-    theta = jnp.asarray(fit.theta, jnp.float32)
-    diff = np.asarray(coarse.predict(theta), np.float64) - np.asarray(fitter.predict(theta), np.float64)
-    jac = np.asarray(jax.jacfwd(fitter.predict)(theta), np.float64)
-    root = np.sqrt(np.asarray(fitter.weights, np.float64))[..., None]
-    expected = np.linalg.lstsq((jac * root[..., None]).reshape(diff.size, -1), (diff * root).ravel(),
-                               rcond=None)[0][:fit.zernike_um.size - 3]
-    shift = fit.discrepancy_shifts_um[HALF_RESOLUTION]
-    assert np.abs(expected).max() > np.median(fit.standard_error_um)  # the top octave moves the answer
-    np.testing.assert_allclose(shift, expected, atol=0.02 * np.abs(expected).max())
-    assert set(fit.discrepancy_shifts_um) == set(fitter.alternative_names)
-    assert HALF_RESOLUTION in fit.uncertainty
-    # In the covariance as (0.5 Δ)²: the discrepancy part minus the other alternatives' is that term.
-    others = sum(np.outer(v, v) for name, v in fit.discrepancy_shifts_um.items() if name != HALF_RESOLUTION)
-    m = shift.size
-    np.testing.assert_allclose(fit.discrepancy_covariance[:m, :m] - others, 0.25 * np.outer(shift, shift),
-                               atol=1e-6 * np.abs(fit.discrepancy_covariance[:m, :m]).max())
-    back = ImageFit.load(fit.save(tmp_path / "fit.json"))
-    np.testing.assert_allclose(back.discrepancy_shifts_um[HALF_RESOLUTION], shift)
-
-
 def test_the_unmodelled_orders_step_is_the_joint_linear_fit_of_them_under_the_population_prior(tmp_path):
     """unmodelled_orders: at the answer θ̂ of an n_max = 4 fit, the answer's move is the linearised
     joint least-squares fit of θ and the 5th–6th-order coefficients h = L u under their population
@@ -203,8 +154,22 @@ def test_the_unmodelled_orders_step_is_the_joint_linear_fit_of_them_under_the_po
     np.testing.assert_allclose(fit.unmodelled_orders_correction_um, expected, atol=0.01 * np.abs(expected).max())
     added = (np.linalg.inv(x.T @ x) - np.pad(np.linalg.inv(j.T @ j), ((0, 13), (0, 13))))[:12, :12]
     assert np.all(np.diag(added) > 0)
-    # The fit's discrepancy covariance holds this term and the alternative models' (positive) spread.
-    assert np.linalg.eigvalsh(fit.discrepancy_covariance[:12, :12] - added).min() > -0.03 * np.diag(added).max()
+    # The fit's discrepancy covariance holds this term and the alternative models' spread, each model's
+    # shift reported by name: the pixel-convention one is, brute force, the whitened least-squares
+    # response to the difference of a second fitter's public predict (the other convention) at θ̂.
+    shifts = fit.discrepancy_shifts_um
+    assert set(shifts) == set(fitter.alternative_names) and "sharp pixels point" in shifts
+    spread = sum(np.outer(v, v) for v in shifts.values())
+    np.testing.assert_allclose(fit.discrepancy_covariance[:12, :12], added + spread,
+                               atol=1e-4 * np.diag(added).max())  # measured: 4.5e-6
+    point = ImageFitter(photo.sharp_wide, photo.depth_wide_m, n_max=4, sharp_pixels="point", model_discrepancy="off",
+                        **common)
+    theta4 = jnp.asarray(fit.theta, jnp.float32)
+    diff = (np.asarray(point.predict(theta4), np.float64) - np.asarray(fitter.predict(theta4), np.float64)) * root
+    expected_shift = np.linalg.lstsq(j, diff.ravel(), rcond=None)[0][:12]
+    assert np.abs(expected_shift).max() > 0.3 * np.sqrt(np.diag(added)).max()  # a shift worth checking
+    np.testing.assert_allclose(shifts["sharp pixels point"], expected_shift,
+                               atol=1e-4 * np.abs(expected_shift).max())  # measured: 4.8e-6
     # The score test of the orders' prior, brute force: b = DᵀP⊥r, G = DᵀP⊥D, s = bᵀ(G + G²)⁻¹b.
     perp = lambda v: v - j @ np.linalg.lstsq(j, v, rcond=None)[0]  # noqa: E731
     gram, proj = d.T @ perp(d), d.T @ perp(r)
@@ -216,6 +181,8 @@ def test_the_unmodelled_orders_step_is_the_joint_linear_fit_of_them_under_the_po
     np.testing.assert_allclose(back.unmodelled_orders_correction_um, fit.unmodelled_orders_correction_um)
     np.testing.assert_allclose(back.zernike_um, fit.zernike_um)
     assert (back.unmodelled_orders_score, back.unmodelled_orders_dof) == (fit.unmodelled_orders_score, 13)
+    assert set(back.discrepancy_shifts_um) == set(shifts)
+    np.testing.assert_allclose(back.discrepancy_shifts_um["sharp pixels point"], shifts["sharp pixels point"])
 
 
 def test_the_unmodelled_orders_score_is_chi_square_for_an_eye_of_the_prior_and_flags_larger_ones():

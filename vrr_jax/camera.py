@@ -128,16 +128,6 @@ def integrate_pixels(image, k: int):
     return image.reshape((h, k, w, k) + image.shape[2:]).mean(axis=(1, 3))
 
 
-def halve_resolution(image):
-    """``image`` [H, W, …] as a sharp image of half its resolution holds it, on the same grid: each
-    2 × 2 block averaged and repeated (an odd last row or column is its own block's edge copy), so
-    the frame loses its top octave and keeps its size (JAX arrays)."""
-    h, w = image.shape[:2]
-    pad = [(0, h % 2), (0, w % 2)] + [(0, 0)] * (image.ndim - 2)
-    blocks = integrate_pixels(jnp.pad(image, pad, mode="edge"), 2)
-    return jnp.repeat(jnp.repeat(blocks, 2, axis=0), 2, axis=1)[:h, :w]
-
-
 def measured_transfer(frame_shape, *, psf=None, mtf=None, pad_px: int = SHIFT_PAD_PX) -> np.ndarray:
     """A measured camera blur as the transfer function on :func:`apply_camera`'s rfft2 grid of a frame
     of ``frame_shape`` (the rendered frame, before the crop).

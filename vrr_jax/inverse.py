@@ -113,7 +113,8 @@ photo can still differ from every member of the model family; with ``model_discr
 (default) the covariance adds ``Σ_k Δθ_k Δθ_kᵀ``, Δθ_k the linear response of the answer to the
 difference between this model's prediction and a plausible alternative forward model's at the
 solution — the other pixel convention and the other PSF method (geometric rays against wave
-optics) — each difference taken as ``discrepancy_scale`` σ (:meth:`ImageFitter._with_discrepancy`).
+optics) — each difference taken as ``discrepancy_scale`` σ (:meth:`ImageFitter._with_discrepancy`;
+each Δθ_k's coefficients, by name, in ``ImageFit.discrepancy_shifts_um``).
 The orders the fit leaves out (``unmodelled_orders`` = K: radial orders n_max + 1 … n_max + K) enter
 as a linearised joint fit at the answer: h = L u with L the Cholesky factor of their second moment in
 the built-in population (:func:`vrr_jax.population.unmodelled_orders_covariance`) and the prior
@@ -157,7 +158,7 @@ try:  # optimistix 0.1.0's Gauss–Newton internals, for _LevenbergMarquardt's p
 except ImportError:  # another layout: optimistix's own step (the same iterates, a slower compilation)
     _GaussNewtonState = None
 
-from .camera import apply_camera, fourier_shift, halve_resolution, integrate_pixels, measured_transfer
+from .camera import apply_camera, fourier_shift, integrate_pixels, measured_transfer
 from .messages import warn
 from .clinical import defocus_um_from_diopters
 from .compile_options import jit_fast_compile
@@ -437,9 +438,9 @@ class ImageFit:
     # Above its 1 − UNMODELLED_ORDERS_MISFIT_P quantile the fit is flagged misfit.
     unmodelled_orders_score: float = float("nan")
     unmodelled_orders_dof: int = 0
-    # The linear response of c_3 … to each alternative forward model (model discrepancy), in µm at
-    # discrepancy_scale 1 and before uncertainty_scale: what each would move the answer by, reported
-    # whether or not it enters ``covariance`` (the half-resolution one only at resolution_discrepancy_scale > 0)
+    # The linear response of c_3 … to each alternative forward model whose spread is in ``covariance``
+    # (model discrepancy; by name), in µm at discrepancy_scale 1 and before uncertainty_scale: what each
+    # would move the answer by. The unmodelled orders' part is not among them (it is a prior, not a model).
     discrepancy_shifts_um: dict = dataclasses.field(default_factory=dict, repr=False)
 
     @property
@@ -762,9 +763,6 @@ MISFIT_CHI2 = 1.25  # residual variance above 1.25x the noise variance: the mode
 MISFIT_CORRELATION = 0.1  # white noise has lag-1 autocorrelation ~ 1/sqrt(N); model misfit is smooth
 # The unmodelled orders' score beyond the χ² quantile 1 − p: more of them than the population prior allows.
 UNMODELLED_ORDERS_MISFIT_P = 0.01
-# The model-discrepancy alternative of a sharp image finer than the photo: the same image without its
-# top octave (camera.halve_resolution), weighted by FitSettings.resolution_discrepancy_scale
-HALF_RESOLUTION = "sharp image at half resolution"
 
 
 def camera_parameter_names(settings: FitSettings) -> tuple[str, ...]:
@@ -881,8 +879,7 @@ class ImageFitter:
         measured = camera_psf is not None or camera_mtf is not None
         s = s.replace(camera_blur=("off" if measured else "fit") if s.camera_blur == "auto" else s.camera_blur)
         lam, nu = s.error_model()  # resolved: what the fit file records
-        s = s.replace(uncertainty_scale=lam, uncertainty_tail_dof=nu, unmodelled_orders=s.resolved_unmodelled_orders(),
-                      resolution_discrepancy_scale=s.resolved_resolution_discrepancy_scale())
+        s = s.replace(uncertainty_scale=lam, uncertainty_tail_dof=nu, unmodelled_orders=s.resolved_unmodelled_orders())
         self.camera_psf = None if camera_psf is None else np.asarray(camera_psf, np.float64)
         self.camera_mtf = None if camera_mtf is None else np.asarray(camera_mtf, np.float64)
         self.transfer = (measured_transfer(photo_frame, psf=self.camera_psf, mtf=self.camera_mtf)
@@ -1210,9 +1207,6 @@ class ImageFitter:
             self._alternative_wave_samples = samples if alt_psf is not None else None
         if alt_psf is not None:
             out[f"psf {alt_psf.method}"] = make_predict(s.render.replace(psf=alt_psf))[0]
-        if self.supersample >= 2:  # the sharp image's own resolution: the same model without its top octave
-            predict = make_predict(s.render)[0]
-            out[HALF_RESOLUTION] = lambda theta, scene: predict(theta, (halve_resolution(scene[0]), scene[1]))
         return out
 
     def _trust_weights(self, weights) -> np.ndarray:
@@ -1440,10 +1434,6 @@ class ImageFitter:
             score, score_dof = unmodelled_orders_score(c2 * gram, c2 * proj)
             shifts[n_alt:] = (a @ np.linalg.cholesky(post)).T
         per_model = {n: shifts[i, :self.n_fit].copy() for i, n in enumerate(self.alternative_names) if used[i]}
-        if HALF_RESOLUTION in self.alternative_names:
-            i = self.alternative_names.index(HALF_RESOLUTION)
-            shifts[i] *= s.resolution_discrepancy_scale
-            used[i] &= s.resolution_discrepancy_scale > 0
         shifts = shifts[np.asarray(used, bool)] * s.discrepancy_scale
         disc = shifts.T @ shifts
         names = [n for n, u in zip(self.alternative_names, used) if u]

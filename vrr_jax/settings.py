@@ -95,18 +95,16 @@ LIMITS = {"n_rays": 100_000_000, "psf_size": 2047, "pupil_samples": 4096, "overs
           "sharp_supersample": 8, "unmodelled_orders": 4}
 MAX_CHAIN_STEPS = 1_000_000  # a posterior's step budget (sampling.n_steps, vrr sample --steps)
 MAX_WALKERS = 4096  # emcee walkers (sampling.n_walkers, vrr sample --walkers)
-# λ (σ multiplier), ν (Student-t degrees of freedom) and a (the half-resolution term's weight) that
-# uncertainty_scale / uncertainty_tail_dof / resolution_discrepancy_scale = AUTO take, per
-# (sharp_supersample, unmodelled_orders): each the maximum-likelihood Student-t of the errors of the
-# independent camera generator's fits at 96² and 128² given a sharp image of that pitch and that
-# model-discrepancy term (experiments/discrepancy_calibration.py [--sharp-supersample 2]
-# [--unmodelled-orders K]; a: experiments/resolution_discrepancy.py, 0 where it was not calibrated;
-# tests/test_error_model.py holds the table to the committed fits). k ≥ 3
+# λ (σ multiplier) and ν (Student-t degrees of freedom) that uncertainty_scale / uncertainty_tail_dof
+# = AUTO take, per (sharp_supersample, unmodelled_orders): each the maximum-likelihood Student-t of the
+# errors of the independent camera generator's fits at 96² and 128² given a sharp image of that pitch
+# and that model-discrepancy term (experiments/discrepancy_calibration.py [--sharp-supersample 2]
+# [--unmodelled-orders K]; tests/test_error_model.py holds the table to the committed fits). k ≥ 3
 # takes k = 2's: the model error only shrinks with k (k = 4 at 96², the ladder's camera and orders steps:
 # 71–73% / 95–98% coverage and 97% within 3σ or flagged; step 1 over-covers, 81% inside 68%:
 # experiments/results/inverse_camera_supersample.md).
 # A pair not in the table has no AUTO.
-CALIBRATED_ERROR_MODEL = {(1, 0): (2.9, 4.5, 0.0), (2, 0): (2.19, 3.49, 0.0), (2, 2): (1.52, 7.04, 0.0)}
+CALIBRATED_ERROR_MODEL = {(1, 0): (2.9, 4.5), (2, 0): (2.19, 3.49), (2, 2): (1.52, 7.04)}
 # unmodelled_orders = AUTO, per sharp_supersample: the orders above n_max whose population size enters
 # the error bars. 0 at k = 1, where the pixel model's own error dominates (not measured with them).
 DEFAULT_UNMODELLED_ORDERS = {1: 0, 2: 2}
@@ -466,10 +464,7 @@ class FitSettings(_Base):
     sharp image's resolution"; ≈ 3× k = 2's fit time);
     ``model_discrepancy`` ``"spread"`` (the intervals include the spread of the answer across the
     plausible forward models: :mod:`vrr_jax.inverse`, "Model discrepancy") or ``"off"``, each
-    alternative's difference taken as ``discrepancy_scale`` σ — with ``sharp_supersample`` ≥ 2 among
-    them the sharp image without its top octave (:func:`vrr_jax.camera.halve_resolution`), whose
-    difference is further weighted by ``resolution_discrepancy_scale`` (0: its response is reported in
-    ``ImageFit.discrepancy_shifts_um`` but kept out of the covariance) — and ``unmodelled_orders``: the
+    alternative's difference taken as ``discrepancy_scale`` σ — among them ``unmodelled_orders``: the
     radial orders n_max + 1 … n_max + that many, which the fit leaves out, at their size in the
     built-in population (:func:`vrr_jax.population.unmodelled_orders_covariance`, the table ends at
     order 6; 0: none; ``AUTO``: :data:`DEFAULT_UNMODELLED_ORDERS`, 2 with a finer sharp image, else 0),
@@ -505,7 +500,6 @@ class FitSettings(_Base):
     sharp_supersample: int = 1
     model_discrepancy: Literal["spread", "off"] = "spread"
     discrepancy_scale: float = 1.0
-    resolution_discrepancy_scale: float | Auto = AUTO  # a; AUTO: CALIBRATED_ERROR_MODEL (0 where none)
     unmodelled_orders: int | Auto = AUTO  # AUTO: DEFAULT_UNMODELLED_ORDERS of the sharp_supersample
     uncertainty_scale: float | Auto = AUTO  # σ multiplier λ = s·√(ν/(ν−2)); AUTO: CALIBRATED_ERROR_MODEL
     uncertainty_floor_um: float = 0.0
@@ -543,8 +537,6 @@ class FitSettings(_Base):
         self._int("sharp_supersample", 1, optional=False)
         self._choice("model_discrepancy", ("spread", "off"))
         self._number("discrepancy_scale")
-        if not self._auto("resolution_discrepancy_scale", True):
-            self._number("resolution_discrepancy_scale", allow_zero=True)
         if not self._auto("unmodelled_orders", True):
             self._int("unmodelled_orders", 0, optional=False)
         if not self._auto("uncertainty_scale", True):
@@ -577,19 +569,9 @@ class FitSettings(_Base):
             raise SettingsError(f"uncertainty_scale: 'auto' has no calibration for sharp_supersample={k} with "
                                 f"unmodelled_orders={orders} (calibrated: {known}); give uncertainty_scale and "
                                 "uncertainty_tail_dof", "uncertainty_scale")
-        lam, nu, _ = CALIBRATED_ERROR_MODEL[k, orders]
+        lam, nu = CALIBRATED_ERROR_MODEL[k, orders]
         return (lam if self.uncertainty_scale is AUTO else self.uncertainty_scale,
                 nu if self.uncertainty_tail_dof is AUTO else self.uncertainty_tail_dof)
-
-    def resolved_resolution_discrepancy_scale(self) -> float:
-        """``resolution_discrepancy_scale`` with ``AUTO`` resolved: the weight calibrated with the error
-        model of this ``sharp_supersample`` and ``unmodelled_orders`` (:data:`CALIBRATED_ERROR_MODEL`;
-        0 where none was, and at k = 1, which has no finer octave to remove)."""
-        if self.resolution_discrepancy_scale is not AUTO:
-            return self.resolution_discrepancy_scale
-        k = min(self.sharp_supersample, max(k for k, _ in CALIBRATED_ERROR_MODEL))
-        orders = self.resolved_unmodelled_orders() if self.model_discrepancy == "spread" else 0
-        return CALIBRATED_ERROR_MODEL.get((k, orders), (None, None, 0.0))[2] if k >= 2 else 0.0
 
     @classmethod
     def flat_names(cls) -> tuple[str, ...]:
