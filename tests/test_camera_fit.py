@@ -154,22 +154,14 @@ def test_the_unmodelled_orders_step_is_the_joint_linear_fit_of_them_under_the_po
     np.testing.assert_allclose(fit.unmodelled_orders_correction_um, expected, atol=0.01 * np.abs(expected).max())
     added = (np.linalg.inv(x.T @ x) - np.pad(np.linalg.inv(j.T @ j), ((0, 13), (0, 13))))[:12, :12]
     assert np.all(np.diag(added) > 0)
-    # The fit's discrepancy covariance holds this term and the alternative models' spread, each model's
-    # shift reported by name: the pixel-convention one is, brute force, the whitened least-squares
-    # response to the difference of a second fitter's public predict (the other convention) at θ̂.
+    # The fit's discrepancy covariance is this term plus the alternative models' spread, each model's
+    # shift of the answer reported by name (each shift itself: test_inverse's refit check of the term).
     shifts = fit.discrepancy_shifts_um
     assert set(shifts) == set(fitter.alternative_names) and "sharp pixels point" in shifts
     spread = sum(np.outer(v, v) for v in shifts.values())
+    assert np.abs(spread).max() > 0.1 * np.diag(added).max()  # a spread worth checking
     np.testing.assert_allclose(fit.discrepancy_covariance[:12, :12], added + spread,
                                atol=1e-4 * np.diag(added).max())  # measured: 4.5e-6
-    point = ImageFitter(photo.sharp_wide, photo.depth_wide_m, n_max=4, sharp_pixels="point", model_discrepancy="off",
-                        **common)
-    theta4 = jnp.asarray(fit.theta, jnp.float32)
-    diff = (np.asarray(point.predict(theta4), np.float64) - np.asarray(fitter.predict(theta4), np.float64)) * root
-    expected_shift = np.linalg.lstsq(j, diff.ravel(), rcond=None)[0][:12]
-    assert np.abs(expected_shift).max() > 0.3 * np.sqrt(np.diag(added)).max()  # a shift worth checking
-    np.testing.assert_allclose(shifts["sharp pixels point"], expected_shift,
-                               atol=1e-4 * np.abs(expected_shift).max())  # measured: 4.8e-6
     # The score test of the orders' prior, brute force: b = DᵀP⊥r, G = DᵀP⊥D, s = bᵀ(G + G²)⁻¹b.
     perp = lambda v: v - j @ np.linalg.lstsq(j, v, rcond=None)[0]  # noqa: E731
     gram, proj = d.T @ perp(d), d.T @ perp(r)
