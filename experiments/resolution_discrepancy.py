@@ -38,9 +38,9 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from common import COMMITTED_RESULTS, RESULTS, machine, write_csv  # noqa: E402
-from discrepancy_calibration import pool  # noqa: E402
+from discrepancy_calibration import pool, scored  # noqa: E402
 
-from vrr_jax.error_model import calibrate_student_t, interval_factor, sigma_multiplier  # noqa: E402
+from vrr_jax.error_model import calibrate_student_t, sigma_multiplier  # noqa: E402
 
 WEIGHTS = (0.0, 0.1, 0.2, 1 / 3, 0.5, 1.0)
 CORRECTIONS = (0.0, 0.1, 1 / 3, -0.1)
@@ -77,18 +77,6 @@ def calibrated(data: dict, weight: float) -> tuple[float, float, float]:
     return sigma_multiplier(scale, nu), nu, loglik
 
 
-def scored(data: dict, weight: float, lam: float, nu: float) -> list[dict]:
-    z = np.abs(data["err"]) / (lam * sigma_at(data, weight))
-    h68, h95 = interval_factor(0.68, nu), interval_factor(0.95, nu)
-    out = []
-    for step in list(dict.fromkeys(data["steps"])) + ["all"]:
-        m = np.array([s == step or step == "all" for s in data["steps"]])
-        out.append(dict(step=step, fits=int(m.sum()), inside_68=float(np.mean(z[m] <= h68)),
-                        inside_95=float(np.mean(z[m] <= h95)),
-                        within_3_sigma_or_flagged=float(np.mean(np.all(z[m] <= 3, axis=1) | data["misfit"][m]))))
-    return out
-
-
 def main() -> None:
     args = sys.argv[1:]
     if args:
@@ -109,7 +97,7 @@ def main() -> None:
             lam, nu, loglik = calibrated(pooled if train == "all fits" else sets[train], weight)
             targets = sets if train == "all fits" else {k: v for k, v in sets.items() if k != train}
             for test, data in targets.items():
-                for r in scored(data, weight, lam, nu):
+                for r in scored({**data, "sig": sigma_at(data, weight)}, lam, nu):
                     rows.append(dict(weight=weight, calibrated_on=train, lam=lam, dof=nu, loglik=loglik, scored_on=test, **r))
                     lines.append(f"| {weight:.3g} | {train} | {lam:.2f} | {nu:.2f} | {loglik:.0f} | {test} | {r['step']} | "
                                  f"{r['fits']} | {r['inside_68']:.0%} | {r['inside_95']:.0%} | "
