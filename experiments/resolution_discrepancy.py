@@ -29,7 +29,6 @@ Default: results/inverse_camera_k2_halfres.csv. Output: experiments/results/reso
 from __future__ import annotations
 
 import csv
-import math
 import sys
 from pathlib import Path
 
@@ -38,6 +37,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from common import COMMITTED_RESULTS, RESULTS, machine, write_csv  # noqa: E402
+from discrepancy_calibration import load as calibration_load  # noqa: E402
 from discrepancy_calibration import pool, scored  # noqa: E402
 
 from vrr_jax.error_model import calibrate_student_t, sigma_multiplier  # noqa: E402
@@ -48,18 +48,14 @@ DEFAULT_SETS = {"96²": "inverse_camera_k2_halfres.csv"}  # no 128² ladder: the
 
 
 def load(path) -> dict:
-    """Per fit: errors, σ (λ = 1), the half-resolution response Δ, the step and the misfit flag."""
-    err, sig, half, steps, misfit = [], [], [], [], []
-    for r in csv.DictReader(Path(path).open()):
-        js = sorted(int(k[5:]) for k in r if k.startswith("err_c"))
-        if not js or f"halfres_c{js[0]}" not in r:
-            raise ValueError(f"{path}: fits without the half-resolution response (halfres_c*): made before it was recorded")
-        err.append([float(r[f"err_c{j}"]) for j in js])
-        sig.append([float(r[f"sigma_c{j}"]) for j in js])
-        half.append([float(r[f"halfres_c{j}"]) for j in js])
-        steps.append(r["step"])
-        misfit.append(r["misfit"] == "True")
-    return dict(err=np.array(err), sig=np.array(sig), half=np.array(half), steps=steps, misfit=np.array(misfit))
+    """:func:`discrepancy_calibration.load` of the fits, with their half-resolution response Δ (µm) as ``half``."""
+    data = calibration_load(path)
+    rows = list(csv.DictReader(Path(path).open()))
+    js = sorted(int(k[5:]) for k in rows[0] if k.startswith("err_c"))
+    if f"halfres_c{js[0]}" not in rows[0]:
+        raise ValueError(f"{path}: fits without the half-resolution response (halfres_c*): made before it was recorded")
+    data["half"] = np.array([[float(r[f"halfres_c{j}"]) for j in js] for r in rows])
+    return data
 
 
 def sigma_at(data: dict, weight: float) -> np.ndarray:
