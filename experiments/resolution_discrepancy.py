@@ -19,7 +19,8 @@ For each a on a grid, the maximum-likelihood Student-t (λ, ν) of z = error / �
 fits, its log-likelihood *of the errors* (``Σ log t(z) − Σ log σ(a)``, so values of a compare), the
 per-step coverage of its 68% / 95% intervals and the share of fits with every coefficient within 3
 reported σ or flagged misfit; then Δ as a correction: the correlation of error and Δ, the
-least-squares b, and the median RMS error of e + bΔ.
+least-squares b, and the median RMS error of e + bΔ; last, Δ against the move it should predict, the
+answer's change from k = 2 to k = 4 on the same photos (``inverse_camera_k4{_step1,}.csv``).
 
     .venv/bin/python experiments/resolution_discrepancy.py [SIZE=CSV ...]
 
@@ -45,6 +46,7 @@ from vrr_jax.error_model import calibrate_student_t, sigma_multiplier  # noqa: E
 WEIGHTS = (0.0, 0.1, 0.2, 1 / 3, 0.5, 1.0)
 CORRECTIONS = (0.0, 0.1, 1 / 3, -0.1)
 DEFAULT_SETS = {"96²": "inverse_camera_k2_halfres.csv"}  # no 128² ladder: the 96² one decided it
+FINER_SETS = ("inverse_camera_k4_step1.csv", "inverse_camera_k4.csv")  # the same photos, sharp image 4× finer
 
 
 def load(path) -> dict:
@@ -55,7 +57,33 @@ def load(path) -> dict:
     if f"halfres_c{js[0]}" not in rows[0]:
         raise ValueError(f"{path}: fits without the half-resolution response (halfres_c*): made before it was recorded")
     data["half"] = np.array([[float(r[f"halfres_c{j}"]) for j in js] for r in rows])
+    data["photo"] = [(r["eye"], r["step"]) for r in rows]
     return data
+
+
+def finer_move(data: dict, finer: list[Path]) -> list[str]:
+    """Δ against what a finer sharp image really does: the same photos fitted with a sharp image 4× finer
+    (``finer``: their CSVs). Richardson's premise is that the move k/2 → k predicts the move k → 2k; per
+    step, the correlation of Δ with the k = 2 → 4 move of the answer, both RMS, and the RMS errors."""
+    rows = {(r["eye"], r["step"]): r for path in finer for r in csv.DictReader(path.open())}
+    missing = [p for p in data["photo"] if p not in rows]
+    if missing:
+        raise ValueError(f"{len(missing)} photos have no fit with the finer sharp image, e.g. {missing[0]}")
+    js = range(3, 3 + data["err"].shape[1])
+    err4 = np.array([[float(rows[p][f"err_c{j}"]) for j in js] for p in data["photo"]])
+    move = data["err"] - err4  # the answer at k = 2 less the one at k = 4 (the same photo)
+    lines = ["", "Δ against the move it should predict: the same photos fitted with a sharp image 4× finer "
+             "(" + ", ".join(p.name for p in finer) + "); the move is the answer at k = 2 less the one at k = 4 "
+             "(µm, j = 3…14, pooled coefficients)", "",
+             "| step | fits | corr(Δ, move) | RMS Δ | RMS move | RMS error, k = 2 | RMS error, k = 4 | corr(error k = 2, k = 4) |",
+             "|---|---|---|---|---|---|---|---|"]
+    rms = lambda v: float(np.sqrt(np.mean(v**2)))  # noqa: E731
+    for step in list(dict.fromkeys(data["steps"])) + ["all"]:
+        m = np.array([s == step or step == "all" for s in data["steps"]])
+        d, mv, e2, e4 = data["half"][m], move[m], data["err"][m], err4[m]
+        lines.append(f"| {step} | {int(m.sum())} | {float(np.corrcoef(d.ravel(), mv.ravel())[0, 1]):+.2f} | {rms(d):.4f} | "
+                     f"{rms(mv):.4f} | {rms(e2):.4f} | {rms(e4):.4f} | {float(np.corrcoef(e2.ravel(), e4.ravel())[0, 1]):+.2f} |")
+    return lines
 
 
 def sigma_at(data: dict, weight: float) -> np.ndarray:
@@ -110,6 +138,8 @@ def main() -> None:
             rms = [float(np.median(np.sqrt(np.mean((e + b * d) ** 2, axis=1)))) for b in CORRECTIONS]
             lines.append(f"| {name} | {step} | {int(m.sum())} | {float(np.corrcoef(e.ravel(), d.ravel())[0, 1]):+.2f} | "
                          f"{float(-np.sum(e * d) / np.sum(d * d)):+.3f} | " + " | ".join(f"{v:.4f}" for v in rms) + " |")
+    if not args:
+        lines += finer_move(sets["96²"], [COMMITTED_RESULTS / name for name in FINER_SETS])
     write_csv(RESULTS / "resolution_discrepancy.csv", rows)
     (RESULTS / "resolution_discrepancy.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

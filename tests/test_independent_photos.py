@@ -55,7 +55,8 @@ def test_recovery_from_an_independent_photo_is_within_its_error_bars(photo):
 
 def test_pixels_in_the_excluded_bands_cannot_change_the_fit(photo):
     fitter = ImageFitter(photo.sharp, photo.depth_m, fov_deg=photo.fov_deg, focus_m=FOCUS, pupil_diameter_mm=5.0,
-                         n_max=2, key=KEY, observed_shape=photo.observed.shape, psf_method="splat")
+                         n_max=2, key=KEY, observed_shape=photo.observed.shape, psf_method="splat",
+                         symmetry_starts=False)  # the default weights; the extra starts would only repeat them
     w = fitter.weights
     assert 0.2 < (w > 0).mean() < 0.9
     assert np.all(w[:3] == 0) and np.all(w[:, -3:] == 0)  # the border band
@@ -63,6 +64,7 @@ def test_pixels_in_the_excluded_bands_cannot_change_the_fit(photo):
     tampered[w == 0] = np.random.default_rng(5).uniform(0, 1, size=tampered[w == 0].shape)
     a, b = fitter.fit(photo.observed), fitter.fit(tampered)
     np.testing.assert_allclose(a.zernike_um, b.zernike_um, atol=1e-6)
+    np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-4, atol=1e-12)  # the error bars too
     # A user mask works the same way (checked on the lighter model: two solves instead of eight).
     masked = ImageFitter(photo.sharp, photo.depth_m, fov_deg=photo.fov_deg, focus_m=FOCUS, pupil_diameter_mm=5.0,
                          n_max=2, key=KEY, observed_shape=photo.observed.shape, border="keep", depth_edges="keep",

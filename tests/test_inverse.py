@@ -234,12 +234,13 @@ def test_a_misfit_fit_restarts_from_a_typical_eye():
     stuck = [f for f in fit.alternatives if f.misfit]
     assert stuck and np.max(np.abs(stuck[0].zernike_um[3:] - truth[3:])) > 0.1  # measured: 0.33 µm
     assert stuck[0].neg_log_likelihood > fit.neg_log_likelihood + 100
-    # With the defaults (the camera blur fitted) the zero start finds the truth itself (measured:
-    # 0.006 µm, blur σ 0.3 px: the pixel box that the integrated convention divides out, put back).
+    # With the default pixel convention and camera blur (fitted) the zero start finds the truth itself
+    # (measured: 0.006 µm, blur σ 0.3 px: the pixel box that the integrated convention divides out, put
+    # back). The discrepancy term and the symmetry starts, which do not move this answer, are left off.
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        default = ImageFitter(image, depth, fov_deg=12.0, focus_m=2.0, pupil_diameter_mm=6.0,
-                              key=jax.random.key(0)).fit(photo)
+        default = ImageFitter(image, depth, fov_deg=12.0, focus_m=2.0, pupil_diameter_mm=6.0, key=jax.random.key(0),
+                              model_discrepancy="off", symmetry_starts=False).fit(photo)
     assert not default.misfit and default.start == "zero"
     assert np.max(np.abs(default.zernike_um[3:] - truth[3:])) < 0.01
 
