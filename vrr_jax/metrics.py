@@ -405,7 +405,7 @@ def _refined_peak(field: np.ndarray, coarse: np.ndarray, m: int, zoom: int = 8, 
     grid (``m`` points per period) around its ``candidates`` highest samples (a matrix Fourier
     transform of the pupil on a small patch)."""
     n = field.shape[0]
-    idx = np.argsort(coarse.ravel())[-candidates:]
+    idx = np.argpartition(coarse.ravel(), -candidates)[-candidates:]  # the highest few, in no order: O(N)
     k = np.arange(n)
     best = float(coarse.max())
     offsets = np.arange(-zoom, zoom + 1) / zoom
@@ -471,14 +471,20 @@ def pupil_metrics(eye: Eye, defocus_D: float = 0.0, neural_csf: NeuralCSF | None
     visual = VisualStrehl(vsx=vsx, vsotf=float(np.sum(w * o.real) / np.sum(w * o_dl)),
                           vsmtf=float(np.sum(w * np.abs(o)) / np.sum(w * o_dl)))
     at = tuple(float(f) for f in at_cpd if f <= cutoff)
-    from scipy.ndimage import map_coordinates
+    from scipy.ndimage import map_coordinates, spline_filter
 
     mag = np.fft.fftshift(np.abs(o), axes=0)  # rows: ky from −n to n − 1; columns: kx from 0 to n
+    # The cubic spline's coefficients once for every circle: what map_coordinates(mag, …, order=3,
+    # mode="nearest") computes on each call (the input edge-padded by 12, then filtered), so the same numbers.
+    pad = 12
+    coefficients = spline_filter(np.pad(mag, pad, mode="edge"), 3, output=np.float64, mode="nearest")
     mtf_at = []
     for f in at:  # |OTF| interpolated (cubic) on the circle of radius f, averaged over its half
         t = np.linspace(-np.pi / 2, np.pi / 2, 721)
         r = f / step
-        mtf_at.append(float(np.mean(map_coordinates(mag, [r * np.sin(t) + n, r * np.cos(t)], order=3, mode="nearest"))))
+        ring = map_coordinates(coefficients, [r * np.sin(t) + n + pad, r * np.cos(t) + pad], order=3, mode="nearest",
+                               prefilter=False, output=mag.dtype)
+        mtf_at.append(float(np.mean(ring)))
     return PupilMetrics(strehl=float(strehl), mtf_cpd=np.arange(n_bins) * step, mtf=radial(o), mtf_dl=radial(o_dl),
                         at_cpd=at, mtf_at=tuple(mtf_at), visual=visual, pupil_samples=n, frequency_step_cpd=float(step), cutoff_cpd=float(cutoff),
                         waves_per_sample=p.waves_per_sample)
