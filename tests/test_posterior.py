@@ -27,7 +27,8 @@ def fit():
                    psf_method="splat", n_rays=20_000, key=KEY, psf_size=41)
     obs = add_gaussian_noise(clean, 0.01, seed=1)
     return fit_image(sharp, depth, obs, fov_deg=s.fov_deg, focus_m=1.5, pupil_diameter_mm=6.0, n_max=2, key=KEY,
-                     psf_size=41, border="keep", depth_edges="keep", psf_method="splat")  # self-consistency: our own render
+                     psf_size=41, border="keep", depth_edges="keep", psf_method="splat",  # self-consistency: our own render
+                     symmetry_starts=False)  # the twin start only: the sampler takes whatever modes a fit found
 
 
 def test_mcmc_agrees_with_the_laplace_covariance(fit, tmp_path):
