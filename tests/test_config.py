@@ -128,8 +128,8 @@ def test_fitting_and_sampling_sections(tmp_path):
                        "scene": {"name": "room", "downsample": 5}, "optics": {"n_rays": 20000},
                        "rendering": {"focus_m": 1.5},
                        "fitting": {"enabled": True, "n_max": 2, "border": "keep", "depth_edges": "keep",
-                                   "psf_method": "splat", "camera_blur": "off",
-                                   "model_discrepancy": "off"},  # self-consistency: the model's own render
+                                   "psf_method": "splat", "camera_blur": "off", "model_discrepancy": "off",
+                                   "symmetry_starts": False},  # self-consistency: the model's own render
                        "sampling": {"n_steps": 30, "n_walkers": 16}})
     with pytest.warns(UserWarning, match="shorter than 50"):  # 30 steps: the chain warns, and the run logs it
         root = run_config(cfg)
@@ -138,6 +138,7 @@ def test_fitting_and_sampling_sections(tmp_path):
     assert fit["converged"] and fit["rms_error_um"] < 0.03 and not fit["ambiguous"]
     assert fit["psf"]["method"] == "splat" and fit["observed"].startswith("self-consistency")
     assert fit["settings"]["n_max"] == 2 and fit["settings"]["render"]["psf"]["n_rays"] == 20000  # settings written
+    assert fit["settings"]["symmetry_starts"] is False and fit["start"] == "zero"
     assert fit["settings"]["camera_blur"] == "off" and "parameter_names" in fit and "camera_blur_var_px2" not in \
         fit["parameter_names"] and fit["uncertainty"].endswith("no model-discrepancy term")
     assert (root / "fit.png").exists() and (root / "corner.png").exists() and (root / "posterior.h5").exists()
