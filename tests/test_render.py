@@ -268,7 +268,8 @@ def test_bad_inputs_raise_clear_errors(change, match):
 def test_grad_and_jit_of_render_and_psf_stack_need_no_grid_sizes(x64, method):
     """Issue 29: without psf_size (or pupil_samples) the traced grid holds the depths' defocus plus
     trace_allowance_mrad for the eye; the gradient matches central differences of the same (jitted)
-    function to 0.5%, with and without sizes given; an eye beyond the allowance raises."""
+    function to 0.5%, with and without sizes given (the gradient eager without them, jitted with them);
+    an eye beyond the allowance raises."""
     rng = np.random.default_rng(3)
     img = rng.uniform(0, 1, (16, 20, 1))
     depth = np.where(np.arange(20)[None, :] < 10, 0.5, 2.0) * np.ones((16, 1))
@@ -282,7 +283,7 @@ def test_grad_and_jit_of_render_and_psf_stack_need_no_grid_sizes(x64, method):
                          n_rays=5000, key=KEY, on_clip="ignore", **extra)
             return jnp.sum((out - target) ** 2)
 
-        g = jax.grad(loss)(c0)
+        g = (jax.grad(loss) if not extra else jax.jit(jax.grad(loss)))(c0)  # eager and jitted gradients both
         jitted = jax.jit(loss)
         for j in (4, 12):
             fd = (jitted(c0.at[j].add(1e-6)) - jitted(c0.at[j].add(-1e-6))) / 2e-6
