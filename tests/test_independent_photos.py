@@ -65,7 +65,7 @@ def test_pixels_in_the_excluded_bands_cannot_change_the_fit(photo):
     a, b = fitter.fit(photo.observed), fitter.fit(tampered)
     np.testing.assert_allclose(a.zernike_um, b.zernike_um, atol=1e-6)
     np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-4, atol=1e-12)  # the error bars too
-    # A user mask works the same way (checked on the lighter model: two solves instead of eight).
+    # A user mask works the same way (checked on the lighter model: no camera blur, no discrepancy term).
     masked = ImageFitter(photo.sharp, photo.depth_m, fov_deg=photo.fov_deg, focus_m=FOCUS, pupil_diameter_mm=5.0,
                          n_max=2, key=KEY, observed_shape=photo.observed.shape, border="keep", depth_edges="keep",
                          weights=(np.arange(W)[None, :] < W // 2) * np.ones((H, 1)), psf_method="splat",
