@@ -20,8 +20,8 @@ the per-step coverage of each calibration's own intervals.
 Default: 96=results/inverse_camera.csv 128=results/inverse_camera_128.csv; with
 ``--sharp-supersample 2`` (fits given a sharp image 2× finer than the photo, ``unmodelled_orders``
 its AUTO 2) the ``_k2_orders2`` CSVs, and with ``--unmodelled-orders 0`` too the ``_k2`` ones. With
-``--sharp-supersample 4``: the fits given a sharp image 4× finer (96²: ``_k4_step1``, ``_k4``; 128²: the
-orders step only, ``_128_k4_step3``; so for the record only: k ≥ 3 takes k = 2's calibration).
+``--sharp-supersample 4``: the fits given a sharp image 4× finer (96²: ``_k4_step1``, ``_k4``; 128²: steps 2 and 3,
+``_128_k4_step2``, ``_128_k4_step3``; so for the record only: k ≥ 3 takes k = 2's calibration).
 Output: experiments/results/discrepancy_calibration{,_k2,_k2_orders2,_k4}.{md,csv}.
 """
 
@@ -96,10 +96,10 @@ def scored(data: dict, lam: float, nu: float | None) -> list[dict]:
 
 TAGS = {(1, 0): "", (2, 0): "_k2", (2, 2): "_k2_orders2"}  # (sharp_supersample, unmodelled_orders) -> files
 # Fits without a full 128² ladder, calibrated for the record but not a default (k ≥ 3 takes k = 2's):
-# the photos given a sharp image 4× finer, 96² step 1, 96² steps 2–3 and 128² step 3 in three files
+# the photos given a sharp image 4× finer, 96² step 1, 96² steps 2–3, 128² step 2 and 128² step 3 in four files
 # (cross-validated against each other as the sizes are).
 RECORD_ONLY = {(4, 2): ("_k4", {"96² step 1": "inverse_camera_k4_step1.csv", "96² steps 2–3": "inverse_camera_k4.csv",
-                                "128² step 3": "inverse_camera_128_k4_step3.csv"})}
+                                "128² step 2": "inverse_camera_128_k4_step2.csv", "128² step 3": "inverse_camera_128_k4_step3.csv"})}
 
 
 def committed_sets(key: tuple[int, int]) -> tuple[str, dict]:

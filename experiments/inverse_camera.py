@@ -24,6 +24,7 @@ Ladder:
     .venv/bin/python experiments/inverse_camera.py --crosstalk-table   (those fits against the _k2_orders2 ones)
     .venv/bin/python experiments/inverse_camera.py --eyes 30 --size 96 --sharp-supersample 4 --steps 2 3 --tag _k4
     .venv/bin/python experiments/inverse_camera.py --eyes 30 --size 96 --sharp-supersample 4 --steps 1 --tag _k4_step1
+    .venv/bin/python experiments/inverse_camera.py --eyes 30 --size 128 --sharp-supersample 4 --steps 2 --tag _128_k4_step2
     .venv/bin/python experiments/inverse_camera.py --eyes 30 --size 128 --sharp-supersample 4 --steps 3 --tag _128_k4_step3
     .venv/bin/python experiments/inverse_camera.py --supersample-table   (those fits against the _k2_orders2 ones)
 
@@ -251,11 +252,11 @@ def crosstalk_table() -> None:
 
 def supersample_table() -> None:
     """The ladder's photos fitted with a sharp image 4× finer than the photo (``--sharp-supersample 4``:
-    the generator's own scene grid; 96²: ``_k4`` steps 2–3 and ``_k4_step1``; 128²: ``_128_k4_step3``, the
-    orders step only) against 2× finer (``_k2_orders2``, ``_128_k2_orders2``), all scored at k = 2's
+    the generator's own scene grid; 96²: ``_k4`` steps 2–3 and ``_k4_step1``; 128²: ``_128_k4_step2`` and
+    ``_128_k4_step3``, steps 2–3) against 2× finer (``_k2_orders2``, ``_128_k2_orders2``), all scored at k = 2's
     calibration (CALIBRATED_ERROR_MODEL[(2, 2)], which k ≥ 3 takes). Output: inverse_camera_supersample.md."""
     comparison_table({"96², 2× finer": ("_k2_orders2",), "96², 4× finer": ("_k4_step1", "_k4"),
-                      "128², 2× finer": ("_128_k2_orders2",), "128², 4× finer": ("_128_k4_step3",)}, "photo, sharp image",
+                      "128², 2× finer": ("_128_k2_orders2",), "128², 4× finer": ("_128_k4_step2", "_128_k4_step3")}, "photo, sharp image",
                      "unmodelled_orders=2", "calibrated at k = 2", "inverse_camera_supersample.md")
 
 
