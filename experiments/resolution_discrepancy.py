@@ -58,6 +58,7 @@ def load(path) -> dict:
         raise ValueError(f"{path}: fits without the half-resolution response (halfres_c*): made before it was recorded")
     data["half"] = np.array([[float(r[f"halfres_c{j}"]) for j in js] for r in rows])
     data["photo"] = [(r["eye"], r["step"]) for r in rows]
+    data["js"] = js
     return data
 
 
@@ -69,8 +70,7 @@ def finer_move(data: dict, finer: list[Path]) -> list[str]:
     missing = [p for p in data["photo"] if p not in rows]
     if missing:
         raise ValueError(f"{len(missing)} photos have no fit with the finer sharp image, e.g. {missing[0]}")
-    js = range(3, 3 + data["err"].shape[1])
-    err4 = np.array([[float(rows[p][f"err_c{j}"]) for j in js] for p in data["photo"]])
+    err4 = np.array([[float(rows[p][f"err_c{j}"]) for j in data["js"]] for p in data["photo"]])
     move = data["err"] - err4  # the answer at k = 2 less the one at k = 4 (the same photo)
     lines = ["", "Δ against the move it should predict: the same photos fitted with a sharp image 4× finer "
              "(" + ", ".join(p.name for p in finer) + "); the move is the answer at k = 2 less the one at k = 4 "
