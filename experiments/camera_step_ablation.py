@@ -4,7 +4,7 @@ beyond 3 reported σ that the crosstalk term does not bring back (BENCHMARKS, "T
 crosstalk"). Their photos are remade here with one element of the step changed at a time — no
 misregistration, no 8 bits, Gaussian noise (σ = 0.01) instead of Poisson + read noise, no camera
 blur, another noise seed — and fitted with the ladder's fitter (defaults at ``sharp_supersample=2``,
-scored at CALIBRATED_ERROR_MODEL[(2, 2)]'s λ).
+scored at k = 2's λ before the floor (``K2_UNFLOORED``)).
 
     VRR_REFRESH_RESULTS=1 .venv/bin/python experiments/camera_step_ablation.py [--eyes 13 25]
 
@@ -26,7 +26,7 @@ from common import RESULTS, machine  # noqa: E402
 import independent_camera as ic  # noqa: E402
 from inverse_camera import PIXEL_ARCMIN, PUPIL, ladder_eye  # noqa: E402
 
-from vrr_jax.settings import CALIBRATED_ERROR_MODEL  # noqa: E402
+from discrepancy_calibration import K2_UNFLOORED  # noqa: E402
 
 SIZE = 96
 
@@ -43,7 +43,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--eyes", type=int, nargs="+", default=(13, 25))
     args = p.parse_args()
-    lam = CALIBRATED_ERROR_MODEL[(2, 2)][0]
+    lam = K2_UNFLOORED[0]  # the calibration these were measured at
     lines = [f"Machine: {machine()}", "", f"96², sharp_supersample=2, z in reported σ at λ = {lam:g}", "",
              "| eye | photo | worst coefficient | its z | z of c3 … c14 |", "|---|---|---|---|---|"]
     fitters = {}

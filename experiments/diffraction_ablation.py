@@ -19,7 +19,7 @@ compositing, so that only the diffraction differs between the last two:
 
 All three then go through the same camera (``take_photo``: misregistration, pixels, camera blur,
 Poisson + read noise, 8 bits) and are fitted by the ladder's fitter (96², ``sharp_supersample=2``,
-defaults), two noise seeds each. z is in reported σ at CALIBRATED_ERROR_MODEL[(2, 2)]'s λ. Eyes 13,
+defaults), two noise seeds each. z is in reported σ at k = 2's λ before the floor (``K2_UNFLOORED``). Eyes 13,
 25 and 39 are the ladder's repeat offenders; 16 and 21 are controls. Nothing here is a claim of
 accuracy: it tells which part of the generator the tail comes from.
 
@@ -44,7 +44,7 @@ from common import RESULTS, machine  # noqa: E402
 import independent_camera as ic  # noqa: E402
 from inverse_camera import PIXEL_ARCMIN, PUPIL, ladder_eye  # noqa: E402
 
-from vrr_jax.settings import CALIBRATED_ERROR_MODEL  # noqa: E402
+from discrepancy_calibration import K2_UNFLOORED  # noqa: E402
 
 SIZE = 96
 WAVELENGTH_UM = 0.55  # the generator's Airy wavelength (take_photo's default)
@@ -119,7 +119,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--eyes", type=int, nargs="+", default=(13, 25, 39, 16, 21))
     args = p.parse_args()
-    lam = CALIBRATED_ERROR_MODEL[(2, 2)][0]
+    lam = K2_UNFLOORED[0]  # the calibration these were measured at
     lines = [f"Machine: {machine()}", "", f"96², sharp_supersample=2, the `+ camera` step's camera; z in reported σ at "
              f"λ = {lam:g}. `photo RMS vs ladder`: the noise-free photo's RMS difference from the ladder's noise-free "
              "photo, in % of its mean.", "",

@@ -26,7 +26,12 @@ Ladder:
     .venv/bin/python experiments/inverse_camera.py --eyes 30 --size 96 --sharp-supersample 4 --steps 1 --tag _k4_step1
     .venv/bin/python experiments/inverse_camera.py --eyes 30 --size 128 --sharp-supersample 4 --steps 2 --tag _128_k4_step2
     .venv/bin/python experiments/inverse_camera.py --eyes 30 --size 128 --sharp-supersample 4 --steps 3 --tag _128_k4_step3
+    .venv/bin/python experiments/inverse_camera.py --eyes 30 --size 128 --sharp-supersample 4 --steps 1 --tag _128_k4_step1
     .venv/bin/python experiments/inverse_camera.py --supersample-table   (those fits against the _k2_orders2 ones)
+    .venv/bin/python experiments/inverse_camera.py --eyes 30 --first-eye 40 --size 96 --sharp-supersample 4 --tag _k4_heldout
+    .venv/bin/python experiments/inverse_camera.py --eyes 30 --first-eye 40 --size 96 --sharp-supersample 2 --tag _k2_orders2_heldout
+    (eyes 40–69, which no calibration saw: the held-out check of the k = 4 and k = 2 error models)
+    .venv/bin/python experiments/inverse_camera.py --held-out-table
 
 ``--sharp-supersample 2`` gives each fit a sharp image (and depth map) 2× finer than the photo, as a
 researcher with a target known at a higher resolution than the camera samples it would
@@ -120,6 +125,9 @@ def ladder_eye(fitters: dict, eye_id: int, size: int, sharp_supersample: int, **
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--eyes", type=int, default=30)
+    p.add_argument("--first-eye", type=int, default=10, metavar="ID",
+                   help="the ladder's eyes are OD_right_eyes[ID:ID + eyes] (default 10: the calibration's 10–39; "
+                        "40 gives 30 eyes the calibration never saw)")
     p.add_argument("--size", type=int, default=64)
     p.add_argument("--tag", default="")
     p.add_argument("--sharp-supersample", type=int, default=1, metavar="K",
@@ -133,6 +141,8 @@ def main() -> None:
                    help="only the table of the saved 96² k = 2 ladders with and without the sensor's crosstalk fitted")
     p.add_argument("--supersample-table", action="store_true",
                    help="only the table of the saved 96² ladders fitted with a sharp image 2× and 4× finer than the photo")
+    p.add_argument("--held-out-table", action="store_true",
+                   help="only the table of the held-out eyes' ladders (--first-eye 40) at the defaults' error models")
     p.add_argument("--orders-flag", action="store_true",
                    help="only the table of the unmodelled orders' misfit flag on the saved k = 2 ladders")
     args = p.parse_args()
@@ -145,15 +155,20 @@ def main() -> None:
     if args.supersample_table:
         supersample_table()
         return
+    if args.held_out_table:
+        held_out_table()
+        return
     if args.time:
         time_fits(args.time, args.sharp_supersample)
         return
     n = args.size
     rows = []
     fitters = {}
-    for i in range(args.eyes):
-        _, scene, focus, fitter, eye, low, camera = ladder_eye(
-            fitters, 10 + i, n, args.sharp_supersample, uncertainty_scale=1.0,
+    if not 10 <= args.first_eye <= len(_ladder_eyes()) - args.eyes:
+        p.error(f"--first-eye: expected 10 … {len(_ladder_eyes()) - args.eyes} for {args.eyes} eyes")
+    for eye_id in range(args.first_eye, args.first_eye + args.eyes):
+        i, scene, focus, fitter, eye, low, camera = ladder_eye(
+            fitters, eye_id, n, args.sharp_supersample, uncertainty_scale=1.0,
             **({} if args.unmodelled_orders is None else {"unmodelled_orders": args.unmodelled_orders}),
             **({} if args.camera_crosstalk is None else {"camera_crosstalk": args.camera_crosstalk}))
         images = {}
@@ -170,7 +185,7 @@ def main() -> None:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 fit = fitter.fit(photo.observed)
-            row = dict(eye=10 + i, scene=scene.name, step=step, camera_sigma_px=camera["camera_sigma_px"] if step != STEPS[0] else 0.0,
+            row = dict(eye=eye_id, scene=scene.name, step=step, camera_sigma_px=camera["camera_sigma_px"] if step != STEPS[0] else 0.0,
                        **score(fit, eye), camera_blur_px=fit.camera_blur_px,
                        camera_crosstalk_var_px2=fit.camera_crosstalk_var_px2, seconds=time.perf_counter() - t0)
             rows.append(row)
@@ -208,15 +223,16 @@ def time_fits(sizes, supersample: int = 1) -> None:
 def orders_flag_table() -> None:
     """The unmodelled orders' score and misfit flag (``ImageFit.unmodelled_orders_p_value`` <
     ``UNMODELLED_ORDERS_MISFIT_P``) per step of the saved k = 2 ladders (``_k2_orders2``, 96² and 128²),
-    scored at their calibration's λ: how often it fires, and what it adds to "within 3σ or flagged"
+    scored at k = 2's λ before the floor (``K2_UNFLOORED``): how often it fires, and what it adds to "within 3σ or flagged"
     beyond the χ² / correlation flag. Output: inverse_camera_orders_flag.md."""
     from discrepancy_calibration import load
 
-    from vrr_jax.inverse import MISFIT_CHI2, UNMODELLED_ORDERS_MISFIT_P
-    from vrr_jax.settings import CALIBRATED_ERROR_MODEL
+    from discrepancy_calibration import K2_UNFLOORED
 
-    lam = CALIBRATED_ERROR_MODEL[(2, 2)][0]
-    lines = [f"Machine: {machine()}", "", f"λ = {lam:g} (CALIBRATED_ERROR_MODEL[(2, 2)]), flag at p < "
+    from vrr_jax.inverse import MISFIT_CHI2, UNMODELLED_ORDERS_MISFIT_P
+
+    lam = K2_UNFLOORED[0]
+    lines = [f"Machine: {machine()}", "", f"λ = {lam:g} (k = 2's calibration before the floor), flag at p < "
              f"{UNMODELLED_ORDERS_MISFIT_P:g}", "",
              "| photo | step | fits | orders score (median) | flagged by the orders | misfit (any) | "
              "within 3σ | within 3σ or flagged, χ² flag only | within 3σ or flagged, now |", "|---|---|---|---|---|---|---|---|---|"]
@@ -243,7 +259,7 @@ def orders_flag_table() -> None:
 def crosstalk_table() -> None:
     """The 96² k = 2 ladder fitted with the sensor's crosstalk as a second nuisance parameter
     (``--camera-crosstalk fit``, ``_k2_xtalk``) against the same photos fitted without it
-    (``_k2_orders2``), both scored at the calibration made without it (CALIBRATED_ERROR_MODEL[(2, 2)]).
+    (``_k2_orders2``), both scored at the calibration made without it (K2_UNFLOORED).
     Output: inverse_camera_crosstalk.md."""
     comparison_table({"Gaussian": ("_k2_orders2",), "Gaussian + crosstalk": ("_k2_xtalk",)}, "camera model",
                      "96², sharp_supersample=2, unmodelled_orders=2", "calibrated without the crosstalk",
@@ -253,24 +269,30 @@ def crosstalk_table() -> None:
 def supersample_table() -> None:
     """The ladder's photos fitted with a sharp image 4× finer than the photo (``--sharp-supersample 4``:
     the generator's own scene grid; 96²: ``_k4`` steps 2–3 and ``_k4_step1``; 128²: ``_128_k4_step2`` and
-    ``_128_k4_step3``, steps 2–3) against 2× finer (``_k2_orders2``, ``_128_k2_orders2``), all scored at k = 2's
-    calibration (CALIBRATED_ERROR_MODEL[(2, 2)], which k ≥ 3 takes). Output: inverse_camera_supersample.md."""
+    ``_128_k4_step3``; ``_128_k4_step1``) against 2× finer (``_k2_orders2``, ``_128_k2_orders2``), all scored at
+    k = 2's calibration before the floor (``K2_UNFLOORED``, which k = 4 took until it had its own: the
+    comparison of the fits, not of the error models; the defaults' scores: ``inverse_independent.py
+    --calibration-ladder``). Output: inverse_camera_supersample.md."""
     comparison_table({"96², 2× finer": ("_k2_orders2",), "96², 4× finer": ("_k4_step1", "_k4"),
-                      "128², 2× finer": ("_128_k2_orders2",), "128², 4× finer": ("_128_k4_step2", "_128_k4_step3")}, "photo, sharp image",
-                     "unmodelled_orders=2", "calibrated at k = 2", "inverse_camera_supersample.md")
+                      "128², 2× finer": ("_128_k2_orders2",),
+                      "128², 4× finer": ("_128_k4_step1", "_128_k4_step2", "_128_k4_step3")}, "photo, sharp image",
+                     "unmodelled_orders=2", "k = 2's calibration before the floor", "inverse_camera_supersample.md")
 
 
-def comparison_table(sets: dict, column: str, setting: str, calibration: str, out: str) -> None:
+def comparison_table(sets: dict, column: str, setting: str, calibration: str, out: str, models: dict | None = None) -> None:
     """Per step, the ladder fitted several ways (``sets``: label → the tags of its CSVs, concatenated),
-    each scored at CALIBRATED_ERROR_MODEL[(2, 2)]: median error, coverage, "within 3σ or flagged",
+    each scored at its error model (``models``: label → (λ, ν, floor µm); default: k = 2's calibration
+    before the floor, ``K2_UNFLOORED``, for every set): median error, coverage, "within 3σ or flagged",
     the fits beyond 3σ, and the median fit time."""
-    from discrepancy_calibration import load, pool, scored
+    from discrepancy_calibration import K2_UNFLOORED, load, pool, scored
 
-    from vrr_jax.settings import CALIBRATED_ERROR_MODEL
-
-    lam, nu = CALIBRATED_ERROR_MODEL[(2, 2)]
-    lines = [f"Machine: {machine()}", "", f"{setting}; scored at λ = {lam:g}, ν = {nu:g} (CALIBRATED_ERROR_MODEL[(2, 2)], "
-             f"{calibration})", "",
+    if models is None:
+        lam, nu = K2_UNFLOORED
+        models = {name: (lam, nu, 0.0) for name in sets}
+        scoring = f"scored at λ = {lam:g}, ν = {nu:g} (K2_UNFLOORED, {calibration})"
+    else:
+        scoring = f"each scored at its error model ({calibration})"
+    lines = [f"Machine: {machine()}", "", f"{setting}; {scoring}", "",
              f"| step | {column} | fits | RMS error (µm, median) | inside 68% | inside 95% | within 3σ or flagged | "
              "fits beyond 3σ (eye: worst \\|z\\|) | fit (s, median) |", "|---|---|---|---|---|---|---|---|---|"]
     loaded = {}
@@ -281,14 +303,15 @@ def comparison_table(sets: dict, column: str, setting: str, calibration: str, ou
             raise FileNotFoundError(f"no fits for {name!r} ({', '.join(missing)}): run inverse_camera.py with --tag "
                                     f"{missing[0]}")
         loaded[name] = (pool([load(p) for p in paths]), [r for p in paths for r in csv.DictReader(p.open())])
-    per_step = {name: {r["step"]: r for r in scored(data, lam, nu)} for name, (data, _) in loaded.items()}
+    per_step = {name: {r["step"]: r for r in scored(data, *models[name])} for name, (data, _) in loaded.items()}
     for step in STEPS:
         for name, (data, rows) in loaded.items():
             m = np.array([s == step for s in data["steps"]])
             if not m.any():
                 continue
             r = per_step[name][step]
-            z = np.abs(data["err"][m] / data["sig"][m]).max(axis=1) / lam
+            lam, _, floor = models[name]
+            z = (np.abs(data["err"][m]) / np.sqrt(lam**2 * data["sig"][m] ** 2 + floor**2)).max(axis=1)
             sel = [x for x, keep in zip(rows, m) if keep]
             rms = np.sqrt(np.mean(data["err"][m] ** 2, axis=1))
             beyond = ", ".join(f"{x['eye']}: {v:.1f}" for x, v, f in zip(sel, z, data["misfit"][m]) if v > 3 and not f)
@@ -297,6 +320,31 @@ def comparison_table(sets: dict, column: str, setting: str, calibration: str, ou
                          f"{r['inside_95']:.0%} | {r['within_3_sigma_or_flagged']:.0%} | {beyond or '—'} | {seconds:.1f} |")
     (RESULTS / out).write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
+
+
+def held_out_table() -> None:
+    """The ladder of eyes 40–69, which no calibration saw (``--first-eye 40``; discrepancy_calibration.HELD_OUT:
+    ``_k2_orders2_heldout``), scored at the error models calibrated on eyes 10–39 alone: the floor
+    held to the targets (part 3's "held"), the most likely with a floor ("ml") and, at k = 2, the most likely
+    without one (``K2_UNFLOORED``). Output: inverse_camera_heldout.md."""
+    from discrepancy_calibration import HELD_OUT, K2_UNFLOORED, calibrate_with_floor, load_committed
+
+    sets, models = {}, {}
+    for key, files in HELD_OUT.items():
+        k = key[0]
+        tags = tuple(name.removeprefix("inverse_camera").removesuffix(".csv") for name in files.values())
+        first = calibrate_with_floor(load_committed(key))  # eyes 10–39
+        candidates = [("floor held to the targets (the default)", first["held"]), ("most likely with a floor", first["ml"])]
+        for what, c in candidates:
+            if c is not None:
+                lam, nu, floor = c["lam"], c["dof"], c["floor_um"]
+                label = f"{k}× finer, {what}: λ {lam:g}, ν {nu:g}, floor {floor:g} µm"
+                sets[label], models[label] = tags, (lam, nu, floor)
+        if k == 2:
+            label = f"2× finer, before the floor: λ {K2_UNFLOORED[0]:g}, ν {K2_UNFLOORED[1]:g}"
+            sets[label], models[label] = tags, (*K2_UNFLOORED, 0.0)
+    comparison_table(sets, "sharp image, error model", "96², eyes 40–69 (held out), unmodelled_orders=2",
+                     "λ, ν and the floor calibrated on eyes 10–39", "inverse_camera_heldout.md", models)
 
 
 def summarize(rows, tag="") -> None:

@@ -210,13 +210,13 @@ def calibration_ladder() -> None:
     """Every step of every study in units of the reported σ at the current defaults (the module docstring)."""
     import csv
 
-    from discrepancy_calibration import load, scored
+    from discrepancy_calibration import HELD_OUT, committed_sets, load, pool, scored
 
     from vrr_jax.error_model import interval_factor
     from vrr_jax.settings import FitSettings
 
     s = FitSettings()
-    lam, nu = s.error_model()
+    lam, nu, _ = s.error_model()
     h68, h95 = interval_factor(0.68, nu), interval_factor(0.95, nu)
     table, boxed = [], []  # boxed: (label, |error| / reported σ of every coefficient) of the per-coefficient studies
     with (COMMITTED_RESULTS / "inverse_independent.csv").open() as fh:
@@ -231,19 +231,29 @@ def calibration_ladder() -> None:
                           within_3_sigma_or_flagged=np.mean([r["within_3_sigma"] == "True" or r["misfit"] == "True"
                                                              for r in sel]),
                           z_median=float("nan"), z_95th=float("nan")))
-    lam2, nu2 = FitSettings(sharp_supersample=2).error_model()  # with its default unmodelled_orders (2)
-    lam20, nu20 = FitSettings(sharp_supersample=2, unmodelled_orders=0).error_model()
-    studies = [(f"{size}²{label}: ", "independent generator (calibration data)", load(COMMITTED_RESULTS / name), *ln)
-               for label, tag, ln in (("", "", (lam, nu)), (", sharp 2× finer, unmodelled_orders=0", "_k2", (lam20, nu20)),
-                                      (", sharp 2× finer", "_k2_orders2", (lam2, nu2)))
-               for size, name in ((96, f"inverse_camera{tag}.csv"), (128, f"inverse_camera_128{tag}.csv"))]  # at λ = 1
+    models = {key: FitSettings(sharp_supersample=key[0], unmodelled_orders=key[1]).error_model()
+              for key in ((1, 0), (2, 0), (2, 2), (4, 2))}  # (λ, ν, floor) of each setting's defaults
+    lam2, nu2, floor2 = models[2, 2]
+    lam4, nu4, floor4 = models[4, 2]
+    studies = []  # (label prefix, kind, fits at λ = 1, (λ, ν, floor) they are scored at)
+    for label, key in (("", (1, 0)), (", sharp 2× finer, unmodelled_orders=0", (2, 0)), (", sharp 2× finer", (2, 2)),
+                       (", sharp 4× finer", (4, 2))):
+        by_size = {}
+        for set_label, name in committed_sets(key)[1].items():
+            by_size.setdefault(set_label.split()[0], []).append(load(COMMITTED_RESULTS / name))
+        studies += [(f"{size}{label}: ", "independent generator (calibration data)", pool(parts), models[key])
+                    for size, parts in by_size.items()]
+    for key, files in HELD_OUT.items():  # eyes 40–69: no calibration used them
+        for size, name in files.items():
+            studies.append((f"{size}, sharp {key[0]}× finer, eyes 40–69 (held out): ",
+                            "independent generator (held out of the calibration)", load(COMMITTED_RESULTS / name), models[key]))
     benchmark = load(COMMITTED_RESULTS / "camera_photos_v1.csv")  # fitted with the defaults: σ as reported
     benchmark["steps"] = ["camera-photos-v1 (128²)"] * len(benchmark["steps"])
-    studies.append(("", "benchmark: measured, never tuned to", benchmark, 1.0, nu))
-    for prefix, kind, data, scale, nu in studies:
-        for r in scored(data, scale, nu)[:-1]:  # scale: the stored σ's multiplier; [:-1]: not the pooled row
+    studies.append(("", "benchmark: measured, never tuned to", benchmark, (1.0, nu, 0.0)))
+    for prefix, kind, data, (scale, nu_, floor) in studies:
+        for r in scored(data, scale, nu_, floor)[:-1]:  # scale, floor: of the stored σ; [:-1]: not the pooled row
             m = np.array([st == r["step"] for st in data["steps"]])
-            z = np.abs(data["err"][m] / data["sig"][m]) / scale
+            z = np.abs(data["err"][m]) / np.sqrt(scale**2 * data["sig"][m] ** 2 + floor**2)
             boxed.append((prefix + r["step"], z.ravel()))
             table.append(dict(step=prefix + r["step"], photos=kind, fits=r["fits"],
                               rms_error_um=float(np.median(np.sqrt(np.mean(data["err"][m] ** 2, axis=1)))),
@@ -266,8 +276,9 @@ def calibration_ladder() -> None:
     for x, style, name in ((h68, ":", "68% interval"), (h95, "--", "95% interval"), (3.0, "-", "3σ")):
         ax.axvline(x, color="C3", ls=style, lw=1, label=name)
     ax.set_xlim(0, 6)
-    ax.set_xlabel(f"|error| / reported σ (defaults: λ = {lam:g}, ν = {nu:g}; sharp 2× finer: λ = {lam2:g}, "
-                  f"ν = {nu2:g}); whiskers 5–95%; lines: ν = {nu:g}")
+    ax.set_xlabel(f"|error| / reported σ (defaults: λ = {lam:g}, ν = {nu:g}; sharp 2× finer: λ = {lam2:g}, ν = {nu2:g}, "
+                  f"floor {floor2:g} µm; 4×: λ = {lam4:g}, ν = {nu4:g}, floor {floor4:g} µm); whiskers 5–95%; lines: ν = {nu:g}",
+                  fontsize=7)
     ax.legend(fontsize=7)
     ax.invert_yaxis()
     ax = axes[1]

@@ -26,7 +26,7 @@ from discrepancy_calibration import load, scored  # noqa: E402
 
 from vrr_jax.settings import FitSettings  # noqa: E402
 
-DEFAULT_LAMBDA, DEFAULT_DOF = FitSettings().error_model()  # the fit's default λ and ν (sharp image at the photo's pitch)
+DEFAULT_LAMBDA, DEFAULT_DOF, _ = FitSettings().error_model()  # the fit's default λ and ν (sharp image at the photo's pitch; no floor)
 
 
 def summary(size: int, data: dict) -> list[dict]:

@@ -2,8 +2,8 @@
 Monte Carlo, its calibration against samples of known parameters, and the fit's defaults against
 the calibration data they were measured on."""
 
-import csv
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +13,8 @@ from vrr_jax.error_model import calibrate_student_t, central_interval, interval_
 from vrr_jax.settings import FitSettings, SettingsError
 
 RESULTS = Path(__file__).resolve().parents[1] / "experiments" / "results"
+sys.path.insert(0, str(RESULTS.parent))
+import discrepancy_calibration as dc  # noqa: E402  (the calibration the defaults are held to)
 
 
 def _t4_quantile(p: float) -> float:
@@ -69,26 +71,56 @@ def test_bad_input_is_refused_by_name():
     assert FitSettings(uncertainty_tail_dof=None).uncertainty_tail_dof is None
 
 
-@pytest.mark.parametrize("k, orders, tag", [(1, 0, ""), (2, 0, "_k2"), (2, 2, "_k2_orders2")])
-def test_the_fits_defaults_are_the_calibration_of_the_generator_photos(k, orders, tag):
-    """λ and ν of FitSettings (AUTO: CALIBRATED_ERROR_MODEL for its sharp_supersample k and
-    unmodelled_orders) are the maximum-likelihood Student-t of the committed independent-camera fits
-    (experiments/inverse_camera.py at λ = 1, 96² and 128², 30 eyes × 3 steps each, given a sharp image
-    at the photo's pitch or 2× finer): a re-run of the study that moves them makes this fail until the
-    defaults follow. measured: (2.90, 4.50), (2.19, 3.49) and the k = 2 default's (CALIBRATED_ERROR_MODEL)."""
-    z = []
-    for name in (f"inverse_camera{tag}.csv", f"inverse_camera_128{tag}.csv"):
-        for row in csv.DictReader((RESULTS / name).open()):
-            js = sorted(int(k_[5:]) for k_ in row if k_.startswith("err_c"))
-            z += [float(row[f"err_c{j}"]) / float(row[f"sigma_c{j}"]) for j in js]
-    assert len(z) == 2 * 90 * 12
-    scale, nu = calibrate_student_t(z)
+@pytest.mark.parametrize("k, orders", [(1, 0), (2, 0), (2, 2), (4, 2)])
+def test_the_fits_defaults_are_the_calibration_of_the_generator_photos(k, orders):
+    """λ, ν and the floor of FitSettings (AUTO: CALIBRATED_ERROR_MODEL for its sharp_supersample k and
+    unmodelled_orders) are the calibration of the committed independent-camera fits
+    (experiments/inverse_camera.py at λ = 1, 96² and 128², ≥ 30 eyes × 3 steps each, given a sharp image
+    at the photo's pitch, 2× or 4× finer): the most likely floored Student-t whose intervals meet the
+    targets on every step (experiments/discrepancy_calibration.py, part 3), or where none does the
+    maximum-likelihood Student-t without a floor. A re-run of the study that moves them makes this fail
+    until the defaults follow. measured: (2.90, 4.50, 0), (2.19, 3.49, 0), (1.35, 3, 0.007), (1.45, 4, 0.0015)."""
+    sets = dc.load_committed((k, orders))
+    assert sum(len(d["err"]) for d in sets.values()) >= 180
     settings = FitSettings(sharp_supersample=k, unmodelled_orders=orders)
-    lam, dof = settings.error_model()
-    assert dof == pytest.approx(nu, abs=0.25)
-    assert lam == pytest.approx(sigma_multiplier(scale, nu), abs=0.05)
-    assert settings.replace(sharp_supersample=k + 2).error_model() == settings.replace(sharp_supersample=2).error_model()
-    assert FitSettings(uncertainty_scale=1.0, uncertainty_tail_dof=None).error_model() == (1.0, None)
+    lam, dof, floor = settings.error_model()
+    held = dc.calibrate_with_floor(sets)["held"]
+    if held is not None:
+        assert (lam, dof, floor) == (held["lam"], held["dof"], held["floor_um"])
+        assert dc.meets_targets(held["scores"])
+    else:
+        scale, nu = calibrate_student_t(np.concatenate([(d["err"] / d["sig"]).ravel() for d in sets.values()]))
+        assert floor == 0.0
+        assert dof == pytest.approx(nu, abs=0.25)
+        assert lam == pytest.approx(sigma_multiplier(scale, nu), abs=0.05)
+    if k > 1:  # a sharp_supersample between two entries, or beyond the last, takes the coarser one's
+        assert settings.replace(sharp_supersample=k + 1).error_model() == (lam, dof, floor)
+    assert FitSettings(uncertainty_scale=1.0, uncertainty_tail_dof=None).error_model() == (1.0, None, 0.0)
+    # the floor goes with the calibrated λ: a λ of one's own takes no calibrated floor
+    assert settings.replace(uncertainty_scale=1.0).error_model() == (1.0, dof, 0.0)
+
+
+def test_the_floored_calibration_is_the_likeliest_model_that_meets_the_targets():
+    """Part 3 of experiments/discrepancy_calibration.py on synthetic errors of known law: Student-t
+    errors with ν = 5 and σ² = 1.3² σ²_fit + 0.004² are recovered by the unconstrained grid optimum,
+    which then also meets the coverage targets on each step; errors with a heavier tail than any
+    interval at the targets allows (a tenth of the fits 6σ off) have no held model."""
+    rng = np.random.default_rng(0)
+    sig = rng.uniform(0.002, 0.01, (600, 12))
+    truth_sd = np.sqrt(1.3**2 * sig**2 + 0.004**2)
+    err = truth_sd * rng.standard_t(5, sig.shape) * math.sqrt(3 / 5)
+    steps = ["a"] * 300 + ["b"] * 300
+
+    def data(e):
+        return dict(err=e, sig=sig, disc=0 * sig, steps=steps, misfit=np.zeros(600, bool))
+
+    fit = dc.calibrate_with_floor({"s": data(err)})
+    assert fit["ml"]["lam"] == pytest.approx(1.3, abs=0.1) and fit["ml"]["floor_um"] == pytest.approx(0.004, abs=0.0011)
+    assert fit["ml"]["dof"] in (4.0, 5.0, 6.0, 7.0)
+    assert fit["held"] is not None and dc.meets_targets(fit["held"]["scores"]) and len(fit["held"]["scores"]) == 2
+    bad = err.copy()
+    bad[::10] = 6 * truth_sd[::10] * rng.choice([-1, 1], (60, 12))
+    assert dc.calibrate_with_floor({"s": data(bad)})["held"] is None
 
 
 def test_the_unmodelled_orders_default_follows_the_sharp_image_and_needs_a_calibration():
@@ -103,6 +135,6 @@ def test_the_unmodelled_orders_default_follows_the_sharp_image_and_needs_a_calib
     with pytest.raises(SettingsError, match="no calibration for sharp_supersample=1 with unmodelled_orders=2"):
         FitSettings(unmodelled_orders=2).error_model()
     assert FitSettings(unmodelled_orders=2, model_discrepancy="off").error_model() == FitSettings().error_model()
-    assert FitSettings(unmodelled_orders=2, uncertainty_scale=1.5, uncertainty_tail_dof=None).error_model() == (1.5, None)
+    assert FitSettings(unmodelled_orders=2, uncertainty_scale=1.5, uncertainty_tail_dof=None).error_model() == (1.5, None, 0.0)
     with pytest.raises(SettingsError, match="unmodelled_orders: expected an integer in \\[0, 4\\]"):
         FitSettings(unmodelled_orders=5)

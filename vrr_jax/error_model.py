@@ -18,6 +18,15 @@ narrower than ±1 σ at 68% and wider than ±1.96 σ at 95% (heavy tails). ``tai
 Gaussian limit (ν → ∞): ± Φ⁻¹((1 + level) / 2) · σ. A multivariate t with one scale per fit has these
 same marginals, so a fit's errors being correlated (all large together) does not change the
 intervals.
+
+A floor f (µm, ``FitSettings.uncertainty_floor_um``) adds a model error that does not shrink with the
+noise: reported σ² = λ² σ₁² + f² (λ the σ multiplier above), the same Student-t about it. Where a
+sharp image finer than the photo removes most of the aliasing, what remains is the generator's eye-
+and scene-specific error of about the same size in every fit; a λ alone then over-covers the noisy
+fits and under-covers the precise ones. (λ, ν, f) are calibrated together
+(``experiments/discrepancy_calibration.py``, part 3): the most likely on a grid among those whose
+68% / 95% intervals and 3σ bound hold on every step of the independent generator, a conformal-style
+calibration of the intervals with the likelihood choosing among those that hold.
 """
 
 from __future__ import annotations

@@ -127,11 +127,13 @@ the score ``bᵀ (G + G²)⁺ b`` (:func:`unmodelled_orders_score`, χ² for suc
 a p-value below ``UNMODELLED_ORDERS_MISFIT_P`` flags the fit ``misfit`` (fit with a larger n_max).
 That linear spread is a first-order estimate and, measured on photos that share no code with the
 model, too small: the errors there are ~2× the reported σ with heavy tails. So the covariance is
-then scaled by ``uncertainty_scale`` (λ), and the intervals (:meth:`ImageFit.interval`) are a Student-t's
+then scaled by ``uncertainty_scale`` (λ), ``uncertainty_floor_um``² is added to each coefficient's
+variance (a model error that does not shrink with the noise; 0 at the photo's pitch), and the intervals (:meth:`ImageFit.interval`) are a Student-t's
 with ``uncertainty_tail_dof`` (ν) degrees of freedom whose standard deviation is the reported σ
 (:mod:`vrr_jax.error_model`): λ and ν are the maximum-likelihood fit of the errors of the independent
 camera generator's photos (``experiments/discrepancy_calibration.py``; BENCHMARKS), never of the
-benchmark photos they are measured on — one calibration per ``sharp_supersample`` and
+benchmark photos they are measured on (with a floor: the most likely (λ, ν, f) whose intervals
+hold on every step of the generator) — one calibration per ``sharp_supersample`` and
 ``unmodelled_orders`` (:data:`~vrr_jax.settings.CALIBRATED_ERROR_MODEL`: a sharp image finer than
 the photo leaves less model error to cover). The fit file's ``uncertainty`` says what the error bars include,
 ``error_distribution`` their family, ``interval_68_um`` / ``interval_95_um`` the intervals.
@@ -878,8 +880,9 @@ class ImageFitter:
         photo_frame = (sharp.shape[0] // k, sharp.shape[1] // k) + sharp.shape[2:]  # the rendered frame, photo pixels
         measured = camera_psf is not None or camera_mtf is not None
         s = s.replace(camera_blur=("off" if measured else "fit") if s.camera_blur == "auto" else s.camera_blur)
-        lam, nu = s.error_model()  # resolved: what the fit file records
-        s = s.replace(uncertainty_scale=lam, uncertainty_tail_dof=nu, unmodelled_orders=s.resolved_unmodelled_orders())
+        lam, nu, floor = s.error_model()  # resolved: what the fit file records
+        s = s.replace(uncertainty_scale=lam, uncertainty_tail_dof=nu, uncertainty_floor_um=floor,
+                      unmodelled_orders=s.resolved_unmodelled_orders())
         self.camera_psf = None if camera_psf is None else np.asarray(camera_psf, np.float64)
         self.camera_mtf = None if camera_mtf is None else np.asarray(camera_mtf, np.float64)
         self.transfer = (measured_transfer(photo_frame, psf=self.camera_psf, mtf=self.camera_mtf)
@@ -1391,8 +1394,9 @@ class ImageFitter:
                          + ", ".join(discrepancy) + f" (linear response, each difference {s.discrepancy_scale:g} σ)"
                          if discrepancy else "model discrepancy: no alternative forward model applies at this solution")
             if s.uncertainty_scale != 1.0 or s.uncertainty_floor_um > 0:
-                parts.append(f"then scaled by {s.uncertainty_scale:g} with a floor of {s.uncertainty_floor_um:g} µm "
-                             f"per coefficient (calibrated on independent photos)")
+                parts.append(f"then scaled by {s.uncertainty_scale:g}" + (f" with a floor of {s.uncertainty_floor_um:g} µm "
+                             "per coefficient added in quadrature" if s.uncertainty_floor_um > 0 else "")
+                             + " (calibrated on independent photos)")
             parts.append("intervals: " + ("Gaussian" if s.uncertainty_tail_dof is None else
                                           f"Student-t with {s.uncertainty_tail_dof:g} degrees of freedom (heavy tails "
                                           "measured on independent photos), its standard deviation the reported σ"))

@@ -95,16 +95,17 @@ LIMITS = {"n_rays": 100_000_000, "psf_size": 2047, "pupil_samples": 4096, "overs
           "sharp_supersample": 8, "unmodelled_orders": 4}
 MAX_CHAIN_STEPS = 1_000_000  # a posterior's step budget (sampling.n_steps, vrr sample --steps)
 MAX_WALKERS = 4096  # emcee walkers (sampling.n_walkers, vrr sample --walkers)
-# λ (σ multiplier) and ν (Student-t degrees of freedom) that uncertainty_scale / uncertainty_tail_dof
-# = AUTO take, per (sharp_supersample, unmodelled_orders): each the maximum-likelihood Student-t of the
-# errors of the independent camera generator's fits at 96² and 128² given a sharp image of that pitch
-# and that model-discrepancy term (experiments/discrepancy_calibration.py [--sharp-supersample 2]
-# [--unmodelled-orders K]; tests/test_error_model.py holds the table to the committed fits). k ≥ 3
-# takes k = 2's: the model error only shrinks with k (k = 4 at 96², the ladder's camera and orders steps:
-# 71–73% / 95–98% coverage and 97% within 3σ or flagged; step 1 over-covers, 81% inside 68%:
-# experiments/results/inverse_camera_supersample.md).
-# A pair not in the table has no AUTO.
-CALIBRATED_ERROR_MODEL = {(1, 0): (2.9, 4.5), (2, 0): (2.19, 3.49), (2, 2): (1.52, 7.04)}
+# (λ, ν, f): the σ multiplier, the Student-t's degrees of freedom and the floor (µm) that
+# uncertainty_scale / uncertainty_tail_dof / uncertainty_floor_um = AUTO take, per (sharp_supersample,
+# unmodelled_orders), calibrated on the errors of the independent camera generator's fits at 96² and
+# 128² given a sharp image of that pitch and that model-discrepancy term (experiments/
+# discrepancy_calibration.py [--sharp-supersample K] [--unmodelled-orders K]; tests/test_error_model.py
+# holds the table to the committed fits): the most likely floored Student-t (σ² = λ² σ²_fit + f²) among
+# those whose 68% / 95% intervals and 3σ bound meet the camera-photo targets on every step of the
+# generator, or, where none does, the most likely Student-t without a floor. A sharp_supersample
+# between two entries takes the coarser one's. A pair not in the table has no AUTO.
+CALIBRATED_ERROR_MODEL = {(1, 0): (2.9, 4.5, 0.0), (2, 0): (2.19, 3.49, 0.0), (2, 2): (1.35, 3.0, 0.007),
+                          (4, 2): (1.45, 4.0, 0.0015)}
 # unmodelled_orders = AUTO, per sharp_supersample: the orders above n_max whose population size enters
 # the error bars. 0 at k = 1, where the pixel model's own error dominates (not measured with them).
 DEFAULT_UNMODELLED_ORDERS = {1: 0, 2: 2}
@@ -459,9 +460,8 @@ class FitSettings(_Base):
     ``sharp_supersample`` k: the sharp image and depth map hold k × k pixels per photo pixel (a
     target known finer than the camera samples it); the model renders at that pitch and integrates
     over each photo pixel, so it makes the photo's aliasing too (≈ k² the work; :mod:`vrr_jax.inverse`);
-    a target at 4× the photo's pitch also removes the biases that k = 2 leaves in eyes near the
-    diffraction limit, whose MTF passes the content a 2× image lacks (BENCHMARKS, "The tail is the
-    sharp image's resolution"; ≈ 3× k = 2's fit time);
+    a target at 4× the photo's pitch also removes most of the eye-specific biases that k = 2 leaves
+    (BENCHMARKS, "The tail is the sharp image's resolution"; ≈ 3× k = 2's fit time);
     ``model_discrepancy`` ``"spread"`` (the intervals include the spread of the answer across the
     plausible forward models: :mod:`vrr_jax.inverse`, "Model discrepancy") or ``"off"``, each
     alternative's difference taken as ``discrepancy_scale`` σ — among them ``unmodelled_orders``: the
@@ -472,9 +472,9 @@ class FitSettings(_Base):
     then multiplied by ``uncertainty_scale``² and ``uncertainty_floor_um``² added to each
     coefficient's variance, and the intervals are those of a Student-t with ``uncertainty_tail_dof``
     degrees of freedom (> 2; None: Gaussian) whose standard deviation is the reported σ
-    (:mod:`vrr_jax.error_model`); ``AUTO`` (both defaults): :data:`CALIBRATED_ERROR_MODEL` for the
-    ``sharp_supersample`` — the maximum-likelihood fit on the independent camera generator's photos
-    at 96² and 128² (BENCHMARKS, "Model error"; :meth:`error_model`);
+    (:mod:`vrr_jax.error_model`); ``AUTO`` (all three defaults; the floor only with λ ``AUTO``):
+    :data:`CALIBRATED_ERROR_MODEL` for the ``sharp_supersample`` — calibrated on the independent camera
+    generator's photos at 96² and 128² (BENCHMARKS, "Model error"; :meth:`error_model`);
     ``symmetry_starts``: also start from the point reflection and the x / y mirrors of the answer.
     """
 
@@ -502,7 +502,7 @@ class FitSettings(_Base):
     discrepancy_scale: float = 1.0
     unmodelled_orders: int | Auto = AUTO  # AUTO: DEFAULT_UNMODELLED_ORDERS of the sharp_supersample
     uncertainty_scale: float | Auto = AUTO  # σ multiplier λ = s·√(ν/(ν−2)); AUTO: CALIBRATED_ERROR_MODEL
-    uncertainty_floor_um: float = 0.0
+    uncertainty_floor_um: float | Auto = AUTO  # f (µm), added in quadrature; AUTO: CALIBRATED_ERROR_MODEL
     uncertainty_tail_dof: float | Auto | None = AUTO  # ν (heavy tails); None: Gaussian; AUTO: as λ
     symmetry_starts: bool = True
 
@@ -541,7 +541,8 @@ class FitSettings(_Base):
             self._int("unmodelled_orders", 0, optional=False)
         if not self._auto("uncertainty_scale", True):
             self._number("uncertainty_scale")
-        self._number("uncertainty_floor_um", allow_zero=True)
+        if not self._auto("uncertainty_floor_um", True):
+            self._number("uncertainty_floor_um", allow_zero=True)
         if not self._auto("uncertainty_tail_dof", True):
             self._number("uncertainty_tail_dof", optional=True)
         if self.uncertainty_tail_dof not in (None, AUTO) and self.uncertainty_tail_dof <= MIN_TAIL_DOF:
@@ -556,22 +557,25 @@ class FitSettings(_Base):
             return self.unmodelled_orders
         return DEFAULT_UNMODELLED_ORDERS[min(self.sharp_supersample, max(DEFAULT_UNMODELLED_ORDERS))]
 
-    def error_model(self) -> tuple[float, float | None]:
-        """``(uncertainty_scale, uncertainty_tail_dof)`` with ``AUTO`` resolved: the calibration of
-        :data:`CALIBRATED_ERROR_MODEL` for this ``sharp_supersample`` (k ≥ 3: k = 2's) and
-        ``unmodelled_orders``; a pair without one is refused by name (give both values)."""
-        if self.uncertainty_scale is not AUTO and self.uncertainty_tail_dof is not AUTO:
-            return self.uncertainty_scale, self.uncertainty_tail_dof
-        k = min(self.sharp_supersample, max(k for k, _ in CALIBRATED_ERROR_MODEL))
+    def error_model(self) -> tuple[float, float | None, float]:
+        """``(uncertainty_scale, uncertainty_tail_dof, uncertainty_floor_um)`` with ``AUTO`` resolved:
+        the calibration of :data:`CALIBRATED_ERROR_MODEL` for this ``sharp_supersample`` (the largest
+        calibrated one not above it) and ``unmodelled_orders``; a pair without one is refused by name
+        (give the values). An ``AUTO`` floor goes with an ``AUTO`` λ (they are calibrated together):
+        with λ given it is 0."""
+        lam, nu, floor = self.uncertainty_scale, self.uncertainty_tail_dof, self.uncertainty_floor_um
+        if lam is not AUTO and nu is not AUTO:
+            return lam, nu, 0.0 if floor is AUTO else floor
+        k = max(k for k, _ in CALIBRATED_ERROR_MODEL if k <= self.sharp_supersample)
         orders = self.resolved_unmodelled_orders() if self.model_discrepancy == "spread" else 0  # else unused
         if (k, orders) not in CALIBRATED_ERROR_MODEL:
             known = ", ".join(f"sharp_supersample={a} with unmodelled_orders={b}" for a, b in CALIBRATED_ERROR_MODEL)
             raise SettingsError(f"uncertainty_scale: 'auto' has no calibration for sharp_supersample={k} with "
                                 f"unmodelled_orders={orders} (calibrated: {known}); give uncertainty_scale and "
                                 "uncertainty_tail_dof", "uncertainty_scale")
-        lam, nu = CALIBRATED_ERROR_MODEL[k, orders]
-        return (lam if self.uncertainty_scale is AUTO else self.uncertainty_scale,
-                nu if self.uncertainty_tail_dof is AUTO else self.uncertainty_tail_dof)
+        c_lam, c_nu, c_floor = CALIBRATED_ERROR_MODEL[k, orders]
+        return (c_lam if lam is AUTO else lam, c_nu if nu is AUTO else nu,
+                (c_floor if lam is AUTO else 0.0) if floor is AUTO else floor)
 
     @classmethod
     def flat_names(cls) -> tuple[str, ...]:
