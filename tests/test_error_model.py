@@ -132,6 +132,9 @@ def test_the_unmodelled_orders_default_follows_the_sharp_image_and_needs_a_calib
     assert FitSettings(sharp_supersample=4).resolved_unmodelled_orders() == 2
     assert FitSettings(sharp_supersample=2).error_model() == FitSettings(sharp_supersample=2,
                                                                          unmodelled_orders=2).error_model()
+    # without the orders, a finer sharp image takes the finest calibration made without them (k = 2's)
+    assert (FitSettings(sharp_supersample=4, unmodelled_orders=0).error_model()
+            == FitSettings(sharp_supersample=2, unmodelled_orders=0).error_model())
     with pytest.raises(SettingsError, match="no calibration for sharp_supersample=1 with unmodelled_orders=2"):
         FitSettings(unmodelled_orders=2).error_model()
     assert FitSettings(unmodelled_orders=2, model_discrepancy="off").error_model() == FitSettings().error_model()

@@ -559,21 +559,22 @@ class FitSettings(_Base):
 
     def error_model(self) -> tuple[float, float | None, float]:
         """``(uncertainty_scale, uncertainty_tail_dof, uncertainty_floor_um)`` with ``AUTO`` resolved:
-        the calibration of :data:`CALIBRATED_ERROR_MODEL` for this ``sharp_supersample`` (the largest
-        calibrated one not above it) and ``unmodelled_orders``; a pair without one is refused by name
+        the calibration of :data:`CALIBRATED_ERROR_MODEL` for this ``unmodelled_orders`` and the largest
+        calibrated ``sharp_supersample`` not above this one; a pair without one is refused by name
         (give the values). An ``AUTO`` floor goes with an ``AUTO`` λ (they are calibrated together):
         with λ given it is 0."""
         lam, nu, floor = self.uncertainty_scale, self.uncertainty_tail_dof, self.uncertainty_floor_um
         if lam is not AUTO and nu is not AUTO:
             return lam, nu, 0.0 if floor is AUTO else floor
-        k = max(k for k, _ in CALIBRATED_ERROR_MODEL if k <= self.sharp_supersample)
         orders = self.resolved_unmodelled_orders() if self.model_discrepancy == "spread" else 0  # else unused
-        if (k, orders) not in CALIBRATED_ERROR_MODEL:
+        calibrated_k = [a for a, b in CALIBRATED_ERROR_MODEL if a <= self.sharp_supersample and b == orders]
+        if not calibrated_k:
             known = ", ".join(f"sharp_supersample={a} with unmodelled_orders={b}" for a, b in CALIBRATED_ERROR_MODEL)
-            raise SettingsError(f"uncertainty_scale: 'auto' has no calibration for sharp_supersample={k} with "
-                                f"unmodelled_orders={orders} (calibrated: {known}); give uncertainty_scale and "
+            raise SettingsError(f"uncertainty_scale: 'auto' has no calibration for sharp_supersample="
+                                f"{self.sharp_supersample} with unmodelled_orders={orders} (calibrated: {known}); "
+                                "give uncertainty_scale and "
                                 "uncertainty_tail_dof", "uncertainty_scale")
-        c_lam, c_nu, c_floor = CALIBRATED_ERROR_MODEL[k, orders]
+        c_lam, c_nu, c_floor = CALIBRATED_ERROR_MODEL[max(calibrated_k), orders]
         return (c_lam if lam is AUTO else lam, c_nu if nu is AUTO else nu,
                 (c_floor if lam is AUTO else 0.0) if floor is AUTO else floor)
 
