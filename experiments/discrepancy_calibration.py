@@ -192,7 +192,8 @@ COMMITTED_SETS = {
 }
 # Fits of eyes 40–69 (inverse_camera.py --first-eye 40), which no calibration uses: the test of the
 # calibrations made on eyes 10–39 (inverse_camera.py --held-out-table).
-HELD_OUT = {(2, 2): {"96²": "inverse_camera_k2_orders2_heldout.csv"}}
+# (_k4_heldout: steps 2–3 only, and the eyes its run reached; the fits column says how many.)
+HELD_OUT = {(2, 2): {"96²": "inverse_camera_k2_orders2_heldout.csv"}, (4, 2): {"96²": "inverse_camera_k4_heldout.csv"}}
 # The (2, 2) calibration before the floor (the maximum-likelihood Student-t of eyes 10–39), at which
 # the k = 2 studies written before 2026-12-25 were scored (ablations, crosstalk, orders flag).
 K2_UNFLOORED = (1.52, 7.04)

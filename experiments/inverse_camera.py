@@ -28,9 +28,9 @@ Ladder:
     .venv/bin/python experiments/inverse_camera.py --eyes 30 --size 128 --sharp-supersample 4 --steps 3 --tag _128_k4_step3
     .venv/bin/python experiments/inverse_camera.py --eyes 30 --size 128 --sharp-supersample 4 --steps 1 --tag _128_k4_step1
     .venv/bin/python experiments/inverse_camera.py --supersample-table   (those fits against the _k2_orders2 ones)
-    .venv/bin/python experiments/inverse_camera.py --eyes 30 --first-eye 40 --size 96 --sharp-supersample 4 --tag _k4_heldout
     .venv/bin/python experiments/inverse_camera.py --eyes 30 --first-eye 40 --size 96 --sharp-supersample 2 --tag _k2_orders2_heldout
-    (eyes 40–69, which no calibration saw: the held-out check of the k = 4 and k = 2 error models)
+    .venv/bin/python experiments/inverse_camera.py --eyes 30 --first-eye 40 --size 96 --sharp-supersample 4 --steps 2 3 --tag _k4_heldout
+    (eyes 40–69, which no calibration saw: the held-out check of the k = 2 and k = 4 error models)
     .venv/bin/python experiments/inverse_camera.py --held-out-table
 
 ``--sharp-supersample 2`` gives each fit a sharp image (and depth map) 2× finer than the photo, as a
@@ -324,9 +324,9 @@ def comparison_table(sets: dict, column: str, setting: str, calibration: str, ou
 
 def held_out_table() -> None:
     """The ladder of eyes 40–69, which no calibration saw (``--first-eye 40``; discrepancy_calibration.HELD_OUT:
-    ``_k2_orders2_heldout``), scored at the error models calibrated on eyes 10–39 alone: the floor
-    held to the targets (part 3's "held"), the most likely with a floor ("ml") and, at k = 2, the most likely
-    without one (``K2_UNFLOORED``). Output: inverse_camera_heldout.md."""
+    ``_k2_orders2_heldout``, ``_k4_heldout``), scored at the error models calibrated on eyes 10–39 alone: the floor
+    held to the targets (part 3's "held"), the most likely with a floor ("ml") and k = 2's most likely
+    without one (``K2_UNFLOORED``, which k = 4 took before it had its own). Output: inverse_camera_heldout.md."""
     from discrepancy_calibration import HELD_OUT, K2_UNFLOORED, calibrate_with_floor, load_committed
 
     sets, models = {}, {}
@@ -340,10 +340,10 @@ def held_out_table() -> None:
                 lam, nu, floor = c["lam"], c["dof"], c["floor_um"]
                 label = f"{k}× finer, {what}: λ {lam:g}, ν {nu:g}, floor {floor:g} µm"
                 sets[label], models[label] = tags, (lam, nu, floor)
-        if k == 2:
-            label = f"2× finer, before the floor: λ {K2_UNFLOORED[0]:g}, ν {K2_UNFLOORED[1]:g}"
+        if key in ((2, 2), (4, 2)):  # both took this model before the floor
+            label = f"{k}× finer, before the floor: λ {K2_UNFLOORED[0]:g}, ν {K2_UNFLOORED[1]:g}"
             sets[label], models[label] = tags, (*K2_UNFLOORED, 0.0)
-    comparison_table(sets, "sharp image, error model", "96², eyes 40–69 (held out), unmodelled_orders=2",
+    comparison_table(sets, "sharp image, error model", "96², eyes held out of the calibration (k = 2: 40–69; k = 4: as far as its run reached, see fits), unmodelled_orders=2",
                      "λ, ν and the floor calibrated on eyes 10–39", "inverse_camera_heldout.md", models)
 
 

@@ -245,7 +245,9 @@ def calibration_ladder() -> None:
                     for size, parts in by_size.items()]
     for key, files in HELD_OUT.items():  # eyes 40–69: no calibration used them
         for size, name in files.items():
-            studies.append((f"{size}, sharp {key[0]}× finer, eyes 40–69 (held out): ",
+            with (COMMITTED_RESULTS / name).open() as fh:
+                eyes = sorted({int(r["eye"]) for r in csv.DictReader(fh)})
+            studies.append((f"{size}, sharp {key[0]}× finer, eyes {eyes[0]}–{eyes[-1]} (held out): ",
                             "independent generator (held out of the calibration)", load(COMMITTED_RESULTS / name), models[key]))
     benchmark = load(COMMITTED_RESULTS / "camera_photos_v1.csv")  # fitted with the defaults: σ as reported
     benchmark["steps"] = ["camera-photos-v1 (128²)"] * len(benchmark["steps"])
