@@ -20,8 +20,8 @@ the per-step coverage of each calibration's own intervals.
 Default: 96=results/inverse_camera.csv 128=results/inverse_camera_128.csv; with
 ``--sharp-supersample 2`` (fits given a sharp image 2× finer than the photo, ``unmodelled_orders``
 its AUTO 2) the ``_k2_orders2`` CSVs, and with ``--unmodelled-orders 0`` too the ``_k2`` ones. With
-``--sharp-supersample 4``: the fits given a sharp image 4× finer (96²: ``_k4_step1``, ``_k4``; 128²: steps 2 and 3,
-``_128_k4_step2``, ``_128_k4_step3``; so for the record only: k ≥ 3 takes k = 2's calibration).
+``--sharp-supersample 4``: the fits given a sharp image 4× finer (96²: ``_k4_step1``, ``_k4``; 128²:
+``_128_k4_step1``, ``_128_k4_step2``, ``_128_k4_step3``). Part 3: the floored error model (:func:`calibrate_with_floor`).
 Output: experiments/results/discrepancy_calibration{,_k2,_k2_orders2,_k4}.{md,csv}.
 """
 
@@ -80,18 +80,18 @@ def calibrate(z: np.ndarray, family: str) -> tuple[float, float | None]:
     return sigma_multiplier(scale, nu), nu
 
 
+def reported_sigma(sig, lam, floor_um):
+    """The reported σ of fits whose stored σ (at λ = 1, no floor) is ``sig``: ``√(λ² sig² + f²)``."""
+    return np.sqrt(lam**2 * sig**2 + floor_um**2)
+
+
 def scored(data: dict, lam: float, nu: float | None, floor_um: float = 0.0) -> list[dict]:
     """Per step (and all): coverage of the calibrated 68% / 95% intervals and the share of fits with
-    every coefficient within 3 reported σ (√(λ² σ²_total + f²)) or flagged misfit."""
-    z = np.abs(data["err"]) / np.sqrt(lam**2 * data["sig"] ** 2 + floor_um**2)  # in reported σ
-    h68, h95 = interval_factor(0.68, nu), interval_factor(0.95, nu)
-    out = []
-    for step in list(dict.fromkeys(data["steps"])) + ["all"]:
-        m = np.array([s == step or step == "all" for s in data["steps"]])
-        out.append(dict(step=step, fits=int(m.sum()), inside_68=float(np.mean(z[m] <= h68)),
-                        inside_95=float(np.mean(z[m] <= h95)),
-                        within_3_sigma_or_flagged=float(np.mean(np.all(z[m] <= 3, axis=1) | data["misfit"][m]))))
-    return out
+    every coefficient within 3 reported σ (:func:`reported_sigma`) or flagged misfit."""
+    groups = [(step, np.array([s == step or step == "all" for s in data["steps"]]))
+              for step in list(dict.fromkeys(data["steps"])) + ["all"]]
+    return [dict(step=step, fits=int(m.sum()), inside_68=c68, inside_95=c95, within_3_sigma_or_flagged=c3)
+            for (step, m), (c68, c95, c3) in zip(groups, floored_scores(data, groups, lam, floor_um, nu))]
 
 
 # The camera-photo issue's targets, per step of the generator: the 68% / 95% intervals' coverage and
@@ -123,24 +123,27 @@ def step_groups(sets: dict) -> tuple[dict, list[tuple[str, np.ndarray]]]:
 def floored_scores(data: dict, groups, lam: float, floor_um: float, nu: float | None) -> list[tuple[float, float, float]]:
     """Per group: (inside 68%, inside 95%, within 3σ or flagged) of the error model whose reported σ is
     ``√(λ² σ²_total + f²)`` and whose intervals are a Student-t's with ν (None: Gaussian)."""
-    sigma = np.sqrt(lam**2 * data["sig"] ** 2 + floor_um**2)
-    z = np.abs(data["err"]) / sigma
+    z = np.abs(data["err"]) / reported_sigma(data["sig"], lam, floor_um)
     h68, h95 = interval_factor(0.68, nu), interval_factor(0.95, nu)
     return [(float(np.mean(z[m] <= h68)), float(np.mean(z[m] <= h95)),
              float(np.mean(np.all(z[m] <= 3, axis=1) | data["misfit"][m]))) for _, m in groups]
 
 
+def _within_targets(c68, c95, c3):
+    """Whether (inside 68%, inside 95%, within 3σ or flagged) meet the targets (arrays: elementwise)."""
+    return ((TARGET_INSIDE_68[0] <= c68) & (c68 <= TARGET_INSIDE_68[1]) & (TARGET_INSIDE_95[0] <= c95)
+            & (c95 <= TARGET_INSIDE_95[1]) & (c3 >= TARGET_WITHIN_3_SIGMA))
+
+
 def meets_targets(scores) -> bool:
-    return all(TARGET_INSIDE_68[0] <= a <= TARGET_INSIDE_68[1] and TARGET_INSIDE_95[0] <= b <= TARGET_INSIDE_95[1]
-               and c >= TARGET_WITHIN_3_SIGMA for a, b, c in scores)
+    return all(bool(_within_targets(*score)) for score in scores)
 
 
 def floored_loglik(data: dict, lam, floor_um, nu: float) -> np.ndarray:
     """Log-likelihood of the errors under the Student-t whose standard deviation is √(λ² σ²_total + f²);
     ``lam`` and ``floor_um`` broadcast against each other (one value per grid point)."""
     lam, floor = np.broadcast_arrays(np.asarray(lam, np.float64), np.asarray(floor_um, np.float64))
-    sd = np.sqrt(lam[..., None] ** 2 * data["sig"].ravel() ** 2 + floor[..., None] ** 2)
-    scale = sd * math.sqrt((nu - 2) / nu)
+    scale = reported_sigma(data["sig"].ravel(), lam[..., None], floor[..., None]) * math.sqrt((nu - 2) / nu)
     const = math.lgamma((nu + 1) / 2) - math.lgamma(nu / 2) - 0.5 * math.log(nu * math.pi)
     u = data["err"].ravel() / scale
     return np.sum(const - np.log(scale) - 0.5 * (nu + 1) * np.log1p(u**2 / nu), axis=-1)
@@ -153,8 +156,7 @@ def calibrate_with_floor(sets: dict) -> dict:
     Each a dict of lam, floor_um, dof, loglik and per-group scores."""
     data, groups = step_groups(sets)
     lam, floor = np.meshgrid(np.array(GRID_LAMBDA), np.array(GRID_FLOOR_UM), indexing="ij")
-    sd = np.sqrt(lam[..., None, None] ** 2 * data["sig"] ** 2 + floor[..., None, None] ** 2)  # [λ, f, fit, j]
-    z = np.abs(data["err"]) / sd
+    z = np.abs(data["err"]) / reported_sigma(data["sig"], lam[..., None, None], floor[..., None, None])  # [λ, f, fit, j]
     within3 = np.all(z <= 3, axis=-1) | data["misfit"]
     best, held = None, None
     for nu in GRID_DOF:
@@ -163,8 +165,7 @@ def calibrate_with_floor(sets: dict) -> dict:
         ok = np.ones(lam.shape, bool)
         for _, m in groups:
             c68, c95 = np.mean(z[:, :, m] <= h68, axis=(-2, -1)), np.mean(z[:, :, m] <= h95, axis=(-2, -1))
-            ok &= ((TARGET_INSIDE_68[0] <= c68) & (c68 <= TARGET_INSIDE_68[1]) & (TARGET_INSIDE_95[0] <= c95)
-                   & (c95 <= TARGET_INSIDE_95[1]) & (np.mean(within3[:, :, m], axis=-1) >= TARGET_WITHIN_3_SIGMA))
+            ok &= _within_targets(c68, c95, np.mean(within3[:, :, m], axis=-1))
         for pick, mask in (("ml", np.ones(lam.shape, bool)), ("held", ok)):
             if not mask.any():
                 continue
@@ -180,7 +181,7 @@ def calibrate_with_floor(sets: dict) -> dict:
 
 
 # The committed fits per (sharp_supersample, unmodelled_orders), eyes 10–39: (output tag, {label: CSV
-# name or names, pooled}). The defaults are calibrated on them.
+# name}). The defaults are calibrated on them.
 COMMITTED_SETS = {
     (1, 0): ("", {"96²": "inverse_camera.csv", "128²": "inverse_camera_128.csv"}),
     (2, 0): ("_k2", {"96²": "inverse_camera_k2.csv", "128²": "inverse_camera_128_k2.csv"}),
@@ -200,14 +201,13 @@ K2_UNFLOORED = (1.52, 7.04)
 
 
 def committed_sets(key: tuple[int, int]) -> tuple[str, dict]:
-    """``(tag, {label: CSV name or names})`` of the committed fits for ``(sharp_supersample, unmodelled_orders)``."""
+    """``(tag, {label: CSV name})`` of the committed fits for ``(sharp_supersample, unmodelled_orders)``."""
     return COMMITTED_SETS[key]
 
 
 def load_committed(key: tuple[int, int]) -> dict:
-    """``{label: fits}`` of :data:`COMMITTED_SETS` (several CSVs of one label pooled)."""
-    return {label: pool([load(COMMITTED_RESULTS / n) for n in ((names,) if isinstance(names, str) else names)])
-            for label, names in COMMITTED_SETS[key][1].items()}
+    """``{label: fits}`` of :data:`COMMITTED_SETS`."""
+    return {label: load(COMMITTED_RESULTS / name) for label, name in COMMITTED_SETS[key][1].items()}
 
 
 def main() -> None:

@@ -284,7 +284,7 @@ def comparison_table(sets: dict, column: str, setting: str, calibration: str, ou
     each scored at its error model (``models``: label → (λ, ν, floor µm); default: k = 2's calibration
     before the floor, ``K2_UNFLOORED``, for every set): median error, coverage, "within 3σ or flagged",
     the fits beyond 3σ, and the median fit time."""
-    from discrepancy_calibration import K2_UNFLOORED, load, pool, scored
+    from discrepancy_calibration import K2_UNFLOORED, load, pool, reported_sigma, scored
 
     if models is None:
         lam, nu = K2_UNFLOORED
@@ -311,7 +311,7 @@ def comparison_table(sets: dict, column: str, setting: str, calibration: str, ou
                 continue
             r = per_step[name][step]
             lam, _, floor = models[name]
-            z = (np.abs(data["err"][m]) / np.sqrt(lam**2 * data["sig"][m] ** 2 + floor**2)).max(axis=1)
+            z = (np.abs(data["err"][m]) / reported_sigma(data["sig"][m], lam, floor)).max(axis=1)
             sel = [x for x, keep in zip(rows, m) if keep]
             rms = np.sqrt(np.mean(data["err"][m] ** 2, axis=1))
             beyond = ", ".join(f"{x['eye']}: {v:.1f}" for x, v, f in zip(sel, z, data["misfit"][m]) if v > 3 and not f)
@@ -340,9 +340,8 @@ def held_out_table() -> None:
                 lam, nu, floor = c["lam"], c["dof"], c["floor_um"]
                 label = f"{k}× finer, {what}: λ {lam:g}, ν {nu:g}, floor {floor:g} µm"
                 sets[label], models[label] = tags, (lam, nu, floor)
-        if key in ((2, 2), (4, 2)):  # both took this model before the floor
-            label = f"{k}× finer, before the floor: λ {K2_UNFLOORED[0]:g}, ν {K2_UNFLOORED[1]:g}"
-            sets[label], models[label] = tags, (*K2_UNFLOORED, 0.0)
+        label = f"{k}× finer, before the floor: λ {K2_UNFLOORED[0]:g}, ν {K2_UNFLOORED[1]:g}"  # both k took it
+        sets[label], models[label] = tags, (*K2_UNFLOORED, 0.0)
     comparison_table(sets, "sharp image, error model", "96², eyes held out of the calibration (k = 2: 40–69; k = 4: as far as its run reached, see fits), unmodelled_orders=2",
                      "λ, ν and the floor calibrated on eyes 10–39", "inverse_camera_heldout.md", models)
 

@@ -210,7 +210,7 @@ def calibration_ladder() -> None:
     """Every step of every study in units of the reported σ at the current defaults (the module docstring)."""
     import csv
 
-    from discrepancy_calibration import HELD_OUT, committed_sets, load, pool, scored
+    from discrepancy_calibration import HELD_OUT, committed_sets, load, pool, reported_sigma, scored
 
     from vrr_jax.error_model import interval_factor
     from vrr_jax.settings import FitSettings
@@ -255,7 +255,7 @@ def calibration_ladder() -> None:
     for prefix, kind, data, (scale, nu_, floor) in studies:
         for r in scored(data, scale, nu_, floor)[:-1]:  # scale, floor: of the stored σ; [:-1]: not the pooled row
             m = np.array([st == r["step"] for st in data["steps"]])
-            z = np.abs(data["err"][m]) / np.sqrt(scale**2 * data["sig"][m] ** 2 + floor**2)
+            z = np.abs(data["err"][m]) / reported_sigma(data["sig"][m], scale, floor)
             boxed.append((prefix + r["step"], z.ravel()))
             table.append(dict(step=prefix + r["step"], photos=kind, fits=r["fits"],
                               rms_error_um=float(np.median(np.sqrt(np.mean(data["err"][m] ** 2, axis=1)))),
